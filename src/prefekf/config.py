@@ -1,0 +1,106 @@
+"""The run configuration: one frozen dataclass holding every setting of a run, with the
+paper's defaults (SPEC §1–§5). Method-specific knobs go in ``method_options`` and are
+passed to the method's own frozen config (see :mod:`prefekf.posteriors`)."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = ["RunConfig", "ConfigError"]
+
+
+class ConfigError(ValueError):
+    """An invalid setting; the message names the field and the value."""
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything a run needs. ``None`` means "the paper default, capped by the data".
+
+    Attributes:
+        dataset: built-in task name (``"default"`` = the default built-in task), a D4RL
+            ``.hdf5`` file, a Minari dataset directory or a SOAR task directory.
+        method: posterior method name (``ekf``, ``ensemble``, ``dropout``, ``laplace``, ``llmcmc``).
+        acquisition: ``infogain`` | ``disagreement`` | ``entropy`` | ``random``.
+        budget: number of labels queried after warm-up (B).
+        num_samples: models per acquisition/prediction (M); ``None`` = the method's default
+            (100, or 5 members for the ensemble).
+        subspace_dim / subspace: PreferenceEKF subspace dimension d and construction.
+        segment_length: L (ignored for SOAR, which uses whole trajectories).
+        pool_size / test_size: number of pool / test pairs; ``None`` = 150,000 / 3,000, or
+            every distinct pair the data allow if fewer (an explicit value that is too large
+            is an error).
+        warmup: number of labelled warm-up pairs drawn from the pool before the loop.
+        test_fraction: fraction of trajectories held out for the test pairs.
+        hidden / activation: reward MLP architecture.
+        oracle_beta: temperature β of the synthetic BT annotator (on min–max normalised returns).
+        model_beta: β in the model's BT likelihood σ(β (R_a − R_b)).
+        seed: seeds everything (data split, pairs, labels, initialisation, sampling).
+        method_options: extra keyword overrides for the method config (e.g. ``n_linearize``).
+        model_chunk / state_chunk: memory/speed trade-off of the pool scorer.
+    """
+
+    dataset: str = "default"
+    method: str = "ekf"
+    acquisition: str = "infogain"
+    budget: int = 60
+    num_samples: int | None = None
+    subspace_dim: int = 200
+    subspace: str = "svd"
+    segment_length: int = 50
+    pool_size: int | None = None
+    test_size: int | None = None
+    warmup: int = 8
+    test_fraction: float = 0.2
+    hidden: tuple[int, ...] = (64, 64)
+    activation: str = "relu"
+    oracle_beta: float = 7.0
+    model_beta: float = 1.0
+    seed: int = 0
+    method_options: dict[str, Any] = field(default_factory=dict)
+    model_chunk: int = 20
+    state_chunk: int = 4096
+
+    def __post_init__(self) -> None:
+        def need(cond: bool, name: str, what: str) -> None:
+            if not cond:
+                raise ConfigError(f"{name}={getattr(self, name)!r}: {what}")
+
+        need(self.budget >= 0, "budget", "must be >= 0")
+        need(self.warmup >= 0, "warmup", "must be >= 0")
+        need(self.num_samples is None or self.num_samples >= 1, "num_samples", "must be >= 1")
+        need(self.subspace_dim >= 1, "subspace_dim", "must be >= 1")
+        need(self.segment_length >= 1, "segment_length", "must be >= 1")
+        need(self.pool_size is None or self.pool_size >= 1, "pool_size", "must be >= 1")
+        need(self.test_size is None or self.test_size >= 1, "test_size", "must be >= 1")
+        need(0.0 < self.test_fraction < 1.0, "test_fraction", "must be in (0, 1)")
+        need(len(self.hidden) >= 1 and all(int(h) >= 1 for h in self.hidden), "hidden", "needs widths >= 1")
+        need(self.oracle_beta > 0, "oracle_beta", "must be > 0")
+        need(self.model_beta > 0, "model_beta", "must be > 0")
+        need(self.model_chunk >= 1 and self.state_chunk >= 1, "model_chunk", "chunks must be >= 1")
+        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        from .acquisition import ACQUISITIONS
+
+        need(self.acquisition in ACQUISITIONS, "acquisition", f"must be one of {sorted(ACQUISITIONS)}")
+        need(self.subspace in ("svd", "random"), "subspace", "must be 'svd' or 'random'")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["hidden"] = list(self.hidden)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "RunConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ConfigError(f"unknown config field(s) {unknown}; known: {sorted(names)}")
+        d = dict(d)
+        if "hidden" in d:
+            d["hidden"] = tuple(d["hidden"])
+        return cls(**d)
+
+    def replace(self, **changes: Any) -> "RunConfig":
+        return dataclasses.replace(self, **changes)

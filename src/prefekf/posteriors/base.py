@@ -1,0 +1,37 @@
+"""The protocol every posterior method implements.
+
+A method is a NamedTuple of pure functions over its own NamedTuple state, so the
+active-learning loop, the benchmarks, sweeps and the web app never branch on the method
+(in the spirit of blackjax's ``SamplingAlgorithm`` and optax's ``GradientTransformation``):
+
+- ``init(key, warmup, capacity) -> state``: ``warmup`` is a batched
+  :class:`~prefekf.models.LabelledPairs` (``n >= 0`` rows); ``capacity`` is the maximum
+  number of labelled pairs the run will ever hold (warm-up + budget), so methods that
+  keep all data can preallocate fixed-shape buffers and compile once.
+- ``update(key, state, pair) -> (state, info)``: condition on one new labelled pair
+  (unbatched :class:`LabelledPairs`). ``info`` is a NamedTuple of scalar diagnostics.
+- ``sample(key, state, n) -> thetas``: ``n`` (static) flat parameter vectors ``[n, P]``
+  of the reward MLP drawn from the current posterior.
+
+None of these is jitted inside the library: the loop jits each once per run.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+__all__ = ["PosteriorMethod"]
+
+
+class PosteriorMethod(NamedTuple):
+    """init / update / sample for one posterior approximation (see module docstring).
+
+    ``num_samples`` is the method's M (models per acquisition/prediction); ``name`` is
+    the registry name.
+    """
+
+    name: str
+    init: Callable[..., Any]
+    update: Callable[..., tuple[Any, Any]]
+    sample: Callable[..., Any]
+    num_samples: int

@@ -1,0 +1,138 @@
+"""PreferenceEKF: iterated extended Kalman filtering of reward-network weights in a subspace.
+
+Belief over subspace coordinates z ∈ R^d, θ(z) = A z + θ* (see :mod:`prefekf.subspace`):
+
+- prior        b_0 = N(0, W),                       W = 0.07·I
+- dynamics     z_i = z_{i−1} + u,  u ~ N(0, U),     U = 1e-4·I
+- measurement  y_i = h(z_i, Q_i) + v,  v ~ N(0, V), V = 0.07,
+               h(z, Q) = σ(β (R_θ(z)(τ_a) − R_θ(z)(τ_b)))  (scalar: the probability that
+               a ≻ b; the paper's 2-vector (p, 1 − p) carries the same information, and a
+               scalar keeps the innovation covariance 1×1, so V here is the variance of
+               that one component).
+
+Each label is one predict step and one iterated (Gauss–Newton, Bell & Cathey 1993)
+measurement update with n_linearize relinearisations, all starting from the *predicted*
+belief so the label is counted once. Covariance: Joseph form. Cost per label: O(d²)
+memory, O(n_linearize·(d² + cost of one gradient of h)) time; old data are never revisited.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from ..linalg import joseph_update, sample_mvn, symmetrize
+from ..models import LabelledPairs, RewardMLP, pair_probs
+from ..subspace import SGDConfig, build_subspace
+from .base import PosteriorMethod
+
+__all__ = ["EKFConfig", "EKFState", "EKFInfo", "make_ekf", "predict", "iterated_update"]
+
+
+@dataclass(frozen=True)
+class EKFConfig:
+    """PreferenceEKF hyperparameters, paper defaults (SPEC §2)."""
+
+    num_samples: int = 100
+    subspace_dim: int = 200
+    subspace: str = "svd"
+    n_linearize: int = 5
+    prior_var: float = 0.07
+    process_var: float = 1e-4
+    obs_var: float = 0.07
+    sgd: SGDConfig = field(default_factory=SGDConfig)
+
+
+class EKFState(NamedTuple):
+    mean: Array    # [d]     posterior mean of z
+    cov: Array     # [d, d]  posterior covariance of z
+    basis: Array   # [P, d]  A
+    offset: Array  # [P]     θ*
+
+
+class EKFInfo(NamedTuple):
+    predicted_prob: Array  # h(μ⁻) before the update
+    innovation: Array      # y − h(z_final) after the last relinearisation
+    innovation_var: Array  # S = H Σ⁻ Hᵀ + V at the last linearisation point
+    cov_trace: Array       # tr Σ after the update
+
+
+def predict(mean: Array, cov: Array, process_var: float) -> tuple[Array, Array]:
+    """Identity dynamics: μ⁻ = μ, Σ⁻ = Σ + U with U = process_var·I."""
+    return mean, cov + process_var * jnp.eye(cov.shape[-1], dtype=cov.dtype)
+
+
+def iterated_update(
+    mean_pred: Array, cov_pred: Array, h: Callable[[Array], Array], y: Array, obs_var: float, n_linearize: int
+) -> tuple[Array, Array, tuple[Array, Array]]:
+    """Gauss–Newton iterated EKF measurement update for a scalar measurement.
+
+    From the predicted belief (μ⁻ ``[d]``, Σ⁻ ``[d, d]``) and linearisation point z_0 = μ⁻,
+    for k = 0 … n−1:
+        H_k = ∇h(z_k)                                   ``[d]``
+        S_k = H_k Σ⁻ H_kᵀ + V                           scalar
+        K_k = Σ⁻ H_kᵀ / S_k                             ``[d]``
+        z_{k+1} = μ⁻ + K_k (y − h(z_k) − H_k (μ⁻ − z_k))
+    Posterior: μ = z_n, Σ = (I − K H) Σ⁻ (I − K H)ᵀ + K V Kᵀ with the last (K, H).
+    Only the linearisation point moves; every iteration conditions the *predicted* belief
+    on the label once, so n = 1 is the standard EKF and a linear h gives the exact Kalman
+    update for any n.
+
+    Returns (mean, cov, (S_last, h(z_n))).
+    """
+
+    def relinearise(z, _):
+        h_z, jac = jax.value_and_grad(h)(z)
+        s = jac @ cov_pred @ jac + obs_var
+        gain = cov_pred @ jac / s
+        z_next = mean_pred + gain * (y - h_z - jac @ (mean_pred - z))
+        return z_next, (gain, jac, s)
+
+    z, (gains, jacs, ss) = jax.lax.scan(relinearise, mean_pred, None, length=n_linearize)
+    gain, jac, s = gains[-1], jacs[-1], ss[-1]
+    cov = joseph_update(cov_pred, gain[:, None], jac[None, :], jnp.full((1, 1), obs_var, cov_pred.dtype))
+    return z, cov, (s, h(z))
+
+
+def make_ekf(model: RewardMLP, config: EKFConfig = EKFConfig(), *, beta: float = 1.0) -> PosteriorMethod:
+    """PreferenceEKF behind the posterior-method protocol."""
+    if config.n_linearize < 1:
+        raise ValueError(f"n_linearize must be >= 1, got {config.n_linearize}")
+    if config.subspace_dim < 1:
+        raise ValueError(f"subspace_dim must be >= 1, got {config.subspace_dim}")
+
+    def init(key: Array, warmup: LabelledPairs, capacity: int = 0) -> EKFState:
+        del capacity  # the filter keeps no data
+        k_net, k_sub = jax.random.split(key)
+        theta0 = model.init(k_net)
+        sub = build_subspace(config.subspace, k_sub, model, theta0, warmup, config.subspace_dim, config.sgd, beta)
+        d = config.subspace_dim
+        return EKFState(
+            mean=jnp.zeros((d,), theta0.dtype),
+            cov=config.prior_var * jnp.eye(d, dtype=theta0.dtype),
+            basis=sub.basis.astype(theta0.dtype),
+            offset=sub.offset,
+        )
+
+    def update(key: Array, state: EKFState, pair: LabelledPairs) -> tuple[EKFState, EKFInfo]:
+        del key  # the EKF update is deterministic
+        batched = jax.tree.map(lambda a: a[None], pair)
+
+        def h(z):
+            return pair_probs(model, state.basis @ z + state.offset, batched, beta)[0]
+
+        mean_pred, cov_pred = predict(state.mean, state.cov, config.process_var)
+        p_before = h(mean_pred)
+        mean, cov, (s, h_post) = iterated_update(mean_pred, cov_pred, h, pair.y, config.obs_var, config.n_linearize)
+        info = EKFInfo(predicted_prob=p_before, innovation=pair.y - h_post, innovation_var=s, cov_trace=jnp.trace(cov))
+        return state._replace(mean=mean, cov=symmetrize(cov)), info
+
+    def sample(key: Array, state: EKFState, n: int) -> Array:
+        z = sample_mvn(key, state.mean, state.cov, n)  # [n, d]
+        return z @ state.basis.T + state.offset
+
+    return PosteriorMethod(name="ekf", init=init, update=update, sample=sample, num_samples=config.num_samples)

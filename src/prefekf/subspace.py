@@ -1,0 +1,109 @@
+"""Affine parameter subspaces θ(z) = A z + θ* for subspace inference.
+
+Two constructions (SPEC §2), picked by name from :data:`SUBSPACES`:
+
+- ``"svd"``: run plain SGD (lr 1e-4, momentum 0.9, batch size 1) on the warm-up pairs
+  for 420 steps, drop the first 20 iterates and keep every other one (200 iterates);
+  A = top-d right singular vectors of the (uncentred) iterate matrix, θ* = last iterate.
+  The iterates are not centred: the span then contains θ* itself, so z can rescale the
+  whole network, and 200 iterates give a full rank-200 basis for the default d = 200.
+  If d exceeds the number of iterates, the basis is completed with random directions
+  orthogonalised against it.
+- ``"random"``: A = Gaussian matrix with unit-norm columns (Li et al. 2018);
+  θ* = the SGD result when warm-up data exist, else the network's initialisation.
+  This is the mode used when there is no warm-up data.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from jax import Array
+
+from .models import LabelledPairs, RewardMLP, bt_loss
+
+__all__ = ["SGDConfig", "Subspace", "sgd_iterates", "svd_subspace", "random_subspace", "SUBSPACES", "build_subspace"]
+
+
+@dataclass(frozen=True)
+class SGDConfig:
+    """SGD used to find θ* and the SVD directions (SPEC §2 defaults)."""
+
+    learning_rate: float = 1e-4
+    momentum: float = 0.9
+    batch_size: int = 1
+    num_steps: int = 420
+    burnin: int = 20
+    thin: int = 2
+
+
+class Subspace(NamedTuple):
+    """θ(z) = basis @ z + offset.  basis: ``[P, d]``; offset: ``[P]``."""
+
+    basis: Array
+    offset: Array
+
+
+def sgd_iterates(key: Array, model: RewardMLP, theta0: Array, data: LabelledPairs, cfg: SGDConfig, beta: float = 1.0) -> Array:
+    """All SGD iterates ``[num_steps, P]`` on ``data`` (rows with w > 0), minibatches drawn
+    with replacement (batch size may exceed the number of pairs)."""
+    opt = optax.sgd(cfg.learning_rate, momentum=cfg.momentum)
+    probs = data.w / jnp.sum(data.w)
+
+    def step(carry, k):
+        theta, opt_state = carry
+        idx = jax.random.choice(k, data.y.shape[0], (cfg.batch_size,), p=probs)
+        batch = jax.tree.map(lambda a: a[idx], data)
+        grads = jax.grad(bt_loss, argnums=1)(model, theta, batch, beta)
+        updates, opt_state = opt.update(grads, opt_state, theta)
+        theta = optax.apply_updates(theta, updates)
+        return (theta, opt_state), theta
+
+    _, iterates = jax.lax.scan(step, (theta0, opt.init(theta0)), jax.random.split(key, cfg.num_steps))
+    return iterates
+
+
+def _orthonormal_complement(key: Array, basis: Array, extra: int) -> Array:
+    """``extra`` random unit directions ``[P, extra]`` orthogonal to the columns of ``basis``."""
+    g = jax.random.normal(key, (basis.shape[0], extra), dtype=basis.dtype)
+    g = g - basis @ (basis.T @ g)
+    q, _ = jnp.linalg.qr(g)
+    return q
+
+
+def svd_subspace(key: Array, model: RewardMLP, theta0: Array, warmup: LabelledPairs, dim: int, cfg: SGDConfig = SGDConfig(), beta: float = 1.0) -> Subspace:
+    """SVD of SGD iterates (see module docstring)."""
+    k_sgd, k_fill = jax.random.split(key)
+    iterates = sgd_iterates(k_sgd, model, theta0, warmup, cfg, beta)
+    kept = iterates[cfg.burnin :: cfg.thin]  # [200, P] with the defaults
+    _, _, vt = jnp.linalg.svd(kept, full_matrices=False)  # vt: [min(200, P), P]
+    n_dir = min(dim, vt.shape[0])
+    basis = vt[:n_dir].T
+    if dim > n_dir:
+        basis = jnp.concatenate([basis, _orthonormal_complement(k_fill, basis, dim - n_dir)], axis=1)
+    return Subspace(basis=basis, offset=iterates[-1])
+
+
+def random_subspace(key: Array, model: RewardMLP, theta0: Array, warmup: LabelledPairs, dim: int, cfg: SGDConfig = SGDConfig(), beta: float = 1.0) -> Subspace:
+    """Gaussian projection with unit-norm columns; offset = SGD result (or θ0 without data)."""
+    k_sgd, k_proj = jax.random.split(key)
+    a = jax.random.normal(k_proj, (theta0.shape[0], dim), dtype=theta0.dtype)
+    a = a / jnp.linalg.norm(a, axis=0, keepdims=True)
+    offset = theta0 if warmup.y.shape[0] == 0 else sgd_iterates(k_sgd, model, theta0, warmup, cfg, beta)[-1]
+    return Subspace(basis=a, offset=offset)
+
+
+SUBSPACES: dict[str, Callable[..., Subspace]] = {"svd": svd_subspace, "random": random_subspace}
+
+
+def build_subspace(name: str, key: Array, model: RewardMLP, theta0: Array, warmup: LabelledPairs, dim: int, cfg: SGDConfig = SGDConfig(), beta: float = 1.0) -> Subspace:
+    """Pick a construction by name. With no warm-up pairs, SVD is impossible: random is used."""
+    if name not in SUBSPACES:
+        raise ValueError(f"subspace must be one of {sorted(SUBSPACES)}, got {name!r}")
+    if warmup.y.shape[0] == 0:
+        name = "random"
+    return SUBSPACES[name](key, model, theta0, warmup, dim, cfg, beta)

@@ -1,0 +1,213 @@
+"""PreferenceEKF against closed forms and independent references (SPEC §2, §8)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from prefekf.linalg import joseph_update
+from prefekf.models import LabelledPairs, RewardMLP, pair_probs
+from prefekf.posteriors.subspace_ekf import EKFConfig, iterated_update, make_ekf, predict
+from prefekf.subspace import SGDConfig, random_subspace, sgd_iterates, svd_subspace
+
+
+def _rand_spd(rng, d, scale=1.0):
+    a = rng.normal(size=(d, d))
+    return scale * (a @ a.T / d + 0.1 * np.eye(d))
+
+
+def _pairs(key, n, length=6, dim=3):
+    ks = jax.random.split(key, 3)
+    return LabelledPairs(
+        jax.random.normal(ks[0], (n, length, dim)), jnp.ones((n, length)),
+        jax.random.normal(ks[1], (n, length, dim)), jnp.ones((n, length)),
+        jax.random.bernoulli(ks[2], 0.5, (n,)).astype(jnp.float32), jnp.ones((n,)),
+    )
+
+
+def _kalman(mu, sigma, c, b, y, v):
+    """Exact Kalman update for the linear measurement y = c·z + b + N(0, v)."""
+    s = c @ sigma @ c + v
+    k = sigma @ c / s
+    return mu + k * (y - c @ mu - b), sigma - np.outer(k, c @ sigma)
+
+
+@pytest.mark.parametrize("n_linearize", [1, 2, 5])
+def test_linear_measurement_equals_kalman(n_linearize):
+    """Trap: an iterated EKF that feeds iteration k's posterior back in as the prior
+    counts the label n times (n = 2 ≈ V/2). With a linear h every n must give exactly
+    the one-step Kalman result."""
+    rng = np.random.default_rng(0)
+    d = 6
+    with jax.enable_x64(True):
+        mu, sigma = rng.normal(size=d), _rand_spd(rng, d)
+        c, b, y, v = rng.normal(size=d), 0.3, 1.0, 0.07
+        mean, cov, _ = iterated_update(jnp.asarray(mu), jnp.asarray(sigma), lambda z: jnp.dot(jnp.asarray(c), z) + b,
+                                       jnp.asarray(y), v, n_linearize)
+        mu_ref, sig_ref = _kalman(mu, sigma, c, b, y, v)
+        np.testing.assert_allclose(np.asarray(mean), mu_ref, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(cov), sig_ref, rtol=1e-9, atol=1e-12)
+        # The double-counting variant really differs (the test can fail):
+        mu2, sig2 = _kalman(*_kalman(mu, sigma, c, b, y, v), c, b, y, v)
+        assert np.max(np.abs(sig2 - sig_ref)) > 1e-3
+
+
+def test_joseph_equals_standard_update():
+    rng = np.random.default_rng(1)
+    with jax.enable_x64(True):
+        for k in (1, 2):
+            d = 5
+            sigma = _rand_spd(rng, d)
+            h = rng.normal(size=(k, d))
+            v = _rand_spd(rng, k, 0.1)
+            gain = sigma @ h.T @ np.linalg.inv(h @ sigma @ h.T + v)
+            std = (np.eye(d) - gain @ h) @ sigma
+            jos = np.asarray(joseph_update(jnp.asarray(sigma), jnp.asarray(gain), jnp.asarray(h), jnp.asarray(v)))
+            np.testing.assert_allclose(jos, std, rtol=1e-10, atol=1e-12)
+            np.testing.assert_allclose(jos, jos.T, atol=0)
+        # With a sub-optimal gain, Joseph stays PSD while the standard form need not.
+        sigma = _rand_spd(rng, 4)
+        h = rng.normal(size=(1, 4))
+        gain = 3.0 * sigma @ h.T / (h @ sigma @ h.T + 0.07)
+        jos = np.asarray(joseph_update(jnp.asarray(sigma), jnp.asarray(gain), jnp.asarray(h), jnp.full((1, 1), 0.07)))
+        assert np.linalg.eigvalsh(jos).min() > -1e-12
+
+
+def _numpy_iekf_logistic(mu, sigma, phi, y, v, n_iter):
+    """Textbook Gauss–Newton iterated EKF (Bell & Cathey 1993; Murphy PML2 §8.3.2.2) for
+    h(z) = σ(φ·z), written independently in float64 NumPy."""
+    sig = lambda t: 1.0 / (1.0 + np.exp(-t))
+    z = mu.copy()
+    for _ in range(n_iter):
+        hz = sig(phi @ z)
+        H = hz * (1 - hz) * phi
+        S = H @ sigma @ H + v
+        K = sigma @ H / S
+        z = mu + K * (y - hz - H @ (mu - z))
+    P = (np.eye(len(mu)) - np.outer(K, H)) @ sigma
+    return z, P
+
+
+@pytest.mark.parametrize("n_iter", [1, 5])
+def test_nonlinear_bt_step_matches_numpy_reference(n_iter):
+    rng = np.random.default_rng(2)
+    d = 8
+    with jax.enable_x64(True):
+        mu, sigma = 0.3 * rng.normal(size=d), _rand_spd(rng, d, 0.5)
+        phi = 2.0 * rng.normal(size=d)
+        y = 1.0 if phi @ mu < 0 else 0.0  # a surprising label: iterations matter
+        mean, cov, _ = iterated_update(jnp.asarray(mu), jnp.asarray(sigma), lambda z: jax.nn.sigmoid(jnp.asarray(phi) @ z),
+                                       jnp.asarray(y), 0.07, n_iter)
+        z_ref, p_ref = _numpy_iekf_logistic(mu, sigma, phi, y, 0.07, n_iter)
+        np.testing.assert_allclose(np.asarray(mean), z_ref, rtol=1e-9, atol=1e-11)
+        np.testing.assert_allclose(np.asarray(cov), p_ref, rtol=1e-8, atol=1e-11)
+    if n_iter == 5:  # relinearisation moved the estimate
+        z1, _ = _numpy_iekf_logistic(mu, sigma, phi, y, 0.07, 1)
+        assert np.max(np.abs(z1 - z_ref)) > 1e-4
+
+
+def test_full_ekf_update_matches_dynamax_single_iteration():
+    """dynamax's EKF is a valid independent reference for one linearisation (its
+    num_iter > 1 re-conditions on the same label, see ENVIRONMENT.md)."""
+    dynamax = pytest.importorskip("dynamax.nonlinear_gaussian_ssm")
+    with jax.enable_x64(True):
+        model = RewardMLP(obs_dim=3, hidden=(8, 8), activation="tanh")
+        cfg = EKFConfig(num_samples=4, subspace_dim=10, n_linearize=1, sgd=SGDConfig(num_steps=60, burnin=0))
+        ekf = make_ekf(model, cfg)
+        warm = jax.tree.map(lambda a: a.astype(jnp.float64), _pairs(jax.random.PRNGKey(0), 4))
+        state = ekf.init(jax.random.PRNGKey(1), warm, 0)
+        state = jax.tree.map(lambda a: a.astype(jnp.float64), state)
+        pair = jax.tree.map(lambda a: a[0].astype(jnp.float64), _pairs(jax.random.PRNGKey(5), 1))
+        new, _ = ekf.update(None, state, pair)
+
+        def emission(z):
+            return pair_probs(model, state.basis @ z + state.offset, jax.tree.map(lambda a: a[None], pair))
+
+        d = cfg.subspace_dim
+        params = dynamax.ParamsNLGSSM(
+            initial_mean=state.mean,
+            initial_covariance=state.cov + cfg.process_var * jnp.eye(d),  # dynamax conditions t=0 without a predict
+            dynamics_function=lambda z: z,
+            dynamics_covariance=cfg.process_var * jnp.eye(d),
+            emission_function=emission,
+            emission_covariance=cfg.obs_var * jnp.eye(1),
+        )
+        post = dynamax.extended_kalman_filter(params, jnp.asarray([[pair.y]]), num_iter=1)
+        np.testing.assert_allclose(np.asarray(new.mean), np.asarray(post.filtered_means[0]), rtol=1e-7, atol=1e-10)
+        np.testing.assert_allclose(np.asarray(new.cov), np.asarray(post.filtered_covariances[0]), rtol=1e-6, atol=1e-10)
+
+
+def test_process_noise_is_applied():
+    mean, cov = jnp.zeros(3), jnp.eye(3)
+    _, cov_pred = predict(mean, cov, 1e-4)
+    np.testing.assert_allclose(np.asarray(cov_pred), (1 + 1e-4) * np.eye(3), rtol=1e-6)
+    model = RewardMLP(obs_dim=3, hidden=(8,))
+    warm = _pairs(jax.random.PRNGKey(0), 4)
+    pair = jax.tree.map(lambda a: a[0], _pairs(jax.random.PRNGKey(1), 1))
+    outs = []
+    for u in (1e-4, 0.0):
+        ekf = make_ekf(model, EKFConfig(subspace_dim=6, process_var=u, sgd=SGDConfig(num_steps=40, burnin=0)))
+        s = ekf.init(jax.random.PRNGKey(2), warm, 0)
+        s, _ = ekf.update(None, s, pair)
+        outs.append(np.asarray(s.cov))
+    assert np.max(np.abs(outs[0] - outs[1])) > 1e-5
+
+
+def test_covariance_stays_symmetric_positive_definite():
+    model = RewardMLP(obs_dim=3, hidden=(16, 16))
+    ekf = make_ekf(model, EKFConfig(subspace_dim=20, sgd=SGDConfig(num_steps=60, burnin=0)))
+    s = ekf.init(jax.random.PRNGKey(0), _pairs(jax.random.PRNGKey(0), 8), 0)
+    upd = jax.jit(ekf.update)
+    data = _pairs(jax.random.PRNGKey(3), 60)
+    for i in range(60):
+        s, info = upd(None, s, jax.tree.map(lambda a: a[i], data))
+    cov = np.asarray(s.cov, np.float64)
+    assert np.array_equal(cov, cov.T)
+    assert np.linalg.eigvalsh(cov).min() > 0
+    assert np.all(np.isfinite(np.asarray(s.mean)))
+
+
+def test_svd_subspace_construction():
+    model = RewardMLP(obs_dim=3, hidden=(16, 16))
+    warm = _pairs(jax.random.PRNGKey(0), 8)
+    theta0 = model.init(jax.random.PRNGKey(1))
+    cfg = SGDConfig()  # paper numbers: 420 steps, drop 20, keep every other → 200 iterates
+    it = sgd_iterates(jax.random.split(jax.random.PRNGKey(2))[0], model, theta0, warm, cfg)  # svd_subspace splits its key
+    assert it.shape == (420, model.num_params)
+    sub = svd_subspace(jax.random.PRNGKey(2), model, theta0, warm, 200, cfg)
+    np.testing.assert_allclose(np.asarray(sub.offset), np.asarray(it[-1]))
+    gram = np.asarray(sub.basis.T @ sub.basis)
+    np.testing.assert_allclose(gram, np.eye(200), atol=2e-4)
+    # the basis spans the kept iterates (uncentred SVD of a rank-200 matrix)
+    kept = np.asarray(it[20::2])
+    resid = kept - kept @ np.asarray(sub.basis) @ np.asarray(sub.basis).T
+    assert np.linalg.norm(resid) / np.linalg.norm(kept) < 1e-3
+    # d beyond the number of iterates: completed with orthogonal random directions
+    big = svd_subspace(jax.random.PRNGKey(2), model, theta0, warm, 230, cfg)
+    np.testing.assert_allclose(np.asarray(big.basis.T @ big.basis), np.eye(230), atol=2e-4)
+
+
+def test_random_subspace_and_no_warmup_mode():
+    model = RewardMLP(obs_dim=3, hidden=(16,))
+    theta0 = model.init(jax.random.PRNGKey(1))
+    empty = jax.tree.map(lambda a: a[:0], _pairs(jax.random.PRNGKey(0), 1))
+    sub = random_subspace(jax.random.PRNGKey(3), model, theta0, empty, 12)
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(sub.basis), axis=0), 1.0, rtol=1e-5)
+    np.testing.assert_array_equal(np.asarray(sub.offset), np.asarray(theta0))
+    ekf = make_ekf(model, EKFConfig(subspace_dim=12, subspace="svd"))  # svd impossible without data → random
+    s = ekf.init(jax.random.PRNGKey(4), empty, 0)
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(s.basis), axis=0), 1.0, rtol=1e-5)
+
+
+def test_sampling_moments_and_update_determinism():
+    model = RewardMLP(obs_dim=3, hidden=(8,))
+    ekf = make_ekf(model, EKFConfig(subspace_dim=5, sgd=SGDConfig(num_steps=40, burnin=0)))
+    s = ekf.init(jax.random.PRNGKey(0), _pairs(jax.random.PRNGKey(0), 4), 0)
+    pair = jax.tree.map(lambda a: a[1], _pairs(jax.random.PRNGKey(1), 2))
+    s1, _ = ekf.update(jax.random.PRNGKey(7), s, pair)
+    s2, _ = ekf.update(jax.random.PRNGKey(8), s, pair)  # deterministic: key unused
+    np.testing.assert_array_equal(np.asarray(s1.mean), np.asarray(s2.mean))
+    th = ekf.sample(jax.random.PRNGKey(3), s1, 20000)
+    z = np.linalg.lstsq(np.asarray(s1.basis), (np.asarray(th) - np.asarray(s1.offset)).T, rcond=None)[0].T
+    np.testing.assert_allclose(z.mean(0), np.asarray(s1.mean), atol=0.02)
+    np.testing.assert_allclose(np.cov(z.T), np.asarray(s1.cov), atol=0.01)
