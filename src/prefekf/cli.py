@@ -63,6 +63,8 @@ def run(
     hidden: str = typer.Option("64,64", help="Hidden layer widths, comma-separated."),
     activation: str = typer.Option("relu", help="relu, tanh, gelu, leaky_relu, swish."),
     oracle_beta: float = typer.Option(7.0, help="Synthetic annotator temperature β."),
+    oracle_norm: str = typer.Option("zscore", help="Return normalisation before the annotator: zscore or minmax."),
+    model_beta: Optional[float] = typer.Option(None, help="Model BT temperature (default 1/segment length)."),
     test_fraction: float = typer.Option(0.2, help="Fraction of trajectories held out for test pairs."),
     option: list[str] = typer.Option([], "--option", "-o", help="Method option KEY=VALUE (e.g. n_linearize=3), repeatable."),
     out: Path = typer.Option(Path("runs/latest"), "--out", help="Run directory to write."),
@@ -79,7 +81,7 @@ def run(
             dataset=dataset, method=method, acquisition=acquisition, budget=budget, num_samples=num_samples,
             subspace_dim=subspace_dim, subspace=subspace, segment_length=segment_length, pool_size=pool_size,
             test_size=test_size, warmup=warmup, seed=seed, hidden=tuple(int(h) for h in hidden.split(",") if h.strip()),
-            activation=activation, oracle_beta=oracle_beta, test_fraction=test_fraction, method_options=_parse_options(option),
+            activation=activation, oracle_beta=oracle_beta, oracle_norm=oracle_norm, model_beta=model_beta, test_fraction=test_fraction, method_options=_parse_options(option),
         )
     except _user_errors() as e:
         _fail(e, debug)

@@ -35,8 +35,14 @@ class RunConfig:
         warmup: number of labelled warm-up pairs drawn from the pool before the loop.
         test_fraction: fraction of trajectories held out for the test pairs.
         hidden / activation: reward MLP architecture.
-        oracle_beta: temperature β of the synthetic BT annotator (on min–max normalised returns).
-        model_beta: β in the model's BT likelihood σ(β (R_a − R_b)).
+        oracle_beta: temperature β of the synthetic BT annotator.
+        oracle_norm: return normalisation before the annotator's logit: ``zscore`` (default)
+            or ``minmax`` (see :mod:`prefekf.oracles`).
+        model_beta: β in the model's BT likelihood σ(β (R_a − R_b)); ``None`` = 1 / segment
+            length, i.e. the BT model on mean per-step rewards. With β = 1 a freshly
+            initialised MLP's sum over 50 correlated steps gives logits of ±20 or more, so
+            every prediction starts saturated and the EKF's Jacobian vanishes; 1/L keeps
+            initial logits O(1) without changing the model class (β only rescales r_θ).
         seed: seeds everything (data split, pairs, labels, initialisation, sampling).
         method_options: extra keyword overrides for the method config (e.g. ``n_linearize``).
         model_chunk / state_chunk: memory/speed trade-off of the pool scorer.
@@ -57,7 +63,8 @@ class RunConfig:
     hidden: tuple[int, ...] = (64, 64)
     activation: str = "relu"
     oracle_beta: float = 7.0
-    model_beta: float = 1.0
+    oracle_norm: str = "zscore"
+    model_beta: float | None = None
     seed: int = 0
     method_options: dict[str, Any] = field(default_factory=dict)
     model_chunk: int = 20
@@ -78,13 +85,14 @@ class RunConfig:
         need(0.0 < self.test_fraction < 1.0, "test_fraction", "must be in (0, 1)")
         need(len(self.hidden) >= 1 and all(int(h) >= 1 for h in self.hidden), "hidden", "needs widths >= 1")
         need(self.oracle_beta > 0, "oracle_beta", "must be > 0")
-        need(self.model_beta > 0, "model_beta", "must be > 0")
+        need(self.model_beta is None or self.model_beta > 0, "model_beta", "must be > 0")
         need(self.model_chunk >= 1 and self.state_chunk >= 1, "model_chunk", "chunks must be >= 1")
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
         from .acquisition import ACQUISITIONS
 
         need(self.acquisition in ACQUISITIONS, "acquisition", f"must be one of {sorted(ACQUISITIONS)}")
         need(self.subspace in ("svd", "random"), "subspace", "must be 'svd' or 'random'")
+        need(self.oracle_norm in ("zscore", "minmax"), "oracle_norm", "must be 'zscore' or 'minmax'")
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)

@@ -52,7 +52,7 @@ from .queries import (
     valid_segment_starts,
 )
 
-__all__ = ["Task", "prepare_task", "build_method", "run_loop", "LoopResult", "METRIC_COLUMNS"]
+__all__ = ["Task", "prepare_task", "build_method", "resolve_beta", "run_loop", "LoopResult", "METRIC_COLUMNS"]
 
 log = logging.getLogger(__name__)
 
@@ -164,7 +164,7 @@ def prepare_task(config: RunConfig, dataset: TrajectoryDataset | None = None) ->
         warm = both.take(np.arange(config.warmup))
         pool = both.take(np.arange(config.warmup, both.size))
         ra, rb = segment_true_returns(ds, both)
-        oracle = fit_bt_oracle(ra, rb, beta=config.oracle_beta)  # statistics from training pairs only
+        oracle = fit_bt_oracle(ra, rb, beta=config.oracle_beta, norm=config.oracle_norm)  # statistics from training pairs only
         both_y = bt_labels(config.seed * 2 + 1, oracle.probs(ra, rb))
         ta, tb = segment_true_returns(ds, test)
         test_y = bt_labels(config.seed * 2 + 2, oracle.probs(ta, tb))
@@ -176,8 +176,14 @@ def prepare_task(config: RunConfig, dataset: TrajectoryDataset | None = None) ->
     return Task(ds, mode, max_len, normalizer, states, pool, pool_y, warm, warm_y, test, test_y, flips, split.train_traj, split.test_traj)
 
 
-def build_method(config: RunConfig, obs_dim: int) -> tuple[RewardMLP, PosteriorMethod]:
-    """The reward model and posterior method a config describes."""
+def resolve_beta(config: RunConfig, max_len: int) -> float:
+    """The model's BT temperature: ``config.model_beta`` or 1 / segment length."""
+    return float(config.model_beta) if config.model_beta is not None else 1.0 / max_len
+
+
+def build_method(config: RunConfig, obs_dim: int, max_len: int) -> tuple[RewardMLP, PosteriorMethod]:
+    """The reward model and posterior method a config describes (``max_len``: the padded
+    segment length, which sets the default BT temperature)."""
     model = RewardMLP(obs_dim=obs_dim, hidden=config.hidden, activation=config.activation)
     overrides = dict(config.method_options)
     if config.num_samples is not None:
@@ -186,7 +192,7 @@ def build_method(config: RunConfig, obs_dim: int) -> tuple[RewardMLP, PosteriorM
         overrides.setdefault("subspace_dim", config.subspace_dim)
         overrides.setdefault("subspace", config.subspace)
     try:
-        method = make_method(config.method, model, beta=config.model_beta, **overrides)
+        method = make_method(config.method, model, beta=resolve_beta(config, max_len), **overrides)
     except (TypeError, ValueError) as e:
         raise ConfigError(f"method={config.method!r}: {e}") from e
     return model, method
@@ -226,11 +232,12 @@ def run_loop(
     one = jax.tree.map(lambda a: jnp.asarray(a[0]), task.pairs(task.pool.take(np.arange(1)), task.pool_y[:1]))
 
     score = ACQUISITIONS[config.acquisition]
+    beta = resolve_beta(config, task.max_len)
     traj_starts = task.dataset.starts
-    test_fn = make_pair_prob_fn(model, build_pair_index(task.states, task.test, traj_starts), beta=config.model_beta,
+    test_fn = make_pair_prob_fn(model, build_pair_index(task.states, task.test, traj_starts), beta=beta,
                                 model_chunk=config.model_chunk, state_chunk=config.state_chunk)
     if active:
-        pool_fn = make_pair_prob_fn(model, build_pair_index(task.states, task.pool, traj_starts), beta=config.model_beta,
+        pool_fn = make_pair_prob_fn(model, build_pair_index(task.states, task.pool, traj_starts), beta=beta,
                                     model_chunk=config.model_chunk, state_chunk=config.state_chunk)
 
         def acquire(key, state, asked):

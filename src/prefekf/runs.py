@@ -84,7 +84,7 @@ def run(
     t_task = time.perf_counter() - t0 - t_data
     if on_ready is not None:
         on_ready(task)
-    model, method = build_method(config, ds.obs_dim)
+    model, method = build_method(config, ds.obs_dim, task.max_len)
     loop: LoopResult = run_loop(config, task, model, method, on_step=on_step)
     total = time.perf_counter() - t0
     rows = loop.rows
@@ -155,7 +155,7 @@ def write_run(result: Result, out_dir: str | os.PathLike) -> Path:
         cfg = result.config.to_dict()
         cfg["resolved"] = {"pool_size": result.task.pool.size, "test_size": result.task.test.size,
                            "num_samples": result.method.num_samples, "segment_length": result.task.max_len,
-                           "mode": result.task.mode}
+                           "mode": result.task.mode, "model_beta": 1.0 / result.task.max_len if result.config.model_beta is None else result.config.model_beta}
         _write_json(tmp / "config.json", cfg)
         columns = list(METRIC_COLUMNS) + sorted({k for r in result.rows for k in r} - set(METRIC_COLUMNS))
         _write_json(tmp / "metrics.json", {"columns": columns, "rows": result.rows})
@@ -233,7 +233,7 @@ def load_run(run_dir: str | os.PathLike) -> LoadedRun:
         meta = json.loads(bytes(z["meta_json"]).decode())
         leaves = [z[f"state_{i}"] for i in range(meta["num_leaves"])]
         normalizer = Normalizer(z["normalizer_mean"], z["normalizer_std"])
-    model, method = build_method(config, meta["obs_dim"])
+    model, method = build_method(config, meta["obs_dim"], meta["max_len"])
     n, L, D = meta["warmup"], meta["max_len"], meta["obs_dim"]
     warm = LabelledPairs(jnp.zeros((n, L, D)), jnp.ones((n, L)), jnp.zeros((n, L, D)), jnp.ones((n, L)), jnp.zeros(n), jnp.ones(n))
     shape = jax.eval_shape(lambda k, w: method.init(k, w, meta["capacity"]), jax.random.PRNGKey(0), warm)

@@ -1,0 +1,163 @@
+"""Dataset registry: built-in names and automatic detection of on-disk formats.
+
+``load_dataset(x)`` accepts
+
+* a built-in name (:data:`BUILTIN_TASKS`; ``"default"`` means :data:`DEFAULT_TASK`),
+* a ``.hdf5`` / ``.h5`` file in the D4RL schema,
+* a local Minari dataset folder (``data/metadata.json`` + ``data/main_data.hdf5``),
+* a SOAR task folder (with ``success/`` and ``failure/``),
+
+and detects which one it is from the name or the path's contents.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .base import DatasetError, TrajectoryDataset
+from .d4rl_hdf5 import load_d4rl_hdf5, write_d4rl_hdf5
+from .minari_dataset import is_minari_dir, load_minari
+from .mujoco_generated import DEFAULT_NUM_STATES, GENERATED_TASKS, cache_root, generate_mujoco, load_generated
+from .soar import is_soar_dir, load_soar
+from .synthetic import _synthetic_arrays, make_synthetic
+
+__all__ = ["BUILTIN_TASKS", "DEFAULT_TASK", "list_builtin", "load_dataset", "generate_builtin", "detect_kind"]
+
+BUILTIN_TASKS: dict[str, str] = {
+    **{name: recipe.description for name, recipe in GENERATED_TASKS.items()},
+    "synthetic": "tiny synthetic random-walk task with known reward tanh(s @ w) + 0.5 s[0] (60 x 100 steps, 4-D)",
+}
+DEFAULT_TASK = "halfcheetah-mixed"
+_ALIASES = {"default": DEFAULT_TASK}
+_HDF5_SUFFIXES = (".hdf5", ".h5")
+
+
+def _canonical(name: str) -> str | None:
+    key = name.strip().lower()
+    key = _ALIASES.get(key, key)
+    return key if key in BUILTIN_TASKS else None
+
+
+def list_builtin() -> list[dict[str, Any]]:
+    """One dict per built-in task: ``name``, ``description``, ``kind``, ``default``,
+    and for generated tasks ``env_id`` and ``num_states``."""
+    out = []
+    for name, desc in BUILTIN_TASKS.items():
+        row: dict[str, Any] = {"name": name, "description": desc, "default": name == DEFAULT_TASK}
+        if name in GENERATED_TASKS:
+            row.update(kind="generated", env_id=GENERATED_TASKS[name].env_id, num_states=DEFAULT_NUM_STATES)
+        else:
+            row.update(kind="synthetic")
+        out.append(row)
+    return out
+
+
+def detect_kind(name_or_path: str | os.PathLike[str]) -> str:
+    """``"builtin" | "d4rl" | "minari" | "soar"`` for a name or path, or raise DatasetError."""
+    if isinstance(name_or_path, str) and _canonical(name_or_path) is not None:
+        return "builtin"
+    p = Path(name_or_path).expanduser()
+    if not p.exists():
+        raise DatasetError(
+            f"{name_or_path}: not a built-in dataset name ({', '.join(['default', *BUILTIN_TASKS])}) "
+            "and no such file or directory"
+        )
+    if p.is_file():
+        if p.suffix.lower() in _HDF5_SUFFIXES:
+            return "d4rl"
+        import h5py
+
+        if h5py.is_hdf5(p):
+            return "d4rl"
+        raise DatasetError(f"{p}: unrecognised dataset file (expected a D4RL .hdf5/.h5 file)")
+    if is_minari_dir(p):
+        return "minari"
+    if is_soar_dir(p):
+        return "soar"
+    raise DatasetError(
+        f"{p}: unrecognised dataset folder (expected a Minari dataset folder with data/metadata.json "
+        f"or a SOAR task folder with success/ and failure/); built-in names: {', '.join(BUILTIN_TASKS)}"
+    )
+
+
+def load_dataset(
+    name_or_path: str | os.PathLike[str],
+    *,
+    seed: int = 0,
+    cache_dir: str | os.PathLike[str] | None = None,
+    num_states: int | None = None,
+) -> TrajectoryDataset:
+    """Load a dataset by built-in name or path, detecting its kind.
+
+    Args:
+        name_or_path: a built-in name (``"default"``, ``"halfcheetah-mixed"``,
+            ``"hopper-mixed"``, ``"walker2d-mixed"``, ``"synthetic"``), a D4RL HDF5
+            file, a Minari dataset folder or a SOAR task folder.
+        seed: seed of built-in datasets (ignored for files).
+        cache_dir: cache root for generated datasets (default: see ``cache_root``).
+        num_states: size of generated datasets (default 50,000; ignored otherwise).
+
+    Raises:
+        DatasetError: unknown name / missing path (listing the built-in names) or any
+            reader error.
+    """
+    kind = detect_kind(name_or_path)
+    if kind == "builtin":
+        name = _canonical(str(name_or_path))
+        assert name is not None
+        if name == "synthetic":
+            return make_synthetic(seed=seed)
+        return load_generated(name, seed=seed, num_states=num_states or DEFAULT_NUM_STATES, cache_dir=cache_dir)
+    p = Path(name_or_path).expanduser()
+    if kind == "d4rl":
+        return load_d4rl_hdf5(p)
+    if kind == "minari":
+        return load_minari(p)
+    return load_soar(p)
+
+
+def generate_builtin(
+    name: str,
+    *,
+    seed: int = 0,
+    cache_dir: str | os.PathLike[str] | None = None,
+    force: bool = False,
+    num_states: int | None = None,
+) -> Path:
+    """Make sure a built-in dataset exists as a D4RL HDF5 file in the cache; return its path.
+
+    Generated MuJoCo tasks are generated once and reused (``force`` regenerates). The
+    ``synthetic`` task is exported (states, state increments as actions, rewards, a
+    timeout at the end of each trajectory) to ``<cache>/datasets/synthetic-seed{seed}.hdf5``.
+    """
+    canon = _canonical(name)
+    if canon is None:
+        raise DatasetError(f"{name}: not a built-in dataset name ({', '.join(['default', *BUILTIN_TASKS])})")
+    if canon != "synthetic":
+        return generate_mujoco(canon, seed=seed, num_states=num_states or DEFAULT_NUM_STATES, cache_dir=cache_dir, force=force)
+    path = cache_root(cache_dir) / "datasets" / f"synthetic-seed{int(seed)}.hdf5"
+    if path.exists() and not force:
+        try:
+            load_d4rl_hdf5(path)
+            return path
+        except DatasetError:
+            pass
+    ds = make_synthetic(seed=seed)
+    n, L, D = ds.num_trajectories, int(ds.lengths[0]), ds.obs_dim
+    _, actions = _synthetic_arrays(seed, n, L, D)
+    timeouts = np.zeros(ds.num_states, dtype=bool)
+    timeouts[ds.starts + ds.lengths - 1] = True
+    return write_d4rl_hdf5(
+        path,
+        ds.observations,
+        actions.reshape(-1, D),
+        ds.rewards,
+        np.zeros(ds.num_states, dtype=bool),
+        timeouts,
+        metadata={**ds.metadata, "name": "synthetic", "kind": "synthetic"},
+    )
+

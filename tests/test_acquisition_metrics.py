@@ -1,0 +1,101 @@
+"""Acquisition scores and metrics against hand-computed values and exact integrals."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import integrate
+
+from prefekf.acquisition import ACQUISITIONS, binary_entropy, disagreement, entropy, infogain, select
+from prefekf.metrics import accuracy, brier, ece, evaluate, log_likelihood, reliability
+
+
+def test_infogain_hand_computed():
+    # Two models: P1 = 0.9, P2 = 0.1 → P̄ = 0.5; I = H(0.5) − mean H(P_m) = 1 − H(0.9)
+    h09 = -(0.9 * math.log2(0.9) + 0.1 * math.log2(0.1))
+    got = infogain(None, jnp.array([[0.9, 0.1], [0.5, 0.5], [1.0, 0.0], [1.0, 1.0]]))
+    np.testing.assert_allclose(np.asarray(got), [1 - h09, 0.0, 1.0, 0.0], atol=1e-6)
+    # literal SPEC formula (1/M) Σ_y Σ_m P_m(y) log2(M P_m(y) / Σ_m' P_m'(y))
+    p = np.array([0.2, 0.7, 0.4])
+    lit = 0.0
+    for py in (p, 1 - p):
+        lit += np.sum(py * np.log2(len(p) * py / py.sum()))
+    np.testing.assert_allclose(float(infogain(None, jnp.asarray(p)[None])[0]), lit / len(p), rtol=1e-5)
+
+
+def test_infogain_no_nan_when_saturated():
+    p = jnp.array([[0.0, 0.0, 1.0], [1e-30, 1.0, 1.0]])
+    assert np.all(np.isfinite(np.asarray(infogain(None, p))))
+
+
+def test_infogain_converges_to_exact_mutual_information():
+    """Gaussian/logistic toy: θ ~ N(m, s²), p(y=1|θ) = σ(θ). Exact I(θ; y) by quadrature."""
+    m, s = 0.4, 1.3
+    sig = lambda t: 1 / (1 + np.exp(-t))
+    dens = lambda t: np.exp(-0.5 * ((t - m) / s) ** 2) / (s * math.sqrt(2 * math.pi))
+    pbar = integrate.quad(lambda t: dens(t) * sig(t), -30, 30)[0]
+    hb = lambda q: -(q * np.log2(q) + (1 - q) * np.log2(1 - q))
+    exact = hb(pbar) - integrate.quad(lambda t: dens(t) * hb(sig(t)), -30, 30)[0]
+    theta = m + s * jax.random.normal(jax.random.PRNGKey(0), (200_000,))
+    est = float(infogain(None, jax.nn.sigmoid(theta)[None, :])[0])
+    assert abs(est - exact) < 3e-3
+    small = float(infogain(None, jax.nn.sigmoid(theta[:20])[None, :])[0])
+    assert abs(small - exact) > abs(est - exact)  # more samples, closer
+
+
+def test_disagreement_entropy_hand_computed():
+    p = jnp.array([[0.9, 0.1], [0.3, 0.3]])
+    np.testing.assert_allclose(np.asarray(disagreement(None, p)), [0.16, 0.0], atol=1e-6)
+    h03 = -(0.3 * math.log2(0.3) + 0.7 * math.log2(0.7))
+    np.testing.assert_allclose(np.asarray(entropy(None, p)), [1.0, h03], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(binary_entropy(jnp.array([0.0, 1.0]))), [0.0, 0.0])
+
+
+def test_select_never_reasks_and_random_is_without_replacement():
+    scores = jnp.array([0.1, 5.0, 3.0, jnp.nan])
+    asked = jnp.array([False, True, False, False])
+    idx, sc = select(scores, asked)
+    assert int(idx) == 2 and float(sc) == 3.0
+    # random querying over a pool of 50: 50 draws hit every query exactly once
+    asked = jnp.zeros(50, bool)
+    seen = []
+    for k in jax.random.split(jax.random.PRNGKey(0), 50):
+        i, _ = select(ACQUISITIONS["random"](k, jnp.zeros((50, 1))), asked)
+        seen.append(int(i))
+        asked = asked.at[int(i)].set(True)
+    assert sorted(seen) == list(range(50))
+    i, _ = select(jnp.zeros(50), asked)
+    assert int(i) == -1
+
+
+def test_metrics_hand_computed():
+    p = np.array([0.95, 0.85, 0.15, 0.5, 0.62])
+    y = np.array([1.0, 0.0, 0.0, 1.0, 1.0])
+    ll = np.mean(np.log([0.95, 0.15, 0.85, 0.5, 0.62]))
+    assert log_likelihood(p, y) == pytest.approx(ll)
+    assert accuracy(p, y) == pytest.approx((1 + 0 + 1 + 0.5 + 1) / 5)
+    assert brier(p, y) == pytest.approx(np.mean((p - y) ** 2))
+    # ECE by hand: bins [0.9,1]: {0.95 → y 1}, [0.8,0.9): {0.85 → 0}, [0.1,0.2): {0.15 → 0},
+    # [0.5,0.6): {0.5 → 1}, [0.6,0.7): {0.62 → 1}
+    by_hand = (abs(1 - 0.95) + abs(0 - 0.85) + abs(0 - 0.15) + abs(1 - 0.5) + abs(1 - 0.62)) / 5
+    assert ece(p, y) == pytest.approx(by_hand)
+    r = reliability(p, y)
+    assert r["count"] == [0, 1, 0, 0, 0, 1, 1, 0, 1, 1]
+    # two in one bin
+    assert ece(np.array([0.31, 0.39]), np.array([1.0, 0.0])) == pytest.approx(abs(0.5 - 0.35))
+    assert ece(np.array([1.0, 0.0]), np.array([1.0, 0.0])) == 0.0  # 1.0 lands in the last bin
+
+
+def test_loglik_clipping_is_for_the_log_only():
+    p, y = np.array([0.0, 1.0]), np.array([1.0, 1.0])
+    assert log_likelihood(p, y) == pytest.approx(0.5 * (math.log(1e-6) + math.log(1 - 1e-6)))
+    assert brier(p, y) == 0.5
+    m = evaluate(np.array([0.5, 0.5]), np.array([0.0, 1.0]))
+    assert m["test_loglik"] == pytest.approx(math.log(0.5))
+
+
+def test_metrics_reject_bad_shapes():
+    with pytest.raises(ValueError, match="equal-length"):
+        log_likelihood(np.zeros(3), np.zeros(2))

@@ -1,0 +1,128 @@
+"""End to end: the synthetic task learns; the CLI writes a complete run directory; bad
+input fails with a one-line message; a run directory loads back."""
+
+import json
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+import prefekf
+from prefekf.cli import app
+from prefekf.datasets import make_synthetic
+from prefekf.loop import build_method, prepare_task, run_loop
+
+SOAR = Path(__file__).resolve().parents[2] / "shared" / "data" / "soar"
+
+
+@pytest.mark.slow
+def test_active_ekf_beats_warmup_and_random_on_synthetic():
+    ds = make_synthetic(seed=0)
+    final = {"infogain": [], "random": []}
+    auc = {"infogain": [], "random": []}
+    warm = []
+    for seed in range(4):
+        for acq in final:
+            cfg = prefekf.RunConfig(dataset="synthetic", budget=60, segment_length=10, pool_size=3000, test_size=500,
+                                    acquisition=acq, num_samples=32, seed=seed)
+            task = prepare_task(cfg, ds)
+            model, method = build_method(cfg, ds.obs_dim, task.max_len)
+            ll = [r["test_loglik"] for r in run_loop(cfg, task, model, method).rows]
+            final[acq].append(ll[-1])
+            auc[acq].append(np.mean(ll))
+            warm.append(ll[0])
+    assert np.mean(final["infogain"]) > np.mean(warm) + 0.1
+    assert np.mean(final["infogain"]) > np.mean(final["random"])
+    assert np.mean(auc["infogain"]) > np.mean(auc["random"])
+
+
+def _cli(args):
+    return CliRunner().invoke(app, args, catch_exceptions=False)
+
+
+SMALL = ["--dataset", "synthetic", "--segment-length", "10", "--pool-size", "500", "--test-size", "200",
+         "--budget", "5", "--num-samples", "8", "--subspace-dim", "20", "--quiet"]
+
+
+def test_cli_run_writes_run_directory_and_loads_back(tmp_path):
+    out = tmp_path / "run"
+    res = _cli(["run", *SMALL, "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    for name in ("config.json", "metrics.json", "metrics.csv", "summary.json", "posterior.npz", "metrics.png"):
+        assert (out / name).is_file(), name
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["budget"] == 5 and cfg["resolved"]["pool_size"] == 500 and cfg["method"] == "ekf"
+    m = json.loads((out / "metrics.json").read_text())
+    assert [r["step"] for r in m["rows"]] == list(range(6))
+    for col in ("step", "test_loglik", "test_acc", "ece", "brier", "update_s", "acquire_s"):
+        assert col in m["columns"] and col in (out / "metrics.csv").read_text().splitlines()[0].split(",")
+    assert not list(tmp_path.glob(".run.partial-*"))  # atomic write leaves nothing behind
+    # the saved posterior reproduces the run's final test predictions
+    run = prefekf.load_run(out)
+    task = prepare_task(run.config)
+    from prefekf.predictive import build_pair_index, make_pair_prob_fn
+
+    f = make_pair_prob_fn(run.model, build_pair_index(task.states, task.test, task.dataset.starts), beta=0.1)
+    key = jax.random.split(jax.random.split(jax.random.PRNGKey(0))[1], 3 * 6).reshape(6, 3, -1)[5, 0]
+    p = np.asarray(f(run.method.sample(key, run.state, run.method.num_samples))).mean(-1)
+    assert prefekf.log_likelihood(p, task.test_y) == pytest.approx(m["rows"][-1]["test_loglik"], abs=1e-5)
+    r = run.sample_rewards(jax.random.PRNGKey(1), task.dataset.observations[:7], 3)
+    assert r.shape == (3, 7) and np.all(np.isfinite(r))
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--dataset", "/nonexistent/file.hdf5"], "/nonexistent/file.hdf5"),
+        (["--dataset", "no-such-task"], "no-such-task"),
+        (["--budget", "100000"], "budget"),
+        (["--pool-size", "100000000"], "pool_size"),
+        (["--acquisition", "bogus"], "acquisition"),
+        (["--method", "bogus"], "bogus"),
+        (["--segment-length", "5000"], "segment_length"),
+    ],
+)
+def test_cli_bad_input_one_line_error(tmp_path, args, needle):
+    base = [a for a in SMALL]
+    for flag in args[::2]:
+        if flag in base:
+            i = base.index(flag)
+            del base[i : i + 2]
+    res = _cli(["run", *base, *args, "--out", str(tmp_path / "r")])
+    assert res.exit_code != 0
+    text = res.output.strip()
+    assert needle in text and "Traceback" not in text, text
+    assert not (tmp_path / "r").exists()
+
+
+def test_cli_bad_hdf5_names_file_and_field(tmp_path):
+    import h5py
+
+    path = tmp_path / "broken.hdf5"
+    with h5py.File(path, "w") as f:
+        f["observations"] = np.zeros((10, 3), np.float32)
+        f["actions"] = np.zeros((10, 2), np.float32)
+        f["rewards"] = np.zeros(9, np.float32)
+        f["terminals"] = np.zeros(10, bool)
+        f["timeouts"] = np.zeros(10, bool)
+    res = _cli(["run", "--dataset", str(path), "--quiet", "--out", str(tmp_path / "r")])
+    assert res.exit_code != 0
+    assert "broken.hdf5" in res.output and "rewards" in res.output
+
+
+def test_cli_datasets_lists_builtin():
+    res = _cli(["datasets"])
+    assert res.exit_code == 0
+    for name in ("halfcheetah-mixed", "hopper-mixed", "walker2d-mixed", "synthetic"):
+        assert name in res.output
+
+
+@pytest.mark.skipif(not SOAR.is_dir(), reason="../shared/data/soar not present")
+def test_soar_run_beats_chance(tmp_path):
+    task_dir = SOAR / "scene_05_drawer" / "close_the_drawer"
+    cfg = prefekf.RunConfig(dataset=str(task_dir), budget=20, num_samples=16, subspace_dim=50, test_size=1000)
+    res = prefekf.run(cfg)
+    assert res.summary["task"]["mode"] == "success_failure"
+    assert res.final["test_loglik"] > -0.6
