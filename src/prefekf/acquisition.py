@@ -30,14 +30,11 @@ def infogain(key: Array, probs: Array) -> Array:
         (1/M) Σ_{y∈{0,1}} Σ_m P_m(y) log2( M P_m(y) / Σ_m' P_m'(y) )
       = H(P̄) − (1/M) Σ_m H(P_m),           P̄ = (1/M) Σ_m P_m.
 
-    Computed with xlogy, so saturated probabilities (0 or 1) give exact zeros, not NaNs.
+    Computed in the entropy form (two logs per element instead of four) with xlogy, so
+    saturated probabilities (0 or 1) give exact zeros, not NaNs.
     """
     del key
-    p = probs
-    pbar = jnp.mean(p, axis=-1, keepdims=True)
-    q, qbar = 1.0 - p, 1.0 - pbar
-    kl = (xlogy(p, p) - xlogy(p, pbar) + xlogy(q, q) - xlogy(q, qbar)) / _LN2  # KL(P_m || P̄) in bits
-    return jnp.mean(kl, axis=-1)
+    return binary_entropy(jnp.mean(probs, axis=-1)) - jnp.mean(binary_entropy(probs), axis=-1)
 
 
 def disagreement(key: Array, probs: Array) -> Array:

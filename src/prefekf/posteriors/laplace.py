@@ -155,7 +155,7 @@ def make_laplace(model: RewardMLP, config: LaplaceConfig = LaplaceConfig(), *, b
         precision = _ggn_precision(jac, hess, lam)
         info = LaplaceInfo(
             loss=bt_loss(model, theta, buffer.pairs, beta),
-            curvature_trace=jnp.trace(precision) - lam * theta.shape[0],
+            curvature_trace=jnp.einsum("nkl,nkp,nlp->", hess, jac, jac),
         )
         return LaplaceState(params=theta, opt_state=opt_state, chol=_precision_cholesky(precision), buffer=buffer), info
 

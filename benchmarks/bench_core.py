@@ -1,0 +1,212 @@
+"""Core benchmark (issue 2): paper-default PreferenceEKF runs, the acquisition kernel
+against this machine's GEMM rate, EKF update time, and scorer memory on a 2M-state
+dataset.
+
+    python benchmarks/bench_core.py                # everything, paper defaults
+    python benchmarks/bench_core.py --quick        # small sizes, to check the script
+
+Each measured run executes in its own subprocess so peak memory (ru_maxrss) is per run.
+Prints a table and writes benchmarks/results/core-<date>.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+
+
+def _child_run(args: dict) -> dict:
+    import resource
+
+    import prefekf
+
+    cfg = prefekf.RunConfig(**args["config"])
+    t0 = time.perf_counter()
+    res = prefekf.run(cfg)
+    wall = time.perf_counter() - t0
+    rows = res.rows
+    b = max(cfg.budget, 1)
+    tim = res.summary["timing"]
+    return {
+        "dataset": res.summary["dataset"]["name"],
+        "acquisition": cfg.acquisition,
+        "method": cfg.method,
+        "wall_s": wall,
+        "total_s": tim["total_s"],
+        "compile_s": sum(tim["compile_s"].values()),
+        "init_s": tim["init_s"],
+        "update_ms_per_label": 1e3 * tim["total_update_s"] / b,
+        "acquire_ms_per_label": 1e3 * tim["total_acquire_s"] / b,
+        "eval_ms_per_step": 1e3 * tim["total_eval_s"] / len(rows),
+        "update_ms_median": 1e3 * sorted(r["update_s"] for r in rows[1:])[len(rows[1:]) // 2] if len(rows) > 1 else 0.0,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "warmup_loglik": rows[0]["test_loglik"],
+        "final_loglik": rows[-1]["test_loglik"],
+        "final_acc": rows[-1]["test_acc"],
+        "final_ece": rows[-1]["ece"],
+        "flip_rate": res.summary["task"]["label_flip_rate_test"],
+        "pool_size": res.summary["task"]["pool_size"],
+        "num_states": res.summary["dataset"]["num_states"],
+    }
+
+
+def _child_kernel(args: dict) -> dict:
+    """Pool-scoring throughput (useful model FLOPs / s) vs a 2048³ float32 GEMM."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import prefekf
+    from prefekf.acquisition import infogain
+    from prefekf.predictive import build_pair_index, make_pair_prob_fn
+
+    cfg = prefekf.RunConfig(**args["config"])
+    task = prefekf.prepare_task(cfg)
+    model, _ = prefekf.build_method(cfg, task.dataset.obs_dim, task.max_len)
+    idx = build_pair_index(task.states, task.pool, task.dataset.starts)
+    m = args["num_samples"]
+    thetas = jax.vmap(model.init)(jax.random.split(jax.random.PRNGKey(0), m))
+
+    def best_of(f, *a, n=5):
+        jax.block_until_ready(f(*a))
+        ts = []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(*a))
+            ts.append(time.perf_counter() - t0)
+        return min(ts)
+
+    a = jnp.asarray(np.random.default_rng(0).standard_normal((2048, 2048), dtype=np.float32))
+    gemm = jax.jit(lambda x: x @ x)
+    t_gemm = best_of(gemm, a)
+    gemm_rate = 2 * 2048**3 / t_gemm
+    sizes = model.layer_sizes
+    flops_per_state = 2 * sum(i * o for i, o in zip(sizes[:-1], sizes[1:]))
+    s = idx.states.shape[0]
+    useful = flops_per_state * s * m
+    out = {"gemm_gflops": gemm_rate / 1e9, "states": s, "pool": task.pool.size, "num_samples": m}
+    for mc, sc in args["chunks"]:
+        probs_fn = jax.jit(make_pair_prob_fn(model, idx, beta=1.0 / task.max_len, model_chunk=mc, state_chunk=sc))
+        t_probs = best_of(probs_fn, thetas)
+        rewards_only = jax.jit(lambda th: jax.lax.map(
+            lambda t: jax.vmap(model.reward, in_axes=(0, None))(t, jnp.asarray(idx.states[: s - s % sc].reshape(-1, sc, idx.states.shape[1]))),
+            th.reshape(-1, mc, th.shape[1])))
+        t_rew = best_of(rewards_only, thetas)
+        out[f"chunks={mc}x{sc}"] = {"probs_s": t_probs, "rewards_only_s": t_rew,
+                                    "probs_gflops": useful / t_probs / 1e9, "rewards_gflops": useful * (s - s % sc) / s / t_rew / 1e9,
+                                    "fraction_of_gemm": useful / t_probs / gemm_rate,
+                                    "rewards_fraction_of_gemm": useful * (s - s % sc) / s / t_rew / gemm_rate}
+    p = probs_fn(thetas)
+    out["infogain_s"] = best_of(jax.jit(lambda q: infogain(None, q)), p)
+    return out
+
+
+def _child_memory(args: dict) -> dict:
+    """Peak RSS of scoring a 150K-pair pool with M=100 on a 2M-state dataset."""
+    import resource
+
+    import jax
+    import numpy as np
+
+    import prefekf
+    from prefekf.datasets import TrajectoryDataset
+    from prefekf.predictive import build_pair_index, make_pair_prob_fn
+
+    n_traj, length, dim = args["n_traj"], 1000, 17
+    rng = np.random.default_rng(0)
+    obs = rng.standard_normal((n_traj * length, dim), dtype=np.float32)
+    ds = TrajectoryDataset("big", obs, rng.standard_normal(n_traj * length).astype(np.float32),
+                           np.arange(n_traj) * length, np.full(n_traj, length), kind="synthetic", source="bench:big")
+    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    cfg = prefekf.RunConfig(dataset="big", pool_size=args["pool"], test_size=1000)
+    task = prefekf.prepare_task(cfg, ds)
+    model, _ = prefekf.build_method(cfg, dim, task.max_len)
+    idx = build_pair_index(task.states, task.pool, ds.starts)
+    after_setup = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    f = jax.jit(make_pair_prob_fn(model, idx, beta=0.02, model_chunk=20, state_chunk=4096))
+    thetas = jax.vmap(model.init)(jax.random.split(jax.random.PRNGKey(0), 100))
+    t0 = time.perf_counter()
+    jax.block_until_ready(f(thetas))
+    t1 = time.perf_counter()
+    jax.block_until_ready(f(thetas))
+    t2 = time.perf_counter()
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    naive_rewards_mb = 100 * idx.states.shape[0] * 4 / 2**20
+    naive_hidden_mb = 100 * idx.states.shape[0] * 64 * 4 / 2**20
+    return {"num_states": ds.num_states, "touched_states": int(idx.states.shape[0]), "pool": task.pool.size,
+            "rss_after_data_mb": base, "rss_after_setup_mb": after_setup, "peak_rss_mb": peak,
+            "scoring_extra_mb": peak - after_setup, "first_call_s": t1 - t0, "second_call_s": t2 - t1,
+            "naive_M_by_S_rewards_mb": naive_rewards_mb, "naive_vmap_hidden_mb": naive_hidden_mb}
+
+
+def _spawn(kind: str, args: dict) -> dict:
+    env = dict(os.environ)
+    out = subprocess.run([sys.executable, __file__, "--child", kind, json.dumps(args)], capture_output=True, text=True, env=env)
+    if out.returncode != 0:
+        raise RuntimeError(f"{kind} child failed:\n{out.stderr[-3000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--dataset", default="default")
+    ap.add_argument("--child", nargs=2)
+    a = ap.parse_args()
+    if a.child:
+        fn = {"run": _child_run, "kernel": _child_kernel, "memory": _child_memory}[a.child[0]]
+        print(json.dumps(fn(json.loads(a.child[1]))))
+        return
+
+    base = {"dataset": a.dataset}
+    if a.quick:
+        base.update(pool_size=5000, test_size=500, budget=10, num_samples=20)
+    results = {"machine": {"platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count()},
+               "date": time.strftime("%Y-%m-%d %H:%M"), "runs": []}
+    # generate/cache the dataset outside the timed runs
+    subprocess.run([sys.executable, "-m", "prefekf.cli", "datasets", a.dataset if a.dataset != "default" else "halfcheetah-mixed"],
+                   check=True, capture_output=True)
+    for acq in ("infogain", "random"):
+        r = _spawn("run", {"config": {**base, "acquisition": acq}})
+        results["runs"].append(r)
+    results["kernel"] = _spawn("kernel", {"config": base, "num_samples": 20 if a.quick else 100,
+                                          "chunks": [[20, 4096], [10, 8192], [50, 2048]] if not a.quick else [[10, 2048]]})
+    results["memory"] = _spawn("memory", {"n_traj": 50 if a.quick else 2000, "pool": 5000 if a.quick else 150_000})
+
+    print(f"\nprefekf core benchmark — {results['date']} — {results['machine']['processor']} × {results['machine']['cpus']} cores\n")
+    hdr = ("acquisition", "total s", "compile s", "update ms/label", "acquire ms/label", "eval ms/step", "peak RSS MB",
+           "warm-up LL", "final LL", "final ECE", "flip rate")
+    print(" | ".join(hdr))
+    for r in results["runs"]:
+        print(" | ".join([r["acquisition"], f"{r['total_s']:.1f}", f"{r['compile_s']:.1f}", f"{r['update_ms_per_label']:.2f}",
+                          f"{r['acquire_ms_per_label']:.0f}", f"{r['eval_ms_per_step']:.0f}", f"{r['peak_rss_mb']:.0f}",
+                          f"{r['warmup_loglik']:.4f}", f"{r['final_loglik']:.4f}", f"{r['final_ece']:.3f}", f"{r['flip_rate']:.3f}"]))
+    k = results["kernel"]
+    print(f"\nGEMM 2048³ float32: {k['gemm_gflops']:.0f} GFLOP/s; pool {k['pool']} pairs over {k['states']} states, M={k['num_samples']}")
+    for key, v in k.items():
+        if key.startswith("chunks="):
+            print(f"  {key}: pair probs {v['probs_s']:.3f} s = {v['probs_gflops']:.0f} GFLOP/s ({100 * v['fraction_of_gemm']:.0f} % of GEMM); "
+                  f"rewards alone {v['rewards_only_s']:.3f} s ({100 * v['rewards_fraction_of_gemm']:.0f} % of GEMM)")
+    print(f"  InfoGain over [{k['pool']}, {k['num_samples']}]: {k['infogain_s'] * 1e3:.0f} ms")
+    mm = results["memory"]
+    print(f"\nmemory: {mm['num_states']} states ({mm['touched_states']} touched), pool {mm['pool']}, M=100: peak RSS {mm['peak_rss_mb']:.0f} MB "
+          f"(after data+setup {mm['rss_after_setup_mb']:.0f} MB; scoring adds {mm['scoring_extra_mb']:.0f} MB; "
+          f"an [M, S] reward matrix alone would be {mm['naive_M_by_S_rewards_mb']:.0f} MB, vmap-over-models activations {mm['naive_vmap_hidden_mb']:.0f} MB); "
+          f"one scoring pass {mm['second_call_s']:.2f} s")
+    out_dir = HERE / "results"
+    out_dir.mkdir(exist_ok=True)
+    path = out_dir / f"core-{time.strftime('%Y%m%d-%H%M')}{'-quick' if a.quick else ''}.json"
+    path.write_text(json.dumps(results, indent=2))
+    print(f"\nwritten {path}")
+
+
+if __name__ == "__main__":
+    main()
