@@ -55,6 +55,9 @@ def _child_run(args: dict) -> dict:
         "flip_rate": res.summary["task"]["label_flip_rate_test"],
         "pool_size": res.summary["task"]["pool_size"],
         "num_states": res.summary["dataset"]["num_states"],
+        "num_params": res.summary["num_params"],
+        "num_samples": res.method.num_samples,
+        "info": {k: rows[-1][k] for k in rows[-1] if k.startswith("info_")},
     }
 
 
@@ -131,7 +134,7 @@ def _child_memory(args: dict) -> dict:
     model, _ = prefekf.build_method(cfg, dim, task.max_len)
     idx = build_pair_index(task.states, task.pool, ds.starts)
     after_setup = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    f = jax.jit(make_pair_prob_fn(model, idx, beta=0.02, model_chunk=20, state_chunk=4096))
+    f = jax.jit(make_pair_prob_fn(model, idx, beta=0.02, model_chunk=10, state_chunk=4096))
     thetas = jax.vmap(model.init)(jax.random.split(jax.random.PRNGKey(0), 100))
     t0 = time.perf_counter()
     jax.block_until_ready(f(thetas))
@@ -178,7 +181,7 @@ def main() -> None:
         r = _spawn("run", {"config": {**base, "acquisition": acq}})
         results["runs"].append(r)
     results["kernel"] = _spawn("kernel", {"config": base, "num_samples": 20 if a.quick else 100,
-                                          "chunks": [[20, 4096], [10, 8192], [50, 2048]] if not a.quick else [[10, 2048]]})
+                                          "chunks": [[10, 4096], [20, 4096], [5, 8192]] if not a.quick else [[10, 2048]]})
     results["memory"] = _spawn("memory", {"n_traj": 50 if a.quick else 2000, "pool": 5000 if a.quick else 150_000})
 
     print(f"\nprefekf core benchmark — {results['date']} — {results['machine']['processor']} × {results['machine']['cpus']} cores\n")

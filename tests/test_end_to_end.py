@@ -126,3 +126,55 @@ def test_soar_run_beats_chance(tmp_path):
     res = prefekf.run(cfg)
     assert res.summary["task"]["mode"] == "success_failure"
     assert res.final["test_loglik"] > -0.6
+
+
+BASELINE_FAST = {  # paper settings except the per-update steps and NUTS lengths, cut for CI time
+    "ensemble": {"update_steps": 100},
+    "dropout": {"update_steps": 100},
+    "laplace": {"update_steps": 100},
+    "llmcmc": {"update_steps": 100, "initial_warmup": 200, "initial_samples": 200, "update_samples": 100},
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(BASELINE_FAST))
+def test_every_baseline_active_variant_learns_on_synthetic(name):
+    """Active InfoGain with each baseline: the final test log-likelihood beats the warm-up
+    value (averaged over two seeds)."""
+    ds = make_synthetic(seed=0)
+    warm, final = [], []
+    for seed in range(2):
+        cfg = prefekf.RunConfig(dataset="synthetic", method=name, budget=30, segment_length=10, pool_size=1000,
+                                test_size=400, acquisition="infogain", num_samples=16 if name != "ensemble" else 5,
+                                seed=seed, method_options=BASELINE_FAST[name])
+        task = prepare_task(cfg, ds)
+        model, method = build_method(cfg, ds.obs_dim, task.max_len)
+        rows = run_loop(cfg, task, model, method).rows
+        warm.append(rows[0]["test_loglik"])
+        final.append(rows[-1]["test_loglik"])
+        assert all(np.isfinite(r["test_loglik"]) and r["update_s"] >= 0 for r in rows)
+    assert np.mean(final) > np.mean(warm) + 0.02, (warm, final)
+
+
+@pytest.mark.parametrize(("name", "acq"), [("ensemble", "disagreement"), ("dropout", "entropy"), ("laplace", "random"),
+                                           ("llmcmc", "disagreement")])
+def test_baselines_run_through_the_public_api_with_other_acquisitions(name, acq):
+    """Acquisition functions only see the [Q, M] probabilities, so one pairing per
+    function and method covers the combinations (InfoGain: the test above)."""
+    opts = {"update_steps": 5}
+    if name == "llmcmc":
+        opts.update(initial_warmup=20, initial_samples=20, update_warmup=5, update_samples=10)
+    res = prefekf.run(prefekf.RunConfig(dataset="synthetic", method=name, acquisition=acq, budget=2, segment_length=10,
+                                        pool_size=200, test_size=100, num_samples=5, method_options=opts))
+    assert len(res.rows) == 3 and all(np.isfinite(r["test_loglik"]) for r in res.rows)
+    assert len(set(res.summary["asked"])) == 2
+
+
+def test_same_compute_sets_and_records_update_steps(tmp_path):
+    out = tmp_path / "sc"
+    res = _cli(["run", *SMALL, "--method", "ensemble", "--same-compute", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    cfg = json.loads((out / "config.json").read_text())
+    sc = json.loads((out / "summary.json").read_text())["same_compute"]
+    assert cfg["same_compute"] is True and cfg["method_options"]["update_steps"] == sc["update_steps"] >= 1
+    assert sc["ekf_update_s"] > 0 and sc["step_s"] > 0

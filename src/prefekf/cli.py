@@ -67,6 +67,7 @@ def run(
     model_beta: Optional[float] = typer.Option(None, help="Model BT temperature (default 1/segment length)."),
     test_fraction: float = typer.Option(0.2, help="Fraction of trajectories held out for test pairs."),
     option: list[str] = typer.Option([], "--option", "-o", help="Method option KEY=VALUE (e.g. n_linearize=3), repeatable."),
+    same_compute: bool = typer.Option(False, "--same-compute", help="Baselines: gradient steps per update matched to the EKF update's cost on this machine."),
     out: Path = typer.Option(Path("runs/latest"), "--out", help="Run directory to write."),
     quiet: bool = typer.Option(False, help="No progress bar."),
     debug: bool = typer.Option(False, help="Show tracebacks."),
@@ -82,6 +83,7 @@ def run(
             subspace_dim=subspace_dim, subspace=subspace, segment_length=segment_length, pool_size=pool_size,
             test_size=test_size, warmup=warmup, seed=seed, hidden=tuple(int(h) for h in hidden.split(",") if h.strip()),
             activation=activation, oracle_beta=oracle_beta, oracle_norm=oracle_norm, model_beta=model_beta, test_fraction=test_fraction, method_options=_parse_options(option),
+            same_compute=same_compute,
         )
     except _user_errors() as e:
         _fail(e, debug)

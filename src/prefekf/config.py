@@ -45,6 +45,9 @@ class RunConfig:
             initial logits O(1) without changing the model class (β only rescales r_θ).
         seed: seeds everything (data split, pairs, labels, initialisation, sampling).
         method_options: extra keyword overrides for the method config (e.g. ``n_linearize``).
+        same_compute: baselines only — set their gradient steps per update so an update
+            costs what an EKF update costs on this machine (SPEC §6.4; see
+            :mod:`prefekf.compute_match`). The steps used are recorded in config.json.
         model_chunk / state_chunk: memory/speed trade-off of the pool scorer.
     """
 
@@ -67,7 +70,8 @@ class RunConfig:
     model_beta: float | None = None
     seed: int = 0
     method_options: dict[str, Any] = field(default_factory=dict)
-    model_chunk: int = 20
+    same_compute: bool = False
+    model_chunk: int = 10
     state_chunk: int = 4096
 
     def __post_init__(self) -> None:

@@ -88,7 +88,8 @@ def make_pair_prob_fn(
 ) -> Callable[[Array], Array]:
     """Return ``f(thetas [M, P]) -> probs [Q, M]`` for the indexed queries (pure, jittable).
 
-    M must be divisible by ``model_chunk`` or smaller than it (then one group of M)."""
+    Models are processed in groups of G = the largest divisor of M that is <= ``model_chunk``
+    (M = 15, chunk 10 → G = 5), so every group has the same shape."""
     s = index.states.shape[0]
     state_chunk = int(min(state_chunk, max(s, 1)))
     pad = (-s) % state_chunk
@@ -107,9 +108,7 @@ def make_pair_prob_fn(
 
     def f(thetas: Array) -> Array:
         m = thetas.shape[0]
-        g = min(model_chunk, m)
-        if m % g:
-            g = 1
+        g = max(d for d in range(1, min(model_chunk, m) + 1) if m % d == 0)
         out = jax.lax.map(group_probs, thetas.reshape(m // g, g, -1))  # [M/G, G, Q]
         return out.reshape(m, -1).T
 

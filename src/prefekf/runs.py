@@ -84,6 +84,12 @@ def run(
     t_task = time.perf_counter() - t0 - t_data
     if on_ready is not None:
         on_ready(task)
+    same_compute = None
+    if config.same_compute and config.method != "ekf":
+        from .compute_match import matched_update_steps
+
+        same_compute = matched_update_steps(config, task)
+        config = config.replace(method_options={**config.method_options, "update_steps": same_compute["update_steps"]})
     model, method = build_method(config, ds.obs_dim, task.max_len)
     loop: LoopResult = run_loop(config, task, model, method, on_step=on_step)
     total = time.perf_counter() - t0
@@ -97,6 +103,7 @@ def run(
         "task": task.summary(),
         "method": method.name,
         "num_params": model.num_params,
+        "same_compute": same_compute,
         "asked": loop.asked.tolist(),
         "reliability": loop.reliability,
         "environment": _environment(),

@@ -23,8 +23,9 @@ Choices, documented:
   current network and Adam state. Samples are spliced into this trained network's last
   layer; its body is the feature map.
 - Warm-up: initially blackjax's Stan window adaptation (step size and diagonal inverse
-  mass matrix) from the trained last layer. At each update the chain restarts from its
-  last position; the 20 warm-up steps adapt only the step size (dual averaging from the
+  mass matrix) from the trained last layer. At each update the chain restarts from the
+  retrained network's last layer (the body, hence the target, has moved, so the previous
+  chain position belongs to another density); the 20 warm-up steps adapt only the step size (dual averaging from the
   last adapted step size) with the last adapted mass matrix held fixed — 20 draws are too
   few to re-estimate a K ≈ 65-dimensional mass matrix (Stan's schedule gives up on mass
   adaptation below 20 steps for the same reason).
@@ -276,7 +277,7 @@ def make_llmcmc(model: RewardMLP, config: LLMCMCConfig = LLMCMCConfig(), *, beta
         res = _run_nuts(
             k_mcmc,
             posterior(theta, buffer),
-            state.position,
+            theta[start:],
             config.update_warmup,
             config.update_samples,
             step_size=state.step_size,
