@@ -112,6 +112,33 @@ def _child_kernel(args: dict) -> dict:
     return out
 
 
+def _child_update(args: dict) -> dict:
+    """One jitted EKF update in isolation (d = subspace_dim), median over distinct labels."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import prefekf
+
+    cfg = prefekf.RunConfig(**args["config"])
+    task = prefekf.prepare_task(cfg)
+    model, method = prefekf.build_method(cfg, task.dataset.obs_dim, task.max_len)
+    warm = jax.tree.map(jnp.asarray, task.pairs(task.warmup, task.warmup_y))
+    k = jax.random.PRNGKey(0)
+    state = jax.jit(lambda k, w: method.init(k, w, 0))(k, warm)
+    n = args["n"]
+    pairs = [jax.tree.map(lambda a: jnp.asarray(a[0]), task.pairs(task.pool.take(np.array([i])), task.pool_y[i : i + 1])) for i in range(n)]
+    up = jax.jit(method.update).lower(k, state, pairs[0]).compile()
+    jax.block_until_ready(up(k, state, pairs[0]))
+    ts = []
+    for p in pairs:
+        t0 = time.perf_counter()
+        state, _ = up(k, state, p)
+        jax.block_until_ready(state)
+        ts.append(time.perf_counter() - t0)
+    return {"subspace_dim": cfg.subspace_dim, "n": n, "median_ms": 1e3 * float(np.median(ts)), "p90_ms": 1e3 * float(np.quantile(ts, 0.9))}
+
+
 def _child_memory(args: dict) -> dict:
     """Peak RSS of scoring a 150K-pair pool with M=100 on a 2M-state dataset."""
     import resource
@@ -165,7 +192,7 @@ def main() -> None:
     ap.add_argument("--child", nargs=2)
     a = ap.parse_args()
     if a.child:
-        fn = {"run": _child_run, "kernel": _child_kernel, "memory": _child_memory}[a.child[0]]
+        fn = {"run": _child_run, "kernel": _child_kernel, "memory": _child_memory, "update": _child_update}[a.child[0]]
         print(json.dumps(fn(json.loads(a.child[1]))))
         return
 
@@ -182,6 +209,7 @@ def main() -> None:
         results["runs"].append(r)
     results["kernel"] = _spawn("kernel", {"config": base, "num_samples": 20 if a.quick else 100,
                                           "chunks": [[10, 4096], [20, 4096], [5, 8192]] if not a.quick else [[10, 2048]]})
+    results["ekf_update"] = _spawn("update", {"config": {**base, "pool_size": 2000, "test_size": 200}, "n": 20 if a.quick else 200})
     results["memory"] = _spawn("memory", {"n_traj": 50 if a.quick else 2000, "pool": 5000 if a.quick else 150_000})
 
     print(f"\nprefekf core benchmark — {results['date']} — {results['machine']['processor']} × {results['machine']['cpus']} cores\n")
@@ -199,6 +227,8 @@ def main() -> None:
             print(f"  {key}: pair probs {v['probs_s']:.3f} s = {v['probs_gflops']:.0f} GFLOP/s ({100 * v['fraction_of_gemm']:.0f} % of GEMM); "
                   f"rewards alone {v['rewards_only_s']:.3f} s ({100 * v['rewards_fraction_of_gemm']:.0f} % of GEMM)")
     print(f"  InfoGain over [{k['pool']}, {k['num_samples']}]: {k['infogain_s'] * 1e3:.0f} ms")
+    u = results["ekf_update"]
+    print(f"\nEKF update alone (d = {u['subspace_dim']}, {u['n']} labels): median {u['median_ms']:.2f} ms, p90 {u['p90_ms']:.2f} ms")
     mm = results["memory"]
     print(f"\nmemory: {mm['num_states']} states ({mm['touched_states']} touched), pool {mm['pool']}, M=100: peak RSS {mm['peak_rss_mb']:.0f} MB "
           f"(after data+setup {mm['rss_after_setup_mb']:.0f} MB; scoring adds {mm['scoring_extra_mb']:.0f} MB; "

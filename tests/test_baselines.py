@@ -17,7 +17,15 @@ from prefekf.models import LabelledPairs, RewardMLP, bt_loss, pair_logits, pair_
 from prefekf.posteriors import METHODS, PosteriorMethod, make_method, reduced_compute
 from prefekf.posteriors.dropout import _dropout_params
 from prefekf.posteriors.ensemble import EnsembleConfig, _train_members
-from prefekf.posteriors.laplace import _bt_curvature, _ggn_precision, _laplace_samples, _precision_cholesky
+from prefekf.posteriors.laplace import (
+    _bt_curvature,
+    _ggn_precision,
+    _laplace_samples,
+    _lowrank_factor,
+    _lowrank_precision,
+    _lowrank_samples,
+    _precision_cholesky,
+)
 from prefekf.posteriors.llmcmc import _last_layer_design, _last_layer_logdensity, _run_nuts
 from prefekf.posteriors.training import append_pair, make_buffer, make_optimizer, sample_minibatch, train_steps
 
@@ -213,7 +221,30 @@ def test_laplace_mlp_ggn_matches_dense_jacobian_and_state():
 
     ggn, expected = both(theta, pairs)
     np.testing.assert_allclose(ggn, expected, rtol=1e-4, atol=1e-2)
-    np.testing.assert_allclose(state.chol @ state.chol.T, expected, rtol=1e-4, atol=1e-2)
+    # default low-rank factor: the same full P x P precision, exactly
+    np.testing.assert_allclose(_lowrank_precision(state.factor), expected, rtol=1e-4, atol=1e-2)
+    dense = make_method("laplace", MODEL, beta=BETA, curvature="dense", **{k: v for k, v in SHARED_OVERRIDES["laplace"].items() if k != "curvature"})
+    dstate = dense.init(jax.random.key(6), random_pairs(jax.random.key(5), WARM_N), CAPACITY)
+    dstate, _ = dense.update(jax.random.key(7), dstate, row(random_pairs(jax.random.key(8), 1), 0))
+    np.testing.assert_allclose(dstate.params, theta, rtol=1e-6, atol=1e-6)  # same training
+    np.testing.assert_allclose(dstate.factor.chol @ dstate.factor.chol.T, expected, rtol=1e-4, atol=1e-2)
+
+
+def test_laplace_lowrank_factor_samples_the_inverse_precision():
+    """Λ = Σ_i h_i J_iᵀJ_i + λI with n < P (one padding row h = 0): the factor rebuilds Λ and
+    its draws have covariance Λ⁻¹ (dense inverse as the reference)."""
+    n, p, lam = 6, 9, 2.5
+    kj, kh, ks = jax.random.split(jax.random.key(11), 3)
+    jac = jax.random.normal(kj, (n, 1, p))
+    hess = jax.random.uniform(kh, (n, 1, 1), minval=0.1, maxval=2.0).at[-1].set(0.0)
+    factor = _lowrank_factor(jac, hess, lam)
+    exact = _ggn_precision(jac, hess, lam)
+    np.testing.assert_allclose(_lowrank_precision(factor), exact, rtol=1e-5, atol=1e-5)
+    mean = jnp.arange(p, dtype=jnp.float32)
+    draws = _lowrank_samples(ks, mean, factor, 200_000)
+    cov = jnp.linalg.inv(exact)
+    np.testing.assert_allclose(draws.mean(0), mean, atol=5 * float(jnp.sqrt(jnp.max(jnp.diag(cov)))) / np.sqrt(200_000))
+    np.testing.assert_allclose(jnp.cov(draws.T), cov, atol=0.02 * float(jnp.max(jnp.diag(cov))))
 
 
 # ----------------------------------------------------------------------------- LLMCMC

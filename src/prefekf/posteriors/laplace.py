@@ -12,9 +12,18 @@ Posterior:  p(θ | D) ≈ N(θ̂, Λ⁻¹),
 
 the Bernoulli-logit GGN (the Hessian of the BT negative log-likelihood *summed* over the
 data with the network linearised at θ̂; for a model linear in θ it is the exact Hessian).
-Λ is ``[P, P]`` (P ≈ 5.4K for 17 → 64 → 64 → 1: ≈ 117 MB in float32) and its Cholesky
-factor L (Λ = L Lᵀ) is computed once per update and kept in the state. Sampling:
-θ_m = θ̂ + L⁻ᵀ ε_m, ε_m ~ N(0, I) — one triangular solve, Λ is never inverted.
+Two exact representations of the same full-GGN posterior (``curvature``):
+
+- ``"lowrank"`` (default): with n labelled pairs, Λ = λ (I + BᵀB), B = [√(w_i σ'(l_i)) J_i]/√λ
+  ``[n, P]``, rank ≤ n ≪ P. From the thin SVD B = U S Vᵀ (O(n²P)),
+      Λ^{-1/2} = λ^{-1/2} (I + V D Vᵀ),   D = (1 + S²)^{-1/2} − 1,
+  since (I + V D Vᵀ)² = I + V((1 + S²)^{-1} − 1)Vᵀ = (I + V S² Vᵀ)^{-1}. Samples
+  θ_m = θ̂ + Λ^{-1/2} ε_m cost O(nP) each. Nothing is approximated: this *is* the full
+  P × P GGN, stored as its rank-n factor (rows of padding have w = 0, S = 0, D = 0).
+- ``"dense"``: Λ built as a ``[P, P]`` matrix (≈ 117 MB in float32 for P ≈ 5.4K) and its
+  Cholesky factor L (Λ = L Lᵀ) kept in the state; θ_m = θ̂ + L⁻ᵀ ε_m. This is what a
+  dense-curvature library (laplax "full") does; O(P³) per update (≈ 4 s on 2 CPU cores at
+  P = 5.4K), kept for comparison with the paper's timings.
 
 Choices, documented:
 
@@ -70,12 +79,23 @@ class LaplaceConfig:
     optimizer: str = "adam"
     momentum: float = 0.9
     map_prior: bool = False
+    curvature: str = "lowrank"
+
+
+class DenseFactor(NamedTuple):
+    chol: Array  # [P, P]  lower Cholesky factor L of the posterior precision Λ
+
+
+class LowRankFactor(NamedTuple):
+    vt: Array      # [n, P]  right singular vectors Vᵀ of B = G/√λ
+    shrink: Array  # [n]     D = (1 + S²)^{-1/2} − 1
+    scale: Array   # scalar  λ^{-1/2}
 
 
 class LaplaceState(NamedTuple):
     params: Array       # [P]     θ̂, the final gradient-descent iterate
     opt_state: Any      # optimiser state (training continues from it)
-    chol: Array         # [P, P]  lower Cholesky factor L of the posterior precision Λ
+    factor: Any         # DenseFactor or LowRankFactor of Λ (see module docstring)
     buffer: PairBuffer  # all labelled pairs so far
 
 
@@ -124,14 +144,42 @@ def _laplace_samples(key: Array, mean: Array, chol_precision: Array, n: int) -> 
     return mean + jsl.solve_triangular(chol_precision, eps, lower=True, trans="T").T
 
 
+def _lowrank_factor(jacobians: Array, output_hessians: Array, prior_precision: float) -> LowRankFactor:
+    """Exact factor of Λ = Σ_i J_iᵀ H_i J_i + λI for scalar outputs (k = 1).
+
+    jacobians ``[n, 1, P]``, output_hessians ``[n, 1, 1]`` (≥ 0). B = √H_i J_i / √λ ``[n, P]``,
+    thin SVD B = U S Vᵀ; returns Vᵀ ``[n, P]``, D = (1 + S²)^{-1/2} − 1 ``[n]`` and λ^{-1/2}.
+    """
+    b = jacobians[:, 0, :] * jnp.sqrt(jnp.maximum(output_hessians[:, 0, :], 0.0)) / jnp.sqrt(prior_precision)
+    _, sv, vt = jnp.linalg.svd(b, full_matrices=False)
+    return LowRankFactor(vt=vt, shrink=jax.lax.rsqrt(1.0 + sv**2) - 1.0, scale=jnp.asarray(prior_precision, b.dtype) ** -0.5)
+
+
+def _lowrank_samples(key: Array, mean: Array, factor: LowRankFactor, n: int) -> Array:
+    """n draws θ̂ + λ^{-1/2} (ε + V (D ⊙ Vᵀε)), ε ~ N(0, I_P): exactly N(θ̂, Λ⁻¹). ``[n, P]``."""
+    eps = jax.random.normal(key, (n, mean.shape[-1]), dtype=mean.dtype)
+    proj = (eps @ factor.vt.T) * factor.shrink  # [n, rank]
+    return mean + factor.scale * (eps + proj @ factor.vt)
+
+
+def _lowrank_precision(factor: LowRankFactor) -> Array:
+    """Λ = λ (I + V S² Vᵀ) rebuilt densely from the factor ``[P, P]`` (tests, diagnostics)."""
+    s2 = (1.0 + factor.shrink) ** -2 - 1.0
+    p = factor.vt.shape[-1]
+    return factor.scale**-2 * (jnp.eye(p, dtype=factor.vt.dtype) + (factor.vt.T * s2) @ factor.vt)
+
+
 def make_laplace(model: RewardMLP, config: LaplaceConfig = LaplaceConfig(), *, beta: float = 1.0) -> PosteriorMethod:
     """Full-network GGN Laplace behind the posterior-method protocol (see module docstring)."""
     if config.prior_precision <= 0:
         raise ValueError(f"prior_precision must be > 0, got {config.prior_precision}")
     if config.batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {config.batch_size}")
+    if config.curvature not in ("lowrank", "dense"):
+        raise ValueError(f"curvature must be 'lowrank' or 'dense', got {config.curvature!r}")
     optimizer = make_optimizer(config.optimizer, config.learning_rate, config.momentum)
     lam = float(config.prior_precision)
+    dense = config.curvature == "dense"
 
     def logit_fn(theta, pair):
         return pair_logits(model, theta, pair, beta)
@@ -152,12 +200,15 @@ def make_laplace(model: RewardMLP, config: LaplaceConfig = LaplaceConfig(), *, b
             key, theta, opt_state, buffer.pairs, num_steps=num_steps, batch_size=config.batch_size, loss_fn=loss_fn, optimizer=optimizer
         )
         jac, hess = _bt_curvature(logit_fn, theta, buffer.pairs)
-        precision = _ggn_precision(jac, hess, lam)
+        if dense:
+            factor = DenseFactor(chol=_precision_cholesky(_ggn_precision(jac, hess, lam)))
+        else:
+            factor = _lowrank_factor(jac, hess, lam)
         info = LaplaceInfo(
             loss=bt_loss(model, theta, buffer.pairs, beta),
             curvature_trace=jnp.einsum("nkl,nkp,nlp->", hess, jac, jac),
         )
-        return LaplaceState(params=theta, opt_state=opt_state, chol=_precision_cholesky(precision), buffer=buffer), info
+        return LaplaceState(params=theta, opt_state=opt_state, factor=factor, buffer=buffer), info
 
     def init(key: Array, warmup: LabelledPairs, capacity: int = 0) -> LaplaceState:
         buffer = make_buffer(warmup, max(capacity, int(warmup.y.shape[0])))
@@ -171,6 +222,8 @@ def make_laplace(model: RewardMLP, config: LaplaceConfig = LaplaceConfig(), *, b
         return fit(key, state.params, state.opt_state, append_pair(state.buffer, pair), config.update_steps)
 
     def sample(key: Array, state: LaplaceState, n: int) -> Array:
-        return _laplace_samples(key, state.params, state.chol, n)
+        if dense:
+            return _laplace_samples(key, state.params, state.factor.chol, n)
+        return _lowrank_samples(key, state.params, state.factor, n)
 
     return PosteriorMethod(name="laplace", init=init, update=update, sample=sample, num_samples=config.num_samples)
