@@ -62,6 +62,7 @@ def run(
     test_size: Optional[int] = typer.Option(None, help="Test pairs (default 3000, capped by the data)."),
     warmup: int = typer.Option(8, help="Labelled warm-up pairs (0 allowed: random subspace)."),
     seed: int = typer.Option(0, help="Seed for everything."),
+    dataset_seed: int = typer.Option(0, help="Seed of a generated built-in dataset (fixed across run seeds by default)."),
     hidden: str = typer.Option("64,64", help="Hidden layer widths, comma-separated."),
     activation: str = typer.Option("relu", help="relu, tanh, gelu, leaky_relu, swish."),
     oracle_beta: float = typer.Option(7.0, help="Synthetic annotator temperature β."),
@@ -85,7 +86,7 @@ def run(
             subspace_dim=subspace_dim, subspace=subspace, segment_length=segment_length, pool_size=pool_size,
             test_size=test_size, warmup=warmup, seed=seed, hidden=tuple(int(h) for h in hidden.split(",") if h.strip()),
             activation=activation, oracle_beta=oracle_beta, oracle_norm=oracle_norm, model_beta=model_beta, test_fraction=test_fraction, method_options=_parse_options(option),
-            same_compute=same_compute,
+            same_compute=same_compute, dataset_seed=dataset_seed,
         )
     except _user_errors() as e:
         _fail(e, debug)

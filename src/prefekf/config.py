@@ -44,6 +44,9 @@ class RunConfig:
             every prediction starts saturated and the EKF's Jacobian vanishes; 1/L keeps
             initial logits O(1) without changing the model class (β only rescales r_θ).
         seed: seeds everything (data split, pairs, labels, initialisation, sampling).
+        dataset_seed: seed of a *generated* built-in dataset (ignored for files). Fixed at 0
+            by default, so runs with different ``seed`` share one dataset, as runs on a D4RL
+            file do; the run seed still varies the split, pairs, labels and model.
         method_options: extra keyword overrides for the method config (e.g. ``n_linearize``).
         same_compute: baselines only — set their gradient steps per update so an update
             costs what an EKF update costs on this machine (SPEC §6.4; see
@@ -69,6 +72,7 @@ class RunConfig:
     oracle_norm: str = "zscore"
     model_beta: float | None = None
     seed: int = 0
+    dataset_seed: int = 0
     method_options: dict[str, Any] = field(default_factory=dict)
     same_compute: bool = False
     model_chunk: int = 10

@@ -125,7 +125,7 @@ def _resolve_size(requested: int | None, default: int, available: int, field: st
 
 def prepare_task(config: RunConfig, dataset: TrajectoryDataset | None = None) -> Task:
     """Split, normalise, build pool/warm-up/test pairs and their labels (deterministic in seed)."""
-    ds = dataset if dataset is not None else load_dataset(config.dataset, seed=config.seed)
+    ds = dataset if dataset is not None else load_dataset(config.dataset, seed=config.dataset_seed)
     rng = np.random.default_rng([config.seed, 0xD47A])
     split = split_trajectories(ds, config.test_fraction, rng)
     normalizer = fit_normalizer(ds, split.train_traj)

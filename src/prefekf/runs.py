@@ -78,7 +78,7 @@ def run(
 ) -> Result:
     """Run active preference learning as ``config`` says; write ``out_dir`` if given."""
     t0 = time.perf_counter()
-    ds = load_dataset(config.dataset, seed=config.seed)
+    ds = load_dataset(config.dataset, seed=config.dataset_seed)
     t_data = time.perf_counter() - t0
     task = prepare_task(config, ds)
     t_task = time.perf_counter() - t0 - t_data

@@ -839,7 +839,7 @@ def _run_ray(todo: list[PlannedRun], out: Path, tr: _Tracker, *, address: str | 
         generated = _generated_builtin_names()
         prep_refs: dict[tuple[str, int], Any] = {}
         for p in todo:
-            key = (p.config.dataset, p.config.seed)
+            key = (p.config.dataset, p.config.dataset_seed)
             if p.config.dataset in generated and key not in prep_refs:
                 prep_refs[key] = prep.remote(*key)
             dep = prep_refs.get(key)
