@@ -29,7 +29,10 @@ METHODS = ("ekf", "ensemble", "dropout", "laplace", "llmcmc")
 SOAR_ROOT = HERE.parents[1] / "shared" / "data" / "soar"
 M_GRID = (5, 15, 30, 50, 75, 100, 150)
 # (hidden widths) grid; depth 2 and 3. Parameter counts for the 17-d HalfCheetah/Walker states.
-NET_GRID = ((32, 32), (64, 64), (128, 128), (256, 256), (512, 512), (1024, 1024), (64, 64, 64), (256, 256, 256))
+# Trimmed from the paper's widths 32…1024: on 2 CPU cores, scoring the pool with M = 100
+# models costs ≈ 2·P FLOPs per (state, model) — at width 512 (P ≈ 272K) about 20 s per
+# label, at 1024 (P ≈ 1.07M) over a minute — so the grid stops at 256.
+NET_GRID = ((32, 32), (64, 64), (128, 128), (256, 256), (64, 64, 64), (256, 256, 256))
 
 
 def _soar_task() -> str | None:
@@ -99,8 +102,6 @@ def scaling(quick: bool, task: str) -> dict:
             print(f"  M={m} {method}: {r.get('total_s', float('nan')):.1f} s", file=sys.stderr, flush=True)
     for method in ("ekf", "ensemble", "dropout"):
         for hidden in NET_GRID[:2] if quick else NET_GRID:
-            if method == "ensemble" and max(hidden) > 256 and not quick:
-                continue
             r = _run({**base, "budget": base["budget"] if quick else 10, "method": method, "hidden": list(hidden)})
             r["hidden"] = "x".join(map(str, hidden))
             n_rows.append(r)

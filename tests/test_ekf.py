@@ -211,3 +211,31 @@ def test_sampling_moments_and_update_determinism():
     z = np.linalg.lstsq(np.asarray(s1.basis), (np.asarray(th) - np.asarray(s1.offset)).T, rcond=None)[0].T
     np.testing.assert_allclose(z.mean(0), np.asarray(s1.mean), atol=0.02)
     np.testing.assert_allclose(np.cov(z.T), np.asarray(s1.cov), atol=0.01)
+
+
+def test_scalar_measurement_with_half_noise_equals_the_papers_two_vector_form():
+    """The paper's measurement (p, 1 − p) with noise V·I₂ conditions exactly like the
+    scalar p with noise V/2 (the README's stated parameterisation), checked with the
+    textbook float64 Kalman update on a linear p = g·z + c."""
+    rng = np.random.default_rng(3)
+    d, v = 5, 0.07
+    g, c, y = rng.standard_normal(d), 0.3, 1.0
+    mu = rng.standard_normal(d)
+    a = rng.standard_normal((d, d))
+    cov = a @ a.T + np.eye(d)
+
+    def kalman(h_mat, resid, r):
+        s = h_mat @ cov @ h_mat.T + r
+        k = cov @ h_mat.T @ np.linalg.inv(s)
+        return mu + k @ resid, (np.eye(d) - k @ h_mat) @ cov
+
+    p = g @ mu + c
+    m2, c2 = kalman(np.stack([g, -g]), np.array([y - p, (1 - y) - (1 - p)]), v * np.eye(2))
+    m1, c1 = kalman(g[None, :], np.array([y - p]), np.array([[v / 2]]))
+    np.testing.assert_allclose(m1, m2, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(c1, c2, rtol=1e-10, atol=1e-12)
+    # and our JAX update with obs_var = V/2 gives the same
+    mean, cov_j, _ = iterated_update(jnp.asarray(mu, jnp.float32), jnp.asarray(cov, jnp.float32),
+                                     lambda z: jnp.asarray(g, jnp.float32) @ z + c, jnp.float32(y), v / 2, 5)
+    np.testing.assert_allclose(np.asarray(mean), m1, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(cov_j), c1, rtol=1e-4, atol=1e-4)
