@@ -115,7 +115,6 @@ def _child_kernel(args: dict) -> dict:
 def _child_update(args: dict) -> dict:
     """One jitted EKF update in isolation (d = subspace_dim), median over distinct labels."""
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
     import prefekf
@@ -123,11 +122,11 @@ def _child_update(args: dict) -> dict:
     cfg = prefekf.RunConfig(**args["config"])
     task = prefekf.prepare_task(cfg)
     model, method = prefekf.build_method(cfg, task.dataset.obs_dim, task.max_len)
-    warm = jax.tree.map(jnp.asarray, task.pairs(task.warmup, task.warmup_y))
+    warm = task.warmup_pairs()
     k = jax.random.PRNGKey(0)
     state = jax.jit(lambda k, w: method.init(k, w, 0))(k, warm)
     n = args["n"]
-    pairs = [jax.tree.map(lambda a: jnp.asarray(a[0]), task.pairs(task.pool.take(np.array([i])), task.pool_y[i : i + 1])) for i in range(n)]
+    pairs = [task.pool_pair(i) for i in range(n)]
     up = jax.jit(method.update).lower(k, state, pairs[0]).compile()
     jax.block_until_ready(up(k, state, pairs[0]))
     ts = []

@@ -9,8 +9,8 @@ update until one update costs what a PreferenceEKF update costs *on this machine
 
 A baseline whose fixed part alone exceeds the EKF update (Laplace's Cholesky, LLMCMC's
 NUTS) gets the minimum of one gradient step per label. The result depends on the machine
-(and its load), so it is recorded in the run's ``config.json`` (``resolved``) and
-``summary.json``; rerun with ``--option update_steps=K`` to reproduce a run exactly.
+(and its load), so it is recorded in the run's ``config.json``
+(``method_options.update_steps``) and ``summary.json`` (``same_compute``); rerun with ``--option update_steps=K`` to reproduce a run exactly.
 """
 
 from __future__ import annotations
@@ -19,7 +19,6 @@ import time
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from .config import RunConfig
@@ -48,8 +47,7 @@ def matched_update_steps(config: RunConfig, task: Task, *, probe_steps: int = 40
         raise ValueError("same_compute applies to the baselines; the EKF is the reference")
     key = jax.random.PRNGKey(config.seed)
     capacity = task.warmup.size + max(config.budget, 1)
-    warm = jax.tree.map(jnp.asarray, task.pairs(task.warmup, task.warmup_y))
-    one = jax.tree.map(lambda a: jnp.asarray(a[0]), task.pairs(task.pool.take(np.arange(1)), task.pool_y[:1]))
+    warm, one = task.warmup_pairs(), task.pool_pair(0)
     obs_dim = task.dataset.obs_dim
 
     def update_time(cfg: RunConfig) -> float:

@@ -97,6 +97,15 @@ class Task:
         xb, mb = gather_segments(self.states, qs.b_start, qs.b_len, self.max_len)
         return LabelledPairs(xa, ma, xb, mb, np.asarray(y, np.float32), np.ones(qs.size, np.float32))
 
+    def warmup_pairs(self) -> LabelledPairs:
+        """The labelled warm-up pairs, batched, as device arrays (``method.init``'s input)."""
+        return jax.tree.map(jnp.asarray, self.pairs(self.warmup, self.warmup_y))
+
+    def pool_pair(self, idx: int) -> LabelledPairs:
+        """Pool query ``idx`` with its label, unbatched, as device arrays (``method.update``'s input)."""
+        one = self.pairs(self.pool.take(np.array([idx])), self.pool_y[idx : idx + 1])
+        return jax.tree.map(lambda a: jnp.asarray(a[0]), one)
+
     def summary(self) -> dict[str, Any]:
         return {
             "mode": self.mode,
@@ -228,8 +237,8 @@ def run_loop(
     active = config.acquisition != "random"
     m = method.num_samples
     capacity = task.warmup.size + config.budget
-    warm = jax.tree.map(jnp.asarray, task.pairs(task.warmup, task.warmup_y))
-    one = jax.tree.map(lambda a: jnp.asarray(a[0]), task.pairs(task.pool.take(np.arange(1)), task.pool_y[:1]))
+    warm = task.warmup_pairs()
+    one = task.pool_pair(0)
 
     score = ACQUISITIONS[config.acquisition]
     beta = resolve_beta(config, task.max_len)
@@ -298,7 +307,7 @@ def run_loop(
         asked = asked.at[idx].set(True)
         asked_list.append(idx)
         y = float(task.pool_y[idx])
-        pair = jax.tree.map(lambda a: jnp.asarray(a[0]), task.pairs(task.pool.take(np.array([idx])), task.pool_y[idx : idx + 1]))
+        pair = task.pool_pair(idx)
         (state, info), update_s = _timed(update_c, k_up, state, pair)
         p = record(t, update_s, acquire_s, idx, y, float(sc), info, k_eval)
 

@@ -25,8 +25,9 @@ Choices, documented:
 - Warm-up: initially blackjax's Stan window adaptation (step size and diagonal inverse
   mass matrix) from the trained last layer. At each update the chain restarts from the
   retrained network's last layer (the body, hence the target, has moved, so the previous
-  chain position belongs to another density); the 20 warm-up steps adapt only the step size (dual averaging from the
-  last adapted step size) with the last adapted mass matrix held fixed — 20 draws are too
+  chain position belongs to another density); the 20 warm-up steps adapt only the step
+  size (dual averaging from the last adapted step size) with the last adapted mass
+  matrix held fixed — 20 draws are too
   few to re-estimate a K ≈ 65-dimensional mass matrix (Stan's schedule gives up on mass
   adaptation below 20 steps for the same reason).
 - Thinning: the M = ``num_samples`` stored draws are evenly spaced over the sampling
@@ -77,7 +78,6 @@ class LLMCMCState(NamedTuple):
     params: Array               # [P]     gradient-trained network (body = feature map)
     opt_state: Any              # Adam state of the network training
     buffer: PairBuffer          # all labelled pairs so far
-    position: Array             # [K]     last chain position (last-layer W, b)
     step_size: Array            # scalar  last adapted NUTS step size
     inverse_mass_matrix: Array  # [K]     last adapted diagonal inverse mass matrix
     samples: Array              # [M, K]  thinned last-layer draws of the latest chain
@@ -236,7 +236,6 @@ def make_llmcmc(model: RewardMLP, config: LLMCMCConfig = LLMCMCConfig(), *, beta
             params=theta,
             opt_state=opt_state,
             buffer=buffer,
-            position=res.position,
             step_size=res.step_size,
             inverse_mass_matrix=res.inverse_mass_matrix,
             samples=res.samples[idx],
