@@ -8,7 +8,16 @@ import numpy as np
 import pytest
 from scipy import integrate
 
-from prefekf.acquisition import ACQUISITIONS, binary_entropy, disagreement, entropy, infogain, select
+from prefekf.acquisition import (
+    ACQUISITIONS,
+    binary_entropy,
+    disagreement,
+    entropy,
+    infogain,
+    make_selector,
+    select,
+    select_power,
+)
 from prefekf.metrics import accuracy, brier, ece, evaluate, log_likelihood, reliability
 
 
@@ -68,6 +77,40 @@ def test_select_never_reasks_and_random_is_without_replacement():
     assert sorted(seen) == list(range(50))
     i, _ = select(jnp.zeros(50), asked)
     assert int(i) == -1
+
+
+@pytest.mark.parametrize("power", [1.0, 2.0])
+def test_power_selection_draws_in_proportion_to_score_power(power):
+    # scores 1, 2, 3 unasked, a zero, a NaN and an asked 4: P(i) = s_i^γ / Σ s^γ over {1, 2, 3}
+    scores = jnp.array([1.0, 2.0, 3.0, 0.0, jnp.nan, 4.0])
+    asked = jnp.array([False, False, False, False, False, True])
+    n = 20_000
+    idx, sc = jax.vmap(lambda k: select_power(k, scores, asked, power))(jax.random.split(jax.random.PRNGKey(1), n))
+    idx = np.asarray(idx)
+    counts = np.bincount(idx, minlength=6) / n
+    want = np.array([1.0, 2.0, 3.0]) ** power
+    want = want / want.sum()
+    np.testing.assert_allclose(counts[:3], want, atol=4 * np.sqrt(0.25 / n))
+    assert counts[3:].sum() == 0.0  # zero, NaN and asked scores are never drawn
+    np.testing.assert_array_equal(np.asarray(sc), np.asarray(scores)[idx])  # the drawn query's own score
+
+
+def test_power_selection_edge_cases():
+    key = jax.random.PRNGKey(0)
+    # no positive score left: uniform over the unasked
+    scores, asked = jnp.zeros(4), jnp.array([True, False, False, True])
+    idx = np.asarray(jax.vmap(lambda k: select_power(k, scores, asked)[0])(jax.random.split(key, 4000)))
+    assert set(idx.tolist()) == {1, 2} and abs(np.mean(idx == 1) - 0.5) < 0.05
+    # everything asked: -1, as with arg-max
+    assert int(select_power(key, jnp.ones(3), jnp.ones(3, bool))[0]) == -1
+    # a huge power is arg-max
+    scores = jnp.array([0.5, 0.9, 0.89, 0.1])
+    assert int(make_selector("power", 500.0)(key, scores, jnp.zeros(4, bool))[0]) == 1
+    assert int(make_selector("argmax")(key, scores, jnp.zeros(4, bool))[0]) == 1
+    with pytest.raises(ValueError, match="selection"):
+        make_selector("softmax")
+    with pytest.raises(ValueError, match="selection_power"):
+        make_selector("power", 0.0)
 
 
 def test_metrics_hand_computed():

@@ -35,8 +35,11 @@ def _soar_like(n_s=12, n_f=9, seed=0):
     return TrajectoryDataset("soar-like", obs, np.zeros(lengths.sum(), np.float32), starts, lengths, success=success, kind="soar", source="mem")
 
 
+TRAJ = CFG.replace(test_split="trajectories")
+
+
 def test_normalisation_uses_training_trajectories_only(synth):
-    task = prepare_task(CFG, synth)
+    task = prepare_task(TRAJ, synth)
     rows = np.concatenate([np.arange(synth.starts[t], synth.starts[t] + synth.lengths[t]) for t in task.train_traj])
     np.testing.assert_allclose(task.normalizer.mean, synth.observations[rows].mean(0), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(task.normalizer.std, synth.observations[rows].std(0), rtol=1e-5)
@@ -45,14 +48,65 @@ def test_normalisation_uses_training_trajectories_only(synth):
     for t in task.test_traj:
         obs[synth.starts[t] : synth.starts[t] + synth.lengths[t]] += 1000.0
     moved = dataclasses.replace(synth, observations=obs)
-    task2 = prepare_task(CFG, moved)
+    task2 = prepare_task(TRAJ, moved)
     np.testing.assert_array_equal(task2.test_traj, task.test_traj)
     np.testing.assert_array_equal(task2.normalizer.mean, task.normalizer.mean)
     np.testing.assert_array_equal(task2.normalizer.std, task.normalizer.std)
 
 
-def test_pool_test_disjoint_and_pairs_distinct(synth):
+def test_normalisation_with_held_out_pairs_uses_training_segments_only():
+    # Long trajectories, few short segments: some states lie only in test segments.
+    ds = make_synthetic(seed=1)
+    cfg = CFG.replace(pool_size=40, test_size=40, warmup=4)
+    task = prepare_task(cfg, ds)
+    assert task.mode == "segments"
+    covered = np.zeros(ds.observations.shape[0], bool)
+    for q in (task.pool, task.warmup):
+        for st, ln in ((q.a_start, q.a_len), (q.b_start, q.b_len)):
+            for a, n in zip(st, ln):
+                covered[a : a + n] = True
+    test_only = np.zeros_like(covered)
+    for st, ln in ((task.test.a_start, task.test.a_len), (task.test.b_start, task.test.b_len)):
+        for a, n in zip(st, ln):
+            test_only[a : a + n] = True
+    test_only &= ~covered
+    assert test_only.sum() > 0  # the case the test is about
+    np.testing.assert_allclose(task.normalizer.mean, ds.observations[covered].mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(task.normalizer.std, ds.observations[covered].std(0), rtol=1e-5)
+    # Corrupting the states only test pairs see must not move the statistics, nor the pairs.
+    obs = ds.observations.copy()
+    obs[test_only] += 1000.0
+    task2 = prepare_task(cfg, dataclasses.replace(ds, observations=obs))
+    np.testing.assert_array_equal(task2.test.a_start, task.test.a_start)
+    np.testing.assert_array_equal(task2.normalizer.mean, task.normalizer.mean)
+    np.testing.assert_array_equal(task2.normalizer.std, task.normalizer.std)
+
+
+def test_held_out_pairs_are_disjoint_from_pool_and_warmup(synth):
     task = prepare_task(CFG, synth)
+    both = QuerySet.concatenate([task.warmup, task.pool])
+    key = lambda q: {tuple(sorted(k)) for k in zip(q.a_start.tolist(), q.b_start.tolist())}
+    train, test = key(both), key(task.test)
+    assert len(train) == both.size and len(test) == task.test.size  # distinct within each set
+    assert train.isdisjoint(test)
+    # the paper's protocol: test pairs come from the same trajectories as the pool
+    assert set(task.test.a_traj) & (set(task.pool.a_traj) | set(task.pool.b_traj))
+
+
+def test_soar_held_out_pairs_default_sizes():
+    ds = _soar_like()  # 12 x 9 = 108 (success, failure) pairs
+    task = prepare_task(CFG.replace(pool_size=None, test_size=None, warmup=4), ds)
+    assert task.test.size == 108 // 5 and task.pool.size == 108 - 4 - 108 // 5
+    keys = lambda q: set(zip(np.minimum(q.a_traj, q.b_traj).tolist(), np.maximum(q.a_traj, q.b_traj).tolist()))
+    assert keys(task.test).isdisjoint(keys(QuerySet.concatenate([task.warmup, task.pool])))
+    with pytest.raises(QueryError, match="pool_size"):
+        prepare_task(CFG.replace(pool_size=100, test_size=None, warmup=4), ds)
+    with pytest.raises(QueryError, match="test_size=105"):
+        prepare_task(CFG.replace(pool_size=None, test_size=105, warmup=4), ds)
+
+
+def test_pool_test_disjoint_and_pairs_distinct(synth):
+    task = prepare_task(TRAJ, synth)
     pool_trajs = set(task.pool.a_traj) | set(task.pool.b_traj) | set(task.warmup.a_traj) | set(task.warmup.b_traj)
     test_trajs = set(task.test.a_traj) | set(task.test.b_traj)
     assert pool_trajs.isdisjoint(test_trajs)
@@ -85,6 +139,8 @@ def test_size_errors_name_the_field(synth):
         prepare_task(CFG.replace(pool_size=10**9), synth)
     with pytest.raises(QueryError, match="segment_length"):
         prepare_task(CFG.replace(segment_length=10_000), synth)
+    with pytest.raises(QueryError, match="test_size"):
+        prepare_task(TRAJ.replace(pool_size=None, test_size=10**4, warmup=0), _soar_like())
     with pytest.raises(QueryError, match="test_size"):
         prepare_task(CFG.replace(pool_size=None, test_size=10**4, warmup=0), _soar_like())
 

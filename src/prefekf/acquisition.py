@@ -1,8 +1,17 @@
 """Acquisition scores over a pool of queries, picked by name from :data:`ACQUISITIONS`.
 
 Every score takes ``(key, probs)`` with ``probs [P, M]`` = p_{θ_m}(τ_a ≻ τ_b) for each
-pool query and sampled model (model axis last) and returns ``[P]``; the next query is
-the arg-max among queries not yet asked (:func:`select`).
+pool query and sampled model (model axis last) and returns ``[P]``. A selection rule
+then picks the next query among those not yet asked (:data:`SELECTIONS`):
+
+- ``"argmax"`` (the paper): the best score (:func:`select`).
+- ``"power"``: a draw with probability ∝ score^γ (:func:`select_power`; PowerBALD, Kirsch
+  et al. 2023, "Stochastic Batch Acquisition"). Arg-max acquisition keeps asking the
+  pairs nearest the model's decision boundary; when the reward class cannot separate the
+  labels (SOAR's success/failure from 7-d proprioception: the best linear model on *all*
+  training pairs is right 74 % of the time), those pairs are mostly irreducibly
+  ambiguous and the posterior overfits them. Sampling ∝ score keeps the preference for
+  informative pairs but spreads the queries over the pool; γ → ∞ recovers arg-max.
 """
 
 from __future__ import annotations
@@ -14,7 +23,18 @@ import jax.numpy as jnp
 from jax import Array
 from jax.scipy.special import xlogy
 
-__all__ = ["infogain", "disagreement", "entropy", "random_scores", "ACQUISITIONS", "select", "binary_entropy"]
+__all__ = [
+    "infogain",
+    "disagreement",
+    "entropy",
+    "random_scores",
+    "ACQUISITIONS",
+    "select",
+    "select_power",
+    "SELECTIONS",
+    "make_selector",
+    "binary_entropy",
+]
 
 _LN2 = 0.6931471805599453
 
@@ -71,3 +91,34 @@ def select(scores: Array, asked: Array) -> tuple[Array, Array]:
     idx = jnp.argmax(masked)
     ok = ~asked[idx]
     return jnp.where(ok, idx, -1), masked[idx]
+
+
+def select_power(key: Array, scores: Array, asked: Array, power: float = 1.0) -> tuple[Array, Array]:
+    """Draw a query not yet asked with probability ∝ score^power (Gumbel-max on power·log s).
+
+    Queries with a non-positive or NaN score are never drawn unless no positive score is
+    left, in which case the draw is uniform over the unasked ones. Returns (index, score);
+    index −1 if every query has been asked.
+    """
+    ok = ~asked & ~jnp.isnan(scores)
+    positive = ok & (scores > 0)
+    logit = jnp.where(positive, power * jnp.log(jnp.where(positive, scores, 1.0)), -jnp.inf)
+    logit = jnp.where(jnp.any(positive), logit, jnp.where(ok, 0.0, -jnp.inf))
+    idx = jnp.argmax(logit + jax.random.gumbel(key, scores.shape, logit.dtype))
+    valid = ok[idx]
+    return jnp.where(valid, idx, -1), jnp.where(valid, scores[idx], -jnp.inf)
+
+
+#: Selection rules by name (see the module docstring).
+SELECTIONS = ("argmax", "power")
+
+
+def make_selector(rule: str = "argmax", power: float = 1.0) -> Callable[[Array, Array, Array], tuple[Array, Array]]:
+    """``choose(key, scores, asked) -> (index, score)`` for a rule in :data:`SELECTIONS`."""
+    if rule == "argmax":
+        return lambda key, scores, asked: select(scores, asked)
+    if rule == "power":
+        if not power > 0:
+            raise ValueError(f"selection_power must be > 0, got {power}")
+        return lambda key, scores, asked: select_power(key, scores, asked, power)
+    raise ValueError(f"selection must be one of {list(SELECTIONS)}, got {rule!r}")

@@ -53,6 +53,8 @@ def run(
     dataset: str = typer.Option("default", "--dataset", "-d", help="Built-in task name, a D4RL .hdf5 file, a Minari dataset dir or a SOAR task dir (detected)."),
     method: str = typer.Option("ekf", help="Posterior method: ekf, ensemble, dropout, laplace, llmcmc."),
     acquisition: str = typer.Option("infogain", help="infogain, disagreement, entropy or random."),
+    selection: str = typer.Option("argmax", help="Pick the next query: argmax (the paper) or power (a draw ∝ score^power)."),
+    selection_power: float = typer.Option(1.0, help="Exponent of --selection power."),
     budget: int = typer.Option(60, help="Labels to query after warm-up (B)."),
     num_samples: Optional[int] = typer.Option(None, help="Models per acquisition/prediction M (default: method's, 100; ensemble 5)."),
     subspace_dim: int = typer.Option(200, help="PreferenceEKF subspace dimension d."),
@@ -68,7 +70,8 @@ def run(
     oracle_beta: float = typer.Option(7.0, help="Synthetic annotator temperature β."),
     oracle_norm: str = typer.Option("zscore", help="Return normalisation before the annotator: zscore or minmax."),
     model_beta: Optional[float] = typer.Option(None, help="Model BT temperature (default 1/segment length)."),
-    test_fraction: float = typer.Option(0.2, help="Fraction of trajectories held out for test pairs."),
+    test_split: str = typer.Option("pairs", help="Hold out test pairs (the paper) or whole trajectories: pairs or trajectories."),
+    test_fraction: float = typer.Option(0.2, help="Fraction of trajectories held out (--test-split trajectories)."),
     option: list[str] = typer.Option([], "--option", "-o", help="Method option KEY=VALUE (e.g. n_linearize=3), repeatable."),
     same_compute: bool = typer.Option(False, "--same-compute", help="Baselines: gradient steps per update matched to the EKF update's cost on this machine."),
     out: Path = typer.Option(Path("runs/latest"), "--out", help="Run directory to write."),
@@ -85,7 +88,8 @@ def run(
             dataset=dataset, method=method, acquisition=acquisition, budget=budget, num_samples=num_samples,
             subspace_dim=subspace_dim, subspace=subspace, segment_length=segment_length, pool_size=pool_size,
             test_size=test_size, warmup=warmup, seed=seed, hidden=tuple(int(h) for h in hidden.split(",") if h.strip()),
-            activation=activation, oracle_beta=oracle_beta, oracle_norm=oracle_norm, model_beta=model_beta, test_fraction=test_fraction, method_options=_parse_options(option),
+            activation=activation, oracle_beta=oracle_beta, oracle_norm=oracle_norm, model_beta=model_beta, test_split=test_split, test_fraction=test_fraction, method_options=_parse_options(option),
+            selection=selection, selection_power=selection_power,
             same_compute=same_compute, dataset_seed=dataset_seed,
         )
     except _user_errors() as e:
@@ -255,7 +259,10 @@ def sweep(
     oracle_beta: Optional[float] = typer.Option(None, help="Synthetic annotator temperature β."),
     oracle_norm: Optional[str] = typer.Option(None, help="zscore or minmax."),
     model_beta: Optional[float] = typer.Option(None, help="Model BT temperature."),
-    test_fraction: Optional[float] = typer.Option(None, help="Fraction of trajectories held out for test pairs."),
+    test_split: Optional[str] = typer.Option(None, help="pairs (the paper) or trajectories."),
+    test_fraction: Optional[float] = typer.Option(None, help="Fraction of trajectories held out (--test-split trajectories)."),
+    selection: Optional[str] = typer.Option(None, help="argmax (the paper) or power."),
+    selection_power: Optional[float] = typer.Option(None, help="Exponent of --selection power."),
     option: Optional[list[str]] = typer.Option(None, "--option", "-o", help="Method option KEY=VALUE for every method that has it (e.g. update_steps=20)."),
     same_compute: Optional[bool] = typer.Option(None, "--same-compute/--no-same-compute", help="Baselines: gradient steps per update matched to the EKF update's cost on the machine running each run."),
     address: Optional[str] = typer.Option(None, help="Ray cluster address (default: start a local Ray instance)."),
@@ -283,7 +290,8 @@ def sweep(
             budget=budget, num_samples=num_samples, subspace_dim=subspace_dim, subspace=subspace,
             segment_length=segment_length, pool_size=pool_size, test_size=test_size, warmup=warmup,
             activation=activation, oracle_beta=oracle_beta, oracle_norm=oracle_norm, model_beta=model_beta,
-            test_fraction=test_fraction, same_compute=same_compute).items() if v is not None}
+            test_split=test_split, test_fraction=test_fraction, selection=selection, selection_power=selection_power,
+            same_compute=same_compute).items() if v is not None}
         if hidden is not None:
             base["hidden"] = [int(h) for h in hidden.split(",") if h.strip()]
         seed_list = sweeps.parse_seeds(_split_values(seeds)) if seeds else None

@@ -24,6 +24,9 @@ class RunConfig:
             ``.hdf5`` file, a Minari dataset directory or a SOAR task directory.
         method: posterior method name (``ekf``, ``ensemble``, ``dropout``, ``laplace``, ``llmcmc``).
         acquisition: ``infogain`` | ``disagreement`` | ``entropy`` | ``random``.
+        selection / selection_power: how the next query is picked from the scores:
+            ``argmax`` (the paper) or ``power`` (a draw ∝ score^selection_power; see
+            :mod:`prefekf.acquisition`). Ignored for ``random``.
         budget: number of labels queried after warm-up (B).
         num_samples: models per acquisition/prediction (M); ``None`` = the method's default
             (100, or 5 members for the ensemble).
@@ -33,7 +36,10 @@ class RunConfig:
             every distinct pair the data allow if fewer (an explicit value that is too large
             is an error).
         warmup: number of labelled warm-up pairs drawn from the pool before the loop.
-        test_fraction: fraction of trajectories held out for the test pairs.
+        test_split: how the test set is held out: ``pairs`` (default, the paper: test
+            pairs disjoint from the pool, from the same trajectories) or ``trajectories``
+            (test pairs only from held-out trajectories; see :mod:`prefekf.queries`).
+        test_fraction: fraction of trajectories held out (``test_split="trajectories"``).
         hidden / activation: reward MLP architecture.
         oracle_beta: temperature β of the synthetic BT annotator.
         oracle_norm: return normalisation before the annotator's logit: ``zscore`` (default)
@@ -57,6 +63,8 @@ class RunConfig:
     dataset: str = "default"
     method: str = "ekf"
     acquisition: str = "infogain"
+    selection: str = "argmax"
+    selection_power: float = 1.0
     budget: int = 60
     num_samples: int | None = None
     subspace_dim: int = 200
@@ -65,6 +73,7 @@ class RunConfig:
     pool_size: int | None = None
     test_size: int | None = None
     warmup: int = 8
+    test_split: str = "pairs"
     test_fraction: float = 0.2
     hidden: tuple[int, ...] = (64, 64)
     activation: str = "relu"
@@ -99,6 +108,9 @@ class RunConfig:
         from .acquisition import ACQUISITIONS
 
         need(self.acquisition in ACQUISITIONS, "acquisition", f"must be one of {sorted(ACQUISITIONS)}")
+        need(self.selection in ("argmax", "power"), "selection", "must be 'argmax' or 'power'")
+        need(self.selection_power > 0, "selection_power", "must be > 0")
+        need(self.test_split in ("pairs", "trajectories"), "test_split", "must be 'pairs' or 'trajectories'")
         need(self.subspace in ("svd", "random"), "subspace", "must be 'svd' or 'random'")
         need(self.oracle_norm in ("zscore", "minmax"), "oracle_norm", "must be 'zscore' or 'minmax'")
 

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .acquisition import ACQUISITIONS, select
+from .acquisition import ACQUISITIONS, make_selector, select
 from .config import ConfigError, RunConfig
 from .datasets import TrajectoryDataset, load_dataset
 from .metrics import evaluate, reliability
@@ -43,7 +43,9 @@ from .queries import (
     Normalizer,
     QueryError,
     QuerySet,
+    covered_rows,
     fit_normalizer,
+    fit_normalizer_rows,
     gather_segments,
     max_distinct_pairs,
     sample_segment_pairs,
@@ -133,43 +135,56 @@ def _resolve_size(requested: int | None, default: int, available: int, field: st
 
 
 def prepare_task(config: RunConfig, dataset: TrajectoryDataset | None = None) -> Task:
-    """Split, normalise, build pool/warm-up/test pairs and their labels (deterministic in seed)."""
+    """Hold out the test set, build pool/warm-up/test pairs and their labels, normalise
+    (deterministic in seed). ``config.test_split`` picks held-out pairs (the paper) or
+    held-out trajectories; see :mod:`prefekf.queries`."""
     ds = dataset if dataset is not None else load_dataset(config.dataset, seed=config.dataset_seed)
     rng = np.random.default_rng([config.seed, 0xD47A])
-    split = split_trajectories(ds, config.test_fraction, rng)
-    normalizer = fit_normalizer(ds, split.train_traj)
-    states = normalizer(ds.observations)
+    by_traj = config.test_split == "trajectories"
+    if by_traj:
+        split = split_trajectories(ds, config.test_fraction, rng)
+        train_traj, test_traj = split.train_traj, split.test_traj
+    else:
+        train_traj = test_traj = np.arange(ds.num_trajectories)
     where = ds.source or ds.name
 
+    def sizes(train_avail: int, test_avail: int | None, what: str) -> tuple[int, int]:
+        """(pool_size, test_size). Held-out trajectories give separate supplies; held-out
+        pairs share one (``test_avail=None``): the test set takes its default 3,000 or at
+        most a fifth of the pairs, the pool the rest."""
+        if test_avail is not None:
+            pool = _resolve_size(config.pool_size, DEFAULT_POOL_SIZE, train_avail - config.warmup, "pool_size", f"distinct {what} training pairs")
+            return pool, _resolve_size(config.test_size, DEFAULT_TEST_SIZE, test_avail, "test_size", f"distinct {what} test pairs")
+        test_cap = train_avail // 5 if config.test_size is None else train_avail - config.warmup - 1
+        test = _resolve_size(config.test_size, DEFAULT_TEST_SIZE, test_cap, "test_size", f"distinct {what} test pairs")
+        pool = _resolve_size(config.pool_size, DEFAULT_POOL_SIZE, train_avail - config.warmup - test, "pool_size",
+                             f"distinct {what} pairs left for the pool after {test} test pairs")
+        return pool, test
+
+    seen: set = set()
     if ds.success is not None:
         mode, max_len = "success_failure", int(ds.lengths.max())
-        n_s_tr = int(ds.success[split.train_traj].sum())
-        n_f_tr = split.train_traj.size - n_s_tr
-        n_s_te = int(ds.success[split.test_traj].sum())
-        n_f_te = split.test_traj.size - n_s_te
-        pool_avail = n_s_tr * n_f_tr - config.warmup
-        pool_size = _resolve_size(config.pool_size, DEFAULT_POOL_SIZE, pool_avail, "pool_size", "distinct (success, failure) training pairs")
-        test_size = _resolve_size(config.test_size, DEFAULT_TEST_SIZE, n_s_te * n_f_te, "test_size", "distinct (success, failure) test pairs")
-        seen: set = set()
-        both, both_y = sample_success_failure_pairs(ds, split.train_traj, pool_size + config.warmup, rng, field="pool_size", exclude=seen)
-        test, test_y = sample_success_failure_pairs(ds, split.test_traj, test_size, rng, field="test_size")
+        n_s_tr = int(ds.success[train_traj].sum())
+        n_s_te = int(ds.success[test_traj].sum())
+        pool_size, test_size = sizes(n_s_tr * (train_traj.size - n_s_tr), n_s_te * (test_traj.size - n_s_te) if by_traj else None,
+                                     "(success, failure)")
+        both, both_y = sample_success_failure_pairs(ds, train_traj, pool_size + config.warmup, rng, field="pool_size", exclude=seen)
+        test, test_y = sample_success_failure_pairs(ds, test_traj, test_size, rng, field="test_size", exclude=None if by_traj else seen)
         warm, warm_y = both.take(np.arange(config.warmup)), both_y[: config.warmup]
         pool, pool_y = both.take(np.arange(config.warmup, both.size)), both_y[config.warmup :]
         flips = 0.0
     else:
         mode, max_len = "segments", config.segment_length
-        tr_starts, tr_traj = valid_segment_starts(ds, split.train_traj, max_len)
-        te_starts, te_traj = valid_segment_starts(ds, split.test_traj, max_len)
+        tr_starts, tr_traj = valid_segment_starts(ds, train_traj, max_len)
+        te_starts, te_traj = valid_segment_starts(ds, test_traj, max_len) if by_traj else (tr_starts, tr_traj)
         if tr_starts.size < 2 or te_starts.size < 2:
             raise QueryError(
                 f"{where}: segment_length={max_len} leaves {tr_starts.size} training and {te_starts.size} test "
                 f"segment positions (longest trajectory has {int(ds.lengths.max())} steps); lower segment_length"
             )
-        pool_avail = max_distinct_pairs(tr_starts.size) - config.warmup
-        pool_size = _resolve_size(config.pool_size, DEFAULT_POOL_SIZE, pool_avail, "pool_size", "distinct training segment pairs")
-        test_size = _resolve_size(config.test_size, DEFAULT_TEST_SIZE, max_distinct_pairs(te_starts.size), "test_size", "distinct test segment pairs")
-        both = sample_segment_pairs(tr_starts, tr_traj, max_len, pool_size + config.warmup, rng, field="pool_size")
-        test = sample_segment_pairs(te_starts, te_traj, max_len, test_size, rng, field="test_size")
+        pool_size, test_size = sizes(max_distinct_pairs(tr_starts.size), max_distinct_pairs(te_starts.size) if by_traj else None, "segment")
+        both = sample_segment_pairs(tr_starts, tr_traj, max_len, pool_size + config.warmup, rng, field="pool_size", exclude=seen)
+        test = sample_segment_pairs(te_starts, te_traj, max_len, test_size, rng, field="test_size", exclude=None if by_traj else seen)
         warm = both.take(np.arange(config.warmup))
         pool = both.take(np.arange(config.warmup, both.size))
         ra, rb = segment_true_returns(ds, both)
@@ -182,7 +197,14 @@ def prepare_task(config: RunConfig, dataset: TrajectoryDataset | None = None) ->
 
     if config.budget > pool.size:
         raise QueryError(f"budget={config.budget} exceeds the pool of {pool.size} queries; lower budget or raise pool_size")
-    return Task(ds, mode, max_len, normalizer, states, pool, pool_y, warm, warm_y, test, test_y, flips, split.train_traj, split.test_traj)
+    if by_traj:
+        normalizer = fit_normalizer(ds, train_traj)
+    else:  # only states some training segment covers; a state only test pairs use stays out
+        normalizer = fit_normalizer_rows(ds.observations, covered_rows(ds.observations.shape[0], [warm, pool]))
+        train_traj = np.unique(np.concatenate([both.a_traj, both.b_traj]))
+        test_traj = np.unique(np.concatenate([test.a_traj, test.b_traj]))
+    states = normalizer(ds.observations)
+    return Task(ds, mode, max_len, normalizer, states, pool, pool_y, warm, warm_y, test, test_y, flips, train_traj, test_traj)
 
 
 def resolve_beta(config: RunConfig, max_len: int) -> float:
@@ -249,10 +271,13 @@ def run_loop(
         pool_fn = make_pair_prob_fn(model, build_pair_index(task.states, task.pool, traj_starts), beta=beta,
                                     model_chunk=config.model_chunk, state_chunk=config.state_chunk)
 
+        choose = make_selector(config.selection, config.selection_power)
+
         def acquire(key, state, asked):
             k_s, k_a = jax.random.split(key)
             probs = pool_fn(method.sample(k_s, state, m))
-            return select(score(k_a, probs), asked)
+            # fold_in: the arg-max rule's key stream is unchanged by the selection key
+            return choose(jax.random.fold_in(k_a, 1), score(k_a, probs), asked)
     else:
         def acquire(key, state, asked):
             del state

@@ -3,10 +3,17 @@
 A query is a pair of segments, each given by (start, length) into the dataset's
 concatenated state array. Segments never cross a trajectory boundary.
 
-Train/test separation is by *trajectory*: a random fraction of the trajectories is held
-out; pool and warm-up pairs use only training trajectories, test pairs only held-out
-ones, so the test set is disjoint from the pool, and the feature-normalisation statistics
-are computed from training-trajectory states alone (SPEC §8).
+Two ways to hold out the test set (``RunConfig.test_split``); in both the test pairs are
+disjoint from the pool and warm-up pairs, and the feature-normalisation statistics come
+from training states alone (SPEC §8):
+
+- ``"pairs"`` (default, the paper's protocol: "a held-out set of test queries"): pool,
+  warm-up and test pairs are drawn from the same trajectories as distinct pairs; the
+  statistics use only the states that some pool or warm-up segment covers.
+- ``"trajectories"`` (stricter): a random fraction of the trajectories is held out; pool
+  and warm-up pairs use only training trajectories, test pairs only held-out ones, and
+  the statistics use training-trajectory states. This measures generalisation to unseen
+  trajectories; on SOAR it leaves a small test set (e.g. 32 × 32 pairs for eggplant).
 
 Two query modes:
 
@@ -32,6 +39,8 @@ __all__ = [
     "SplitData",
     "split_trajectories",
     "fit_normalizer",
+    "fit_normalizer_rows",
+    "covered_rows",
     "valid_segment_starts",
     "sample_segment_pairs",
     "sample_success_failure_pairs",
@@ -123,7 +132,24 @@ def split_trajectories(dataset: TrajectoryDataset, test_fraction: float, rng: np
 def fit_normalizer(dataset: TrajectoryDataset, traj_idx: np.ndarray, eps: float = 1e-6) -> Normalizer:
     """Mean/std over the states of the given (training) trajectories only."""
     rows = np.concatenate([np.arange(s, s + n) for s, n in zip(dataset.starts[traj_idx], dataset.lengths[traj_idx])])
-    x = dataset.observations[rows].astype(np.float64)
+    return fit_normalizer_rows(dataset.observations, rows, eps)
+
+
+def covered_rows(num_states: int, sets: list["QuerySet"]) -> np.ndarray:
+    """Sorted global indices of the states that at least one segment of ``sets`` covers."""
+    diff = np.zeros(num_states + 1, np.int64)
+    for q in sets:
+        for st, ln in ((q.a_start, q.a_len), (q.b_start, q.b_len)):
+            np.add.at(diff, st, 1)
+            np.add.at(diff, st + ln, -1)
+    return np.flatnonzero(np.cumsum(diff[:-1]) > 0)
+
+
+def fit_normalizer_rows(observations: np.ndarray, rows: np.ndarray, eps: float = 1e-6) -> Normalizer:
+    """Mean/std over ``observations[rows]`` (the training states)."""
+    if rows.size == 0:
+        raise QueryError("no training states to fit the feature normalisation on")
+    x = observations[rows].astype(np.float64)
     mean = x.mean(axis=0)
     std = x.std(axis=0)
     std = np.where(std < eps, 1.0, std)  # constant features: centre only
