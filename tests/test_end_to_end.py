@@ -70,6 +70,11 @@ def test_cli_run_writes_run_directory_and_loads_back(tmp_path):
     assert prefekf.log_likelihood(p, task.test_y) == pytest.approx(m["rows"][-1]["test_loglik"], abs=1e-5)
     r = run.sample_rewards(jax.random.PRNGKey(1), task.dataset.observations[:7], 3)
     assert r.shape == (3, 7) and np.all(np.isfinite(r))
+    assert run.config.test_split == "pairs"
+    # a run directory written before test_split existed held out trajectories; loading says so
+    cfg.pop("test_split")
+    (out / "config.json").write_text(json.dumps(cfg))
+    assert prefekf.load_run(out).config.test_split == "trajectories"
 
 
 @pytest.mark.parametrize(
@@ -119,13 +124,26 @@ def test_cli_datasets_lists_builtin():
         assert name in res.output
 
 
+SOAR_TASKS = {  # (folder, selection rule, bound on the final test log-likelihood; chance is −0.693)
+    "drawer": ("scene_05_drawer/close_the_drawer", "argmax", -0.6),
+    # Arg-max InfoGain on eggplant averages −0.61 over 5 seeds at the paper's sizes and B = 60
+    # but is seed-dependent at these cut sizes (benchmarks/soar_active_bias.py); power
+    # selection is above chance on every seed measured.
+    "eggplant": ("scene_02_eggplant_wooden_bowl/put_the_purple_eggplant_in_the_brown_bowl", "power", -0.65),
+}
+
+
 @pytest.mark.skipif(not SOAR.is_dir(), reason="../shared/data/soar not present")
-def test_soar_run_beats_chance(tmp_path):
-    task_dir = SOAR / "scene_05_drawer" / "close_the_drawer"
-    cfg = prefekf.RunConfig(dataset=str(task_dir), budget=20, num_samples=16, subspace_dim=50, test_size=1000)
+@pytest.mark.parametrize("name", sorted(SOAR_TASKS))
+def test_soar_run_beats_chance(name):
+    # Active EKF with the paper's held-out test pairs; sizes cut for test time.
+    rel, selection, bound = SOAR_TASKS[name]
+    cfg = prefekf.RunConfig(dataset=str(SOAR / rel), budget=20, num_samples=16, subspace_dim=50, test_size=1000,
+                            selection=selection)
     res = prefekf.run(cfg)
     assert res.summary["task"]["mode"] == "success_failure"
-    assert res.final["test_loglik"] > -0.6
+    assert res.summary["task"]["test_split"] == "pairs"
+    assert res.final["test_loglik"] > bound
 
 
 BASELINE_FAST = {  # paper settings except the per-update steps and NUTS lengths, cut for CI time

@@ -197,6 +197,19 @@ def test_pool_probabilities_match_brute_force():
     np.testing.assert_allclose(got, want, rtol=2e-5, atol=2e-6)
 
 
+def test_joint_pool_and_test_index_equals_separate_indexes(synth):
+    """The loop scores pool and test pairs in one pass over a shared state index; each
+    part must equal its own index's probabilities (held-out pairs overlap in states)."""
+    task = prepare_task(CFG.replace(pool_size=400, test_size=150), synth)
+    model = RewardMLP(obs_dim=synth.obs_dim, hidden=(8, 8))
+    thetas = jax.vmap(model.init)(jax.random.split(jax.random.PRNGKey(2), 5))
+    fn = lambda qs: np.asarray(jax.jit(make_pair_prob_fn(model, build_pair_index(task.states, qs, synth.starts), beta=0.1,
+                                                         model_chunk=5, state_chunk=128))(thetas))
+    joint = fn(QuerySet.concatenate([task.pool, task.test]))
+    np.testing.assert_allclose(joint[: task.pool.size], fn(task.pool), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(joint[task.pool.size :], fn(task.test), rtol=1e-5, atol=1e-6)
+
+
 def test_touched_states_compaction():
     qs = QuerySet(np.array([2, 10]), np.array([3, 2]), np.array([3, 20]), np.array([4, 1]), np.zeros(2, int), np.zeros(2, int))
     rows, reset, remap = touched_states(30, [qs], np.array([0, 4, 15]))

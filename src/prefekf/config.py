@@ -8,11 +8,23 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["RunConfig", "ConfigError"]
+__all__ = ["RunConfig", "ConfigError", "RUN_DIR_LEGACY_DEFAULTS", "with_legacy_defaults"]
 
 
 class ConfigError(ValueError):
     """An invalid setting; the message names the field and the value."""
+
+
+#: Settings a run directory's config.json may lack because it was written before the
+#: setting existed, with the value such a run actually used (test pairs then came only
+#: from held-out trajectories). Fields added later with the old behaviour as default need
+#: no entry.
+RUN_DIR_LEGACY_DEFAULTS: dict[str, Any] = {"test_split": "trajectories"}
+
+
+def with_legacy_defaults(recorded: dict[str, Any]) -> dict[str, Any]:
+    """A recorded config.json dict with :data:`RUN_DIR_LEGACY_DEFAULTS` filled in."""
+    return {**RUN_DIR_LEGACY_DEFAULTS, **recorded}
 
 
 @dataclass(frozen=True)

@@ -91,8 +91,9 @@ class Task:
     test: QuerySet
     test_y: np.ndarray
     flip_rate: float          # label flips vs ground truth on the test set
-    train_traj: np.ndarray
-    test_traj: np.ndarray
+    train_traj: np.ndarray    # trajectories of the pool/warm-up pairs
+    test_traj: np.ndarray     # trajectories of the test pairs (the same ones with held-out pairs)
+    test_split: str = "pairs"
 
     def pairs(self, qs: QuerySet, y: np.ndarray) -> LabelledPairs:
         xa, ma = gather_segments(self.states, qs.a_start, qs.a_len, self.max_len)
@@ -111,6 +112,7 @@ class Task:
     def summary(self) -> dict[str, Any]:
         return {
             "mode": self.mode,
+            "test_split": self.test_split,
             "segment_length": self.max_len,
             "pool_size": self.pool.size,
             "test_size": self.test.size,
@@ -204,7 +206,8 @@ def prepare_task(config: RunConfig, dataset: TrajectoryDataset | None = None) ->
         train_traj = np.unique(np.concatenate([both.a_traj, both.b_traj]))
         test_traj = np.unique(np.concatenate([test.a_traj, test.b_traj]))
     states = normalizer(ds.observations)
-    return Task(ds, mode, max_len, normalizer, states, pool, pool_y, warm, warm_y, test, test_y, flips, train_traj, test_traj)
+    return Task(ds, mode, max_len, normalizer, states, pool, pool_y, warm, warm_y, test, test_y, flips, train_traj, test_traj,
+                config.test_split)
 
 
 def resolve_beta(config: RunConfig, max_len: int) -> float:
@@ -267,17 +270,21 @@ def run_loop(
     traj_starts = task.dataset.starts
     test_fn = make_pair_prob_fn(model, build_pair_index(task.states, task.test, traj_starts), beta=beta,
                                 model_chunk=config.model_chunk, state_chunk=config.state_chunk)
+    choose = make_selector(config.selection, config.selection_power)
+    n_pool = task.pool.size
     if active:
-        pool_fn = make_pair_prob_fn(model, build_pair_index(task.states, task.pool, traj_starts), beta=beta,
-                                    model_chunk=config.model_chunk, state_chunk=config.state_chunk)
+        # Pool and test pairs share one index: with held-out pairs they cover nearly the
+        # same states, so one pass of the M sampled models scores the pool for the next
+        # query and gives the current belief's test predictive (≈ 45 % less work than two).
+        joint_fn = make_pair_prob_fn(model, build_pair_index(task.states, QuerySet.concatenate([task.pool, task.test]), traj_starts),
+                                     beta=beta, model_chunk=config.model_chunk, state_chunk=config.state_chunk)
 
-        choose = make_selector(config.selection, config.selection_power)
-
-        def acquire(key, state, asked):
+        def acquire_eval(key, state, asked):
             k_s, k_a = jax.random.split(key)
-            probs = pool_fn(method.sample(k_s, state, m))
+            probs = joint_fn(method.sample(k_s, state, m))  # [P + T, M]
             # fold_in: the arg-max rule's key stream is unchanged by the selection key
-            return choose(jax.random.fold_in(k_a, 1), score(k_a, probs), asked)
+            idx, sc = choose(jax.random.fold_in(k_a, 1), score(k_a, probs[:n_pool]), asked)
+            return idx, sc, jnp.mean(probs[n_pool:], axis=-1)
     else:
         def acquire(key, state, asked):
             del state
@@ -296,20 +303,23 @@ def run_loop(
 
     init_c = aot("init", lambda k, w: method.init(k, w, capacity), k_init, warm)
     state, init_s = _timed(init_c, k_init, warm)
-    asked = jnp.zeros((task.pool.size,), bool)
+    asked = jnp.zeros((n_pool,), bool)
     update_c = aot("update", method.update, k_init, state, one)
     eval_c = aot("evaluate", evaluate_fn, k_init, state)
-    acquire_c = aot("acquire", acquire, k_init, state, asked)
+    if active:
+        acquire_eval_c = aot("acquire", acquire_eval, k_init, state, asked)
+    else:
+        acquire_c = aot("acquire", acquire, k_init, state, asked)
 
     rows: list[dict[str, Any]] = []
     asked_list: list[int] = []
     info_keys: list[str] = []
 
-    def record(step, update_s, acquire_s, q_idx, q_label, q_score, info, k_eval):
-        p, eval_s = _timed(eval_c, k_eval, state)
+    def record(step, update_s, acquire_s, q_idx, q_label, q_score, info, p, eval_s):
+        t0 = time.perf_counter()
         p = np.asarray(p, np.float64)
         row = {"step": step, "num_labels": task.warmup.size + step, **evaluate(p, task.test_y),
-               "update_s": update_s, "acquire_s": acquire_s, "eval_s": eval_s,
+               "update_s": update_s, "acquire_s": acquire_s, "eval_s": eval_s + time.perf_counter() - t0,
                "query_index": q_idx, "query_label": q_label, "query_score": q_score}
         for k in info_keys:
             row[f"info_{k}"] = float(np.asarray(getattr(info, k))) if info is not None else float("nan")
@@ -318,23 +328,37 @@ def run_loop(
             on_step(row)
         return p
 
+    def predict_and_next(t, state, asked):
+        """Test predictive of ``state`` and, while labels remain, the next query with the
+        time of its pass: ``(p, eval_s, next)``."""
+        k_eval, k_acq = keys[t, 0], keys[t, 1]
+        if active and t < config.budget:
+            (idx, sc, p), acquire_s = _timed(acquire_eval_c, k_acq, state, asked)
+            return p, 0.0, (int(idx), float(sc), acquire_s)
+        p, eval_s = _timed(eval_c, k_eval, state)
+        return p, eval_s, None
+
     # Info fields are known from the compiled update's output structure.
     out_shape = jax.eval_shape(method.update, k_init, state, one)[1]
     info_keys = [k for k in getattr(out_shape, "_fields", ()) if np.ndim(getattr(out_shape, k)) == 0]
     keys = jax.random.split(k_loop, 3 * (config.budget + 1)).reshape(config.budget + 1, 3, -1)
-    p = record(0, 0.0, 0.0, -1, float("nan"), float("nan"), None, keys[0, 0])
+    p, eval_s, nxt = predict_and_next(0, state, asked)
+    p = record(0, 0.0, 0.0, -1, float("nan"), float("nan"), None, p, eval_s)
     for t in range(1, config.budget + 1):
-        k_eval, k_acq, k_up = keys[t]
-        (idx, sc), acquire_s = _timed(acquire_c, k_acq, state, asked)
-        idx = int(idx)
+        if active:
+            idx, sc, acquire_s = nxt
+        else:
+            (idx, sc), acquire_s = _timed(acquire_c, keys[t, 1], state, asked)
+            idx, sc = int(idx), float(sc)
         if idx < 0:
             raise QueryError("the pool is exhausted: every query has been asked")
         asked = asked.at[idx].set(True)
         asked_list.append(idx)
         y = float(task.pool_y[idx])
         pair = task.pool_pair(idx)
-        (state, info), update_s = _timed(update_c, k_up, state, pair)
-        p = record(t, update_s, acquire_s, idx, y, float(sc), info, k_eval)
+        (state, info), update_s = _timed(update_c, keys[t, 2], state, pair)
+        p, eval_s, nxt = predict_and_next(t, state, asked)
+        p = record(t, update_s, acquire_s, idx, y, sc, info, p, eval_s)
 
     summary = {
         "init_s": init_s,

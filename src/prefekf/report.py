@@ -31,6 +31,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
+from .config import with_legacy_defaults
 from .stats import bootstrap_ci, normalized_auc, one_sided_bootstrap_test
 
 __all__ = ["make_report", "load_results", "RunRecord"]
@@ -104,7 +105,7 @@ def load_results(results_dir: str | os.PathLike) -> list[RunRecord]:
     runs: list[RunRecord] = []
     for d in iter_run_dirs(results_dir):
         try:
-            cfg = json.loads((d / "config.json").read_text())
+            cfg = with_legacy_defaults(json.loads((d / "config.json").read_text()))
             rows = json.loads((d / "metrics.json").read_text())["rows"]
             summary = json.loads((d / "summary.json").read_text())
         except (OSError, json.JSONDecodeError, KeyError) as e:

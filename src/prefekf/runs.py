@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .config import RunConfig
+from .config import RunConfig, with_legacy_defaults
 from .datasets import load_dataset
 from .loop import METRIC_COLUMNS, LoopResult, Task, build_method, prepare_task, run_loop
 from .models import LabelledPairs, RewardMLP
@@ -231,7 +231,7 @@ def load_run(run_dir: str | os.PathLike) -> LoadedRun:
     try:
         cfg_d = json.loads((p / "config.json").read_text())
         cfg_d.pop("resolved", None)
-        config = RunConfig.from_dict(cfg_d)
+        config = RunConfig.from_dict(with_legacy_defaults(cfg_d))
         rows = json.loads((p / "metrics.json").read_text())["rows"]
         summary = json.loads((p / "summary.json").read_text())
     except (json.JSONDecodeError, KeyError, TypeError) as e:
