@@ -8,10 +8,11 @@ then picks the next query among those not yet asked (:data:`SELECTIONS`):
 - ``"power"``: a draw with probability ∝ score^γ (:func:`select_power`; PowerBALD, Kirsch
   et al. 2023, "Stochastic Batch Acquisition"). Arg-max acquisition keeps asking the
   pairs nearest the model's decision boundary; when the reward class cannot separate the
-  labels (SOAR's success/failure from 7-d proprioception: the best linear model on *all*
-  training pairs is right 74 % of the time), those pairs are mostly irreducibly
-  ambiguous and the posterior overfits them. Sampling ∝ score keeps the preference for
-  informative pairs but spreads the queries over the pool; γ → ∞ recovers arg-max.
+  labels (SOAR eggplant's success/failure from 7-d proprioception: a linear reward fit
+  to *all* training pairs is right 74 % of the time), many of those pairs are ones even
+  that model gets wrong (38 % of the asked pairs against 25 % of the pool; BENCHMARKS.md)
+  and the posterior fits them. Sampling ∝ score keeps the preference for informative
+  pairs but spreads the queries over the pool; γ → ∞ recovers arg-max.
 """
 
 from __future__ import annotations
