@@ -45,10 +45,6 @@ RULES = ("argmax", "power", "random")
 SPLITS = ("pairs", "trajectories")
 
 
-def _log_sigmoid(x):
-    return -np.logaddexp(0.0, -x)
-
-
 def _mean_features(task, qs) -> np.ndarray:
     """Trajectory-mean normalised state of slot a minus slot b: ``[n, D]``."""
     s = task.states

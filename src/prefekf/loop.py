@@ -270,9 +270,9 @@ def run_loop(
     traj_starts = task.dataset.starts
     test_fn = make_pair_prob_fn(model, build_pair_index(task.states, task.test, traj_starts), beta=beta,
                                 model_chunk=config.model_chunk, state_chunk=config.state_chunk)
-    choose = make_selector(config.selection, config.selection_power)
     n_pool = task.pool.size
     if active:
+        choose = make_selector(config.selection, config.selection_power)
         # Pool and test pairs share one index: with held-out pairs they cover nearly the
         # same states, so one pass of the M sampled models scores the pool for the next
         # query and gives the current belief's test predictive (≈ 45 % less work than two).

@@ -266,13 +266,7 @@ def touched_states(num_states: int, sets: list[QuerySet], traj_starts: np.ndarra
     → compact index (−1 if untouched). Segments are contiguous, so a segment starting at
     global ``s`` occupies compact ``remap[s] … remap[s] + len − 1``.
     """
-    diff = np.zeros(num_states + 1, np.int64)
-    for q in sets:
-        for st, ln in ((q.a_start, q.a_len), (q.b_start, q.b_len)):
-            np.add.at(diff, st, 1)
-            np.add.at(diff, st + ln, -1)
-    touched = np.cumsum(diff[:-1]) > 0
-    rows = np.flatnonzero(touched)
+    rows = covered_rows(num_states, sets)
     remap = np.full(num_states, -1, np.int64)
     remap[rows] = np.arange(rows.size)
     is_traj_start = np.zeros(num_states, bool)
