@@ -1,20 +1,14 @@
-"""End to end: the synthetic task learns; the CLI writes a complete run directory; bad
-input fails with a one-line message; a run directory loads back."""
+"""End to end: PreferenceEKF and every baseline learn on the synthetic task, active beats
+random, the SOAR tasks end above chance, same-compute mode records its step count."""
 
 import json
-from pathlib import Path
 
-import jax
 import numpy as np
 import pytest
-from typer.testing import CliRunner
-
 import prefekf
-from prefekf.cli import app
+from conftest import SOAR_TASKS as SOAR_DIRS, needs_soar
+from prefekf import build_method, prepare_task, run_loop
 from prefekf.datasets import make_synthetic
-from prefekf.loop import build_method, prepare_task, run_loop
-
-SOAR = Path(__file__).resolve().parents[2] / "shared" / "data" / "soar"
 
 
 @pytest.mark.slow
@@ -38,107 +32,21 @@ def test_active_ekf_beats_warmup_and_random_on_synthetic():
     assert np.mean(auc["infogain"]) > np.mean(auc["random"])
 
 
-def _cli(args):
-    return CliRunner().invoke(app, args, catch_exceptions=False)
-
-
-SMALL = ["--dataset", "synthetic", "--segment-length", "10", "--pool-size", "500", "--test-size", "200",
-         "--budget", "5", "--num-samples", "8", "--subspace-dim", "20", "--quiet"]
-
-
-def test_cli_run_writes_run_directory_and_loads_back(tmp_path):
-    out = tmp_path / "run"
-    res = _cli(["run", *SMALL, "--out", str(out)])
-    assert res.exit_code == 0, res.output
-    for name in ("config.json", "metrics.json", "metrics.csv", "summary.json", "posterior.npz", "metrics.png"):
-        assert (out / name).is_file(), name
-    cfg = json.loads((out / "config.json").read_text())
-    assert cfg["budget"] == 5 and cfg["resolved"]["pool_size"] == 500 and cfg["method"] == "ekf"
-    m = json.loads((out / "metrics.json").read_text())
-    assert [r["step"] for r in m["rows"]] == list(range(6))
-    for col in ("step", "test_loglik", "test_acc", "ece", "brier", "update_s", "acquire_s"):
-        assert col in m["columns"] and col in (out / "metrics.csv").read_text().splitlines()[0].split(",")
-    assert not list(tmp_path.glob(".run.partial-*"))  # atomic write leaves nothing behind
-    # the saved posterior reproduces the run's final test predictions
-    run = prefekf.load_run(out)
-    task = prepare_task(run.config)
-    from prefekf.predictive import build_pair_index, make_pair_prob_fn
-
-    f = make_pair_prob_fn(run.model, build_pair_index(task.states, task.test, task.dataset.starts), beta=0.1)
-    key = jax.random.split(jax.random.split(jax.random.PRNGKey(0))[1], 3 * 6).reshape(6, 3, -1)[5, 0]
-    p = np.asarray(f(run.method.sample(key, run.state, run.method.num_samples))).mean(-1)
-    assert prefekf.log_likelihood(p, task.test_y) == pytest.approx(m["rows"][-1]["test_loglik"], abs=1e-5)
-    r = run.sample_rewards(jax.random.PRNGKey(1), task.dataset.observations[:7], 3)
-    assert r.shape == (3, 7) and np.all(np.isfinite(r))
-    assert run.config.test_split == "pairs"
-    # a run directory written before test_split existed held out trajectories; loading says so
-    cfg.pop("test_split")
-    (out / "config.json").write_text(json.dumps(cfg))
-    assert prefekf.load_run(out).config.test_split == "trajectories"
-
-
-@pytest.mark.parametrize(
-    "args, needle",
-    [
-        (["--dataset", "/nonexistent/file.hdf5"], "/nonexistent/file.hdf5"),
-        (["--dataset", "no-such-task"], "no-such-task"),
-        (["--budget", "100000"], "budget"),
-        (["--pool-size", "100000000"], "pool_size"),
-        (["--acquisition", "bogus"], "acquisition"),
-        (["--method", "bogus"], "bogus"),
-        (["--segment-length", "5000"], "segment_length"),
-    ],
-)
-def test_cli_bad_input_one_line_error(tmp_path, args, needle):
-    base = [a for a in SMALL]
-    for flag in args[::2]:
-        if flag in base:
-            i = base.index(flag)
-            del base[i : i + 2]
-    res = _cli(["run", *base, *args, "--out", str(tmp_path / "r")])
-    assert res.exit_code != 0
-    text = res.output.strip()
-    assert needle in text and "Traceback" not in text, text
-    assert not (tmp_path / "r").exists()
-
-
-def test_cli_bad_hdf5_names_file_and_field(tmp_path):
-    import h5py
-
-    path = tmp_path / "broken.hdf5"
-    with h5py.File(path, "w") as f:
-        f["observations"] = np.zeros((10, 3), np.float32)
-        f["actions"] = np.zeros((10, 2), np.float32)
-        f["rewards"] = np.zeros(9, np.float32)
-        f["terminals"] = np.zeros(10, bool)
-        f["timeouts"] = np.zeros(10, bool)
-    res = _cli(["run", "--dataset", str(path), "--quiet", "--out", str(tmp_path / "r")])
-    assert res.exit_code != 0
-    assert "broken.hdf5" in res.output and "rewards" in res.output
-
-
-def test_cli_datasets_lists_builtin():
-    res = _cli(["datasets"])
-    assert res.exit_code == 0
-    for name in ("halfcheetah-mixed", "hopper-mixed", "walker2d-mixed", "synthetic"):
-        assert name in res.output
-
-
-SOAR_TASKS = {  # (folder, selection rule, bound on the final test log-likelihood; chance is −0.693)
-    "drawer": ("scene_05_drawer/close_the_drawer", "argmax", -0.6),
+SOAR_TASKS = {  # (selection rule, bound on the final test log-likelihood; chance is −0.693)
+    "drawer": ("argmax", -0.6),
     # Arg-max InfoGain on eggplant averages −0.61 over 5 seeds at the paper's sizes and B = 60
     # but is seed-dependent at these cut sizes (benchmarks/soar_active_bias.py); power
     # selection is above chance on every seed measured.
-    "eggplant": ("scene_02_eggplant_wooden_bowl/put_the_purple_eggplant_in_the_brown_bowl", "power", -0.65),
+    "eggplant": ("power", -0.65),
 }
 
 
-@pytest.mark.skipif(not SOAR.is_dir(), reason="../shared/data/soar not present")
+@needs_soar
 @pytest.mark.parametrize("name", sorted(SOAR_TASKS))
 def test_soar_run_beats_chance(name):
     # Active EKF with the paper's held-out test pairs; sizes cut for test time.
-    rel, selection, bound = SOAR_TASKS[name]
-    cfg = prefekf.RunConfig(dataset=str(SOAR / rel), budget=20, num_samples=16, subspace_dim=50, test_size=1000,
+    selection, bound = SOAR_TASKS[name]
+    cfg = prefekf.RunConfig(dataset=str(SOAR_DIRS[name]), budget=20, num_samples=16, subspace_dim=50, test_size=1000,
                             selection=selection)
     res = prefekf.run(cfg)
     assert res.summary["task"]["mode"] == "success_failure"
@@ -190,9 +98,10 @@ def test_baselines_run_through_the_public_api_with_other_acquisitions(name, acq)
 
 def test_same_compute_sets_and_records_update_steps(tmp_path):
     out = tmp_path / "sc"
-    res = _cli(["run", *SMALL, "--method", "ensemble", "--same-compute", "--out", str(out)])
-    assert res.exit_code == 0, res.output
-    cfg = json.loads((out / "config.json").read_text())
-    sc = json.loads((out / "summary.json").read_text())["same_compute"]
-    assert cfg["same_compute"] is True and cfg["method_options"]["update_steps"] == sc["update_steps"] >= 1
+    cfg = prefekf.RunConfig(dataset="synthetic", method="ensemble", same_compute=True, budget=2, segment_length=10,
+                            pool_size=300, test_size=100)
+    res = prefekf.run(cfg, out)
+    recorded = json.loads((out / "config.json").read_text())
+    sc = res.summary["same_compute"]
+    assert recorded["method"]["same_compute"] is True and recorded["method"]["options"]["update_steps"] == sc["update_steps"] >= 1
     assert sc["ekf_update_s"] > 0 and sc["step_s"] > 0

@@ -8,21 +8,22 @@ Quick start::
 """
 
 from .acquisition import ACQUISITIONS, disagreement, entropy, infogain, random_scores, select
-from .config import ConfigError, RunConfig
+from .config import AcquisitionConfig, ConfigError, MethodConfig, ModelConfig, RunConfig, RuntimeConfig, TaskConfig
 from .datasets import DatasetError, TrajectoryDataset, list_builtin, load_dataset
-from .loop import Task, build_method, prepare_task, run_loop
+from .experiments import LoadedRun, Result, RunDirError, load_run, run, write_run
+from .loop import Steps, build_method, compile_steps, make_steps, run_loop
 from .metrics import accuracy, brier, ece, evaluate, log_likelihood, reliability
 from .models import LabelledPairs, RewardMLP
 from .posteriors import METHODS, PosteriorMethod, make_method
 from .queries import QueryError
-from .runs import LoadedRun, Result, load_run, run, write_run
+from .task import Task, prepare_task
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "ACQUISITIONS", "ConfigError", "DatasetError", "LabelledPairs", "LoadedRun", "METHODS", "PosteriorMethod",
-    "QueryError", "Result", "RewardMLP", "RunConfig", "Task", "TrajectoryDataset", "accuracy", "brier",
-    "build_method", "disagreement", "ece", "entropy", "evaluate", "infogain", "list_builtin", "load_dataset",
-    "load_run", "log_likelihood", "make_method", "prepare_task", "random_scores", "reliability", "run",
-    "run_loop", "select", "write_run",
+    "ACQUISITIONS", "AcquisitionConfig", "ConfigError", "DatasetError", "LabelledPairs", "LoadedRun", "METHODS", "MethodConfig",
+    "ModelConfig", "PosteriorMethod", "QueryError", "Result", "RewardMLP", "RunConfig", "RunDirError", "RuntimeConfig", "Steps",
+    "Task", "TaskConfig", "TrajectoryDataset", "accuracy", "brier", "build_method", "compile_steps", "disagreement", "ece",
+    "entropy", "evaluate", "infogain", "list_builtin", "load_dataset", "load_run", "log_likelihood", "make_method",
+    "make_steps", "prepare_task", "random_scores", "reliability", "run", "run_loop", "select", "write_run",
 ]

@@ -1,146 +1,322 @@
-"""The run configuration: one frozen dataclass holding every setting of a run, with the
-paper's defaults (SPEC §1–§5). Method-specific knobs go in ``method_options`` and are
-passed to the method's own frozen config (see :mod:`prefekf.posteriors`)."""
+"""The run configuration: nested, frozen, validated, with the paper's defaults.
+
+A :class:`RunConfig` has five sections and two top-level settings::
+
+    task         the data and the queries: dataset, split, pool/test sizes, warm-up, oracle
+    model        the reward MLP: hidden widths, activation, BT temperature β
+    method       the posterior method: name, M, its own options (its frozen config's fields)
+    acquisition  how queries are chosen: score function, selection rule
+    runtime      memory/speed knobs that do not change results
+    budget, seed
+
+Every value is checked where it enters, against the registry that defines it (methods,
+acquisitions, selection rules, activations, splits, oracle normalisations): see
+:mod:`prefekf._fields`. Method options are validated by building the method's own config
+(:data:`prefekf.posteriors.METHODS`).
+
+**Flat names.** Every leaf setting also has a unique flat name (``dataset``, ``budget``,
+``num_samples``, ``method`` = ``method.name``, ``acquisition`` = ``acquisition.name``,
+``model_beta`` = ``model.beta``, ``method_options`` = ``method.options``, and the EKF's
+``subspace_dim`` / ``subspace`` = ``method.options.subspace_dim`` / ``.subspace``). So
+``RunConfig(dataset="synthetic", budget=30)`` works, sweep grids take flat or dotted keys
+(``num_samples``, ``task.pool_size``, ``method_options.update_steps``), and the CLI flags
+are generated from these names (``--pool-size``). :data:`FLAT_NAMES` lists them.
+"""
 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Mapping
 
-__all__ = ["RunConfig", "ConfigError", "RUN_DIR_LEGACY_DEFAULTS", "with_legacy_defaults"]
+from ._fields import ConfigError, build, check, setting, to_dict
 
-
-class ConfigError(ValueError):
-    """An invalid setting; the message names the field and the value."""
-
-
-#: Settings a run directory's config.json may lack because it was written before the
-#: setting existed, with the value such a run actually used (test pairs then came only
-#: from held-out trajectories). Fields added later with the old behaviour as default need
-#: no entry.
-RUN_DIR_LEGACY_DEFAULTS: dict[str, Any] = {"test_split": "trajectories"}
+__all__ = [
+    "ConfigError", "RunConfig", "TaskConfig", "ModelConfig", "MethodConfig", "AcquisitionConfig", "RuntimeConfig",
+    "FLAT_NAMES", "SECTIONS", "resolve_flat", "config_from_dict",
+]
 
 
-def with_legacy_defaults(recorded: dict[str, Any]) -> dict[str, Any]:
-    """A recorded config.json dict with :data:`RUN_DIR_LEGACY_DEFAULTS` filled in."""
-    return {**RUN_DIR_LEGACY_DEFAULTS, **recorded}
+def _methods():
+    from .posteriors import METHODS
+
+    return sorted(METHODS)
+
+
+def _acquisitions():
+    from .acquisition import ACQUISITIONS
+
+    return sorted(ACQUISITIONS)
+
+
+def _selections():
+    from .acquisition import SELECTIONS
+
+    return SELECTIONS
+
+
+def _activations():
+    from .models import ACTIVATIONS
+
+    return sorted(ACTIVATIONS)
+
+
+def _splits():
+    from .queries import TEST_SPLITS
+
+    return TEST_SPLITS
+
+
+def _oracle_norms():
+    from .oracles import ORACLE_NORMS
+
+    return ORACLE_NORMS
 
 
 @dataclass(frozen=True)
-class RunConfig:
-    """Everything a run needs. ``None`` means "the paper default, capped by the data".
+class TaskConfig:
+    """The data and the queries (paper §5.1: segment pairs of length 50, a 150K-pair pool,
+    3,000 held-out test pairs, 8 warm-up pairs, a BT annotator with β = 7)."""
 
-    Attributes:
-        dataset: built-in task name (``"default"`` = the default built-in task), a D4RL
-            ``.hdf5`` file, a Minari dataset directory or a SOAR task directory.
-        method: posterior method name (``ekf``, ``ensemble``, ``dropout``, ``laplace``, ``llmcmc``).
-        acquisition: ``infogain`` | ``disagreement`` | ``entropy`` | ``random``.
-        selection / selection_power: how the next query is picked from the scores:
-            ``argmax`` (the paper) or ``power`` (a draw ∝ score^selection_power; see
-            :mod:`prefekf.acquisition`). Ignored for ``random``.
-        budget: number of labels queried after warm-up (B).
-        num_samples: models per acquisition/prediction (M); ``None`` = the method's default
-            (100, or 5 members for the ensemble).
-        subspace_dim / subspace: PreferenceEKF subspace dimension d and construction.
-        segment_length: L (ignored for SOAR, which uses whole trajectories).
-        pool_size / test_size: number of pool / test pairs; ``None`` = 150,000 / 3,000, or
-            every distinct pair the data allow if fewer (an explicit value that is too large
-            is an error).
-        warmup: number of labelled warm-up pairs drawn from the pool before the loop.
-        test_split: how the test set is held out: ``pairs`` (default, the paper: test
-            pairs disjoint from the pool, from the same trajectories) or ``trajectories``
-            (test pairs only from held-out trajectories; see :mod:`prefekf.queries`).
-        test_fraction: fraction of trajectories held out (``test_split="trajectories"``).
-        hidden / activation: reward MLP architecture.
-        oracle_beta: temperature β of the synthetic BT annotator.
-        oracle_norm: return normalisation before the annotator's logit: ``zscore`` (default)
-            or ``minmax`` (see :mod:`prefekf.oracles`).
-        model_beta: β in the model's BT likelihood σ(β (R_a − R_b)); ``None`` = 1 / segment
-            length, i.e. the BT model on mean per-step rewards. With β = 1 a freshly
-            initialised MLP's sum over 50 correlated steps gives logits of ±20 or more, so
-            every prediction starts saturated and the EKF's Jacobian vanishes; 1/L keeps
-            initial logits O(1) without changing the model class (β only rescales r_θ).
-        seed: seeds everything (data split, pairs, labels, initialisation, sampling).
-        dataset_seed: seed of a *generated* built-in dataset (ignored for files). Fixed at 0
-            by default, so runs with different ``seed`` share one dataset, as runs on a D4RL
-            file do; the run seed still varies the split, pairs, labels and model.
-        method_options: extra keyword overrides for the method config (e.g. ``n_linearize``).
-        same_compute: baselines only — set their gradient steps per update so an update
-            costs what an EKF update costs on this machine (SPEC §6.4; see
-            :mod:`prefekf.compute_match`). The steps used are recorded in config.json.
-        model_chunk / state_chunk: memory/speed trade-off of the pool scorer.
-    """
-
-    dataset: str = "default"
-    method: str = "ekf"
-    acquisition: str = "infogain"
-    selection: str = "argmax"
-    selection_power: float = 1.0
-    budget: int = 60
-    num_samples: int | None = None
-    subspace_dim: int = 200
-    subspace: str = "svd"
-    segment_length: int = 50
-    pool_size: int | None = None
-    test_size: int | None = None
-    warmup: int = 8
-    test_split: str = "pairs"
-    test_fraction: float = 0.2
-    hidden: tuple[int, ...] = (64, 64)
-    activation: str = "relu"
-    oracle_beta: float = 7.0
-    oracle_norm: str = "zscore"
-    model_beta: float | None = None
-    seed: int = 0
-    dataset_seed: int = 0
-    method_options: dict[str, Any] = field(default_factory=dict)
-    same_compute: bool = False
-    model_chunk: int = 10
-    state_chunk: int = 4096
+    dataset: str = setting("default", help="Built-in task name, a D4RL .hdf5 file, a Minari dataset dir or a SOAR task dir (detected).")
+    dataset_seed: int = setting(0, ge=0, help="Seed of a generated built-in dataset (fixed across run seeds by default).")
+    segment_length: int = setting(50, ge=1, help="Segment length L (SOAR uses whole trajectories).")
+    pool_size: int | None = setting(None, ge=1, help="Query pool size (default 150000, capped by the data).")
+    test_size: int | None = setting(None, ge=1, help="Test pairs (default 3000, capped by the data).")
+    warmup: int = setting(8, ge=0, help="Labelled warm-up pairs (0 allowed: random subspace).")
+    test_split: str = setting("pairs", choices=_splits, help="Hold out test pairs (the paper) or whole trajectories: pairs or trajectories.")
+    test_fraction: float = setting(0.2, gt=0.0, lt=1.0, help="Fraction of trajectories held out (--test-split trajectories).")
+    oracle_beta: float = setting(7.0, gt=0.0, help="Synthetic annotator temperature β.")
+    oracle_norm: str = setting("zscore", choices=_oracle_norms, help="Return normalisation before the annotator: zscore or minmax.")
 
     def __post_init__(self) -> None:
-        def need(cond: bool, name: str, what: str) -> None:
-            if not cond:
-                raise ConfigError(f"{name}={getattr(self, name)!r}: {what}")
+        check(self, "task")
+        if not self.dataset.strip():
+            raise ConfigError("task.dataset='': give a built-in name or a path")
 
-        need(self.budget >= 0, "budget", "must be >= 0")
-        need(self.warmup >= 0, "warmup", "must be >= 0")
-        need(self.num_samples is None or self.num_samples >= 1, "num_samples", "must be >= 1")
-        need(self.subspace_dim >= 1, "subspace_dim", "must be >= 1")
-        need(self.segment_length >= 1, "segment_length", "must be >= 1")
-        need(self.pool_size is None or self.pool_size >= 1, "pool_size", "must be >= 1")
-        need(self.test_size is None or self.test_size >= 1, "test_size", "must be >= 1")
-        need(0.0 < self.test_fraction < 1.0, "test_fraction", "must be in (0, 1)")
-        need(len(self.hidden) >= 1 and all(int(h) >= 1 for h in self.hidden), "hidden", "needs widths >= 1")
-        need(self.oracle_beta > 0, "oracle_beta", "must be > 0")
-        need(self.model_beta is None or self.model_beta > 0, "model_beta", "must be > 0")
-        need(self.model_chunk >= 1 and self.state_chunk >= 1, "model_chunk", "chunks must be >= 1")
-        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
-        from .acquisition import ACQUISITIONS
 
-        need(self.acquisition in ACQUISITIONS, "acquisition", f"must be one of {sorted(ACQUISITIONS)}")
-        need(self.selection in ("argmax", "power"), "selection", "must be 'argmax' or 'power'")
-        need(self.selection_power > 0, "selection_power", "must be > 0")
-        need(self.test_split in ("pairs", "trajectories"), "test_split", "must be 'pairs' or 'trajectories'")
-        need(self.subspace in ("svd", "random"), "subspace", "must be 'svd' or 'random'")
-        need(self.oracle_norm in ("zscore", "minmax"), "oracle_norm", "must be 'zscore' or 'minmax'")
+@dataclass(frozen=True)
+class ModelConfig:
+    """The reward MLP r_θ(s) (paper §5.1: two hidden layers of 64 units)."""
 
+    hidden: tuple[int, ...] = setting((64, 64), ge=1, help="Hidden layer widths, comma-separated.")
+    activation: str = setting("relu", choices=_activations, help="Hidden-layer activation.")
+    beta: float | None = setting(None, gt=0.0, help="Model BT temperature β (default 1/segment length).")
+
+    def __post_init__(self) -> None:
+        check(self, "model")
+        if not self.hidden:
+            raise ConfigError("model.hidden=(): needs at least one hidden layer")
+
+
+@dataclass(frozen=True)
+class MethodConfig:
+    """The posterior method and its options (each method's frozen config: its fields are
+    the valid ``options`` keys; see :mod:`prefekf.posteriors`)."""
+
+    name: str = setting("ekf", choices=_methods, help="Posterior method.")
+    num_samples: int | None = setting(None, ge=1, help="Models per acquisition/prediction M (default: the method's, 100; ensemble 5).")
+    same_compute: bool = setting(False, help="Baselines: gradient steps per update matched to the EKF update's cost on this machine.")
+    options: dict[str, Any] = setting(factory=dict, cli=False, help="Method options KEY=VALUE.")
+
+    def __post_init__(self) -> None:
+        check(self, "method")
+        self.method_config()  # validates the options against the method's own config
+
+    def method_config(self) -> Any:
+        """The method's frozen config with these options (and ``num_samples``) applied."""
+        from .posteriors import method_config
+
+        try:
+            return method_config(self.name, self.options, num_samples=self.num_samples)
+        except ConfigError:
+            raise
+        except (TypeError, ValueError) as e:
+            raise ConfigError(f"method.options: {e}") from None
+
+
+@dataclass(frozen=True)
+class AcquisitionConfig:
+    """How the next query is chosen (paper §4: arg-max InfoGain over the pool)."""
+
+    name: str = setting("infogain", choices=_acquisitions, help="Acquisition score: infogain, disagreement, entropy or random.")
+    selection: str = setting("argmax", choices=_selections, help="Pick the next query: argmax (the paper) or power (a draw ∝ score^power).")
+    selection_power: float = setting(1.0, gt=0.0, help="Exponent of --selection power.")
+
+    def __post_init__(self) -> None:
+        check(self, "acquisition")
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    """Memory/speed trade-offs of the pool scorer; they do not change results."""
+
+    model_chunk: int = setting(10, ge=1, help="Models per group in the pool scorer.")
+    state_chunk: int = setting(4096, ge=1, help="States per block in the pool scorer.")
+
+    def __post_init__(self) -> None:
+        check(self, "runtime")
+
+
+#: Section name → its dataclass.
+SECTIONS: dict[str, type] = {"task": TaskConfig, "model": ModelConfig, "method": MethodConfig,
+                             "acquisition": AcquisitionConfig, "runtime": RuntimeConfig}
+_TOP = ("budget", "seed")
+#: Flat names whose path is not ``<section>.<same name>``.
+_RENAMED = {"method": ("method", "name"), "acquisition": ("acquisition", "name"), "model_beta": ("model", "beta"),
+            "method_options": ("method", "options"), "subspace_dim": ("method", "options", "subspace_dim"),
+            "subspace": ("method", "options", "subspace")}
+
+
+def _flat_names() -> dict[str, tuple[str, ...]]:
+    out: dict[str, tuple[str, ...]] = {name: (name,) for name in _TOP}
+    renamed_paths = {v: k for k, v in _RENAMED.items()}
+    for section, cls in SECTIONS.items():
+        for f in dataclasses.fields(cls):
+            path = (section, f.name)
+            flat = renamed_paths.get(path, f.name)
+            if flat in out:
+                raise AssertionError(f"flat setting name {flat!r} is not unique")
+            out[flat] = path
+    for flat, path in _RENAMED.items():
+        out.setdefault(flat, path)
+    return out
+
+
+#: Flat setting name → dotted path (see the module docstring).
+FLAT_NAMES: dict[str, tuple[str, ...]] = _flat_names()
+
+
+def resolve_flat(key: str) -> tuple[str, ...]:
+    """The path of a flat name (``pool_size``), a dotted path (``task.pool_size``,
+    ``method.options.n_linearize``) or a legacy ``method_options.KEY``."""
+    key = key.strip().replace("-", "_")
+    if key in FLAT_NAMES:
+        return FLAT_NAMES[key]
+    parts = tuple(key.split("."))
+    if parts[0] == "method_options" and len(parts) > 1:
+        return ("method", "options", *parts[1:])
+    if parts[0] in SECTIONS and len(parts) >= 2:
+        names = {f.name for f in dataclasses.fields(SECTIONS[parts[0]])}
+        if parts[1] in names and (len(parts) == 2 or parts[:2] == ("method", "options")):
+            return parts
+    if len(parts) == 1 and parts[0] in _TOP:
+        return parts
+    raise ConfigError(f"{key!r}: not a run setting; known: {', '.join(sorted(FLAT_NAMES))} "
+                      "(or a dotted path such as task.pool_size, method.options.KEY)")
+
+
+def _set_path(tree: dict[str, Any], path: tuple[str, ...], value: Any) -> None:
+    node = tree
+    for p in path[:-1]:
+        nxt = node.get(p)
+        node[p] = dict(nxt) if isinstance(nxt, Mapping) else {}
+        node = node[p]
+    node[path[-1]] = value
+
+
+@dataclass(frozen=True, init=False)
+class RunConfig:
+    """Everything a run needs (see the module docstring). ``None`` means "the paper default,
+    capped by the data".
+
+    Construct with sections (``RunConfig(task=TaskConfig(dataset="synthetic"))``), with
+    flat names (``RunConfig(dataset="synthetic", budget=30, num_samples=50)``) or both;
+    ``method`` and ``acquisition`` also take a plain name.
+    """
+
+    task: TaskConfig
+    model: ModelConfig
+    method: MethodConfig
+    acquisition: AcquisitionConfig
+    runtime: RuntimeConfig
+    budget: int
+    seed: int
+
+    def __init__(self, task: TaskConfig | None = None, model: ModelConfig | None = None, method: MethodConfig | str | None = None,
+                 acquisition: AcquisitionConfig | str | None = None, runtime: RuntimeConfig | None = None,
+                 budget: int = 60, seed: int = 0, **flat: Any) -> None:
+        if isinstance(method, str):
+            flat["method"], method = method, None
+        if isinstance(acquisition, str):
+            flat["acquisition"], acquisition = acquisition, None
+        given = {"task": task, "model": model, "method": method, "acquisition": acquisition, "runtime": runtime}
+        tree: dict[str, Any] = {k: to_dict(v) for k, v in given.items() if v is not None}
+        tree["budget"], tree["seed"] = budget, seed
+        for key, value in flat.items():
+            _set_path(tree, resolve_flat(key), value)
+        for name, cls in SECTIONS.items():
+            object.__setattr__(self, name, build(cls, tree.get(name, {}), where=name))
+        object.__setattr__(self, "budget", tree["budget"])
+        object.__setattr__(self, "seed", tree["seed"])
+        check(self)
+        if self.budget < 0 or self.seed < 0:
+            field = "budget" if self.budget < 0 else "seed"
+            raise ConfigError(f"{field}={getattr(self, field)!r}: must be >= 0")
+
+    # -- dict forms
     def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d["hidden"] = list(self.hidden)
-        return d
+        """Nested JSON-ready dict (the ``config.json`` form)."""
+        return to_dict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "RunConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ConfigError(f"unknown config field(s) {unknown}; known: {sorted(names)}")
-        d = dict(d)
-        if "hidden" in d:
-            d["hidden"] = tuple(d["hidden"])
-        return cls(**d)
+    def from_dict(cls, d: Mapping[str, Any]) -> "RunConfig":
+        """From :meth:`to_dict`'s nested form, a flat dict of flat names, or a mix."""
+        if not isinstance(d, Mapping):
+            raise ConfigError(f"run config: expected a table/mapping, got {type(d).__name__}")
+        sections = {k: v for k, v in d.items() if k in SECTIONS and isinstance(v, Mapping)}
+        rest = {k: v for k, v in d.items() if k not in sections}
+        return cls(**sections, **rest)
+
+    @classmethod
+    def from_flat(cls, **flat: Any) -> "RunConfig":
+        """``RunConfig(**flat)`` spelled out; keys are flat names or dotted paths."""
+        return cls(**flat)
 
     def replace(self, **changes: Any) -> "RunConfig":
-        return dataclasses.replace(self, **changes)
+        """A copy with settings changed; keys are flat names or dotted paths
+        (``replace(budget=10, **{"method.options.n_linearize": 3})``)."""
+        tree = self.to_dict()
+        for key, value in changes.items():
+            if key in SECTIONS and not isinstance(value, Mapping) and dataclasses.is_dataclass(value):
+                tree[key] = to_dict(value)
+                continue
+            _set_path(tree, resolve_flat(key), value)
+        return RunConfig.from_dict(tree)
+
+    def get(self, key: str) -> Any:
+        """A setting by flat name or dotted path (``None`` for an unset method option)."""
+        node: Any = self
+        for p in resolve_flat(key):
+            node = node.get(p) if isinstance(node, Mapping) else getattr(node, p)
+            if node is None:
+                return None
+        return node
+
+    def flat(self) -> dict[str, Any]:
+        """Every leaf setting by flat name (method options under ``method_options``)."""
+        return {name: self.get(name) for name in FLAT_NAMES if name not in ("subspace_dim", "subspace")}
+
+
+def config_from_dict(d: Mapping[str, Any], *, where: str = "config.json") -> RunConfig:
+    """:meth:`RunConfig.from_dict` for a recorded config: a legacy flat dict (written before
+    the nested layout; its EKF-only fields are dropped for other methods, and a missing
+    ``test_split`` means the held-out trajectories those runs used) or the nested form."""
+    if not isinstance(d, Mapping):
+        raise ConfigError(f"{where}: expected a JSON object, got {type(d).__name__}")
+    d = {k: v for k, v in d.items() if k not in ("resolved", "format_version")}
+    if "dataset" in d:  # legacy flat config.json
+        d.setdefault("test_split", "trajectories")
+        if d.get("method", "ekf") != "ekf":
+            d.pop("subspace_dim", None)
+            d.pop("subspace", None)
+        else:  # legacy EKF runs recorded the subspace as top-level fields
+            opts = dict(d.get("method_options") or {})
+            for k in ("subspace_dim", "subspace"):
+                if k in d:
+                    opts.setdefault(k, d.pop(k))
+            d["method_options"] = opts
+    try:
+        return RunConfig.from_dict(d)
+    except ConfigError as e:
+        raise ConfigError(f"{where}: {e}") from None

@@ -65,7 +65,7 @@ def ece(p: np.ndarray, y: np.ndarray, num_bins: int = 10) -> float:
 
 
 def evaluate(p: np.ndarray, y: np.ndarray, num_bins: int = 10) -> dict[str, float]:
-    """The per-step metrics of SPEC §5."""
+    """The per-step metrics of the paper (§5.1): log-likelihood, accuracy, ECE, Brier."""
     return {
         "test_loglik": log_likelihood(p, y),
         "test_acc": accuracy(p, y),

@@ -18,6 +18,7 @@ import numpy as np
 from jax import Array
 
 __all__ = [
+    "ACTIVATIONS",
     "RewardMLP",
     "LabelledPairs",
     "segment_returns",
@@ -27,7 +28,7 @@ __all__ = [
     "bt_loss",
 ]
 
-_ACTIVATIONS = {
+ACTIVATIONS = {
     "relu": jax.nn.relu,
     "tanh": jnp.tanh,
     "gelu": jax.nn.gelu,
@@ -77,8 +78,8 @@ class RewardMLP:
             raise ValueError(f"obs_dim must be >= 1, got {self.obs_dim}")
         if not self.hidden or any(h < 1 for h in self.hidden):
             raise ValueError(f"hidden layer widths must be >= 1, got {self.hidden}")
-        if self.activation not in _ACTIVATIONS:
-            raise ValueError(f"activation must be one of {sorted(_ACTIVATIONS)}, got {self.activation!r}")
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {self.activation!r}")
 
     @property
     def layer_sizes(self) -> tuple[int, ...]:
@@ -122,7 +123,7 @@ class RewardMLP:
 
     def features(self, theta: Array, x: Array) -> Array:
         """Penultimate activations ``[..., hidden[-1]]`` for states ``x [..., D]``."""
-        act = _ACTIVATIONS[self.activation]
+        act = ACTIVATIONS[self.activation]
         h = x
         for w, b, fan_in, fan_out in self.layer_slices[:-1]:
             h = act(h @ theta[w:b].reshape(fan_in, fan_out) + theta[b : b + fan_out])

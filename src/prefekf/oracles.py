@@ -1,27 +1,34 @@
-"""Synthetic annotators.
+"""Synthetic annotators: the one place where labels come from.
 
 - Bradley–Terry oracle (dense rewards): ground-truth segment returns are normalised,
-  then y ~ Bernoulli(σ(β (R̃_a − R̃_b))) with β = 7 (SPEC §1). The default normalisation
+  then y ~ Bernoulli(σ(β (R̃_a − R̃_b))) with β = 7 (paper §5.1). The default normalisation
   standardises returns (R̃ = (R − mean) / std) with statistics of the *training-pool*
   segment returns (never the test pairs); test returns use the same affine map. Measured
   on the built-in tasks this gives 5–17 % flipped labels, the paper's "roughly 5–15 %";
   min–max scaling to [0, 1] (``norm="minmax"``) gives 19–37 % because a few extreme
   segments stretch the range. Every query's
   label is drawn once, up front, so it does not depend on which queries get asked.
-- Success-vs-failure oracle (SOAR): the successful trajectory is preferred, no noise; the
-  labels come with the pairs (see :func:`prefekf.queries.sample_success_failure_pairs`).
+- Success-vs-failure oracle (SOAR, paper §5.6): the successful trajectory is preferred,
+  no noise (the pairs' slots are randomised by
+  :func:`prefekf.queries.sample_success_failure_pairs`).
+
+:func:`make_annotator` picks one for a dataset; both have ``labels(queries, stream)`` and
+``flip_rate(queries, labels)``. ``stream`` numbers independent label streams (1: pool and
+warm-up, 2: test), so a query's label never depends on which other queries exist.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from .datasets.base import TrajectoryDataset
 from .queries import QuerySet
 
-__all__ = ["ORACLE_NORMS", "BTOracle", "segment_true_returns", "fit_bt_oracle", "bt_labels", "flip_rate"]
+__all__ = ["ORACLE_NORMS", "BTOracle", "segment_true_returns", "fit_bt_oracle", "bt_labels", "flip_rate", "BTAnnotator",
+           "SuccessAnnotator", "make_annotator"]
 
 
 def segment_true_returns(dataset: TrajectoryDataset, qs: QuerySet) -> tuple[np.ndarray, np.ndarray]:
@@ -81,3 +88,42 @@ def flip_rate(y: np.ndarray, ra: np.ndarray, rb: np.ndarray) -> float:
         return float("nan")
     truth = (ra > rb)[keep]
     return float(np.mean((y[keep] > 0.5) != truth))
+
+
+class BTAnnotator(NamedTuple):
+    """Bradley–Terry labels from a dataset's ground-truth rewards (see the module docstring)."""
+
+    dataset: TrajectoryDataset
+    oracle: BTOracle
+    seed: int
+
+    def labels(self, qs: QuerySet, stream: int) -> np.ndarray:
+        ra, rb = segment_true_returns(self.dataset, qs)
+        return bt_labels(self.seed * 2 + stream, self.oracle.probs(ra, rb))
+
+    def flip_rate(self, qs: QuerySet, y: np.ndarray) -> float:
+        return flip_rate(y, *segment_true_returns(self.dataset, qs))
+
+
+class SuccessAnnotator(NamedTuple):
+    """Success ≻ failure labels: 1.0 where slot a holds the successful trajectory."""
+
+    success: np.ndarray  # bool [N] per trajectory
+
+    def labels(self, qs: QuerySet, stream: int) -> np.ndarray:
+        del stream  # noise-free
+        return self.success[qs.a_traj].astype(np.float32)
+
+    def flip_rate(self, qs: QuerySet, y: np.ndarray) -> float:
+        del qs, y
+        return 0.0
+
+
+def make_annotator(dataset: TrajectoryDataset, train_pairs: QuerySet, *, beta: float = 7.0, norm: str = "zscore",
+                   seed: int = 0) -> BTAnnotator | SuccessAnnotator:
+    """The synthetic annotator of ``dataset``: success/failure when it has success flags,
+    else BT on its rewards with the return normalisation fitted on ``train_pairs`` only."""
+    if dataset.success is not None:
+        return SuccessAnnotator(dataset.success)
+    oracle = fit_bt_oracle(*segment_true_returns(dataset, train_pairs), beta=beta, norm=norm)
+    return BTAnnotator(dataset, oracle, seed)

@@ -5,7 +5,7 @@ concatenated state array. Segments never cross a trajectory boundary.
 
 Two ways to hold out the test set (``RunConfig.test_split``); in both the test pairs are
 disjoint from the pool and warm-up pairs, and the feature-normalisation statistics come
-from training states alone (SPEC §8):
+from training states alone:
 
 - ``"pairs"`` (default, the paper's protocol: "a held-out set of test queries"): pool,
   warm-up and test pairs are drawn from the same trajectories as distinct pairs; the
@@ -20,7 +20,8 @@ Two query modes:
 - ``"segments"`` (dense rewards): segments of a fixed length L (default 50) at uniformly
   random valid start positions; pairs are distinct (unordered) within a set.
 - ``"success_failure"`` (SOAR): whole trajectories, one success and one failure per pair;
-  which slot holds the success is randomised per pair (SPEC §8), the label says which.
+  which slot holds the success is randomised per pair, so no model or metric can read the
+  label from the slot; the oracle (:mod:`prefekf.oracles`) labels the pairs.
 """
 
 from __future__ import annotations
@@ -49,10 +50,13 @@ __all__ = [
     "touched_states",
     "DEFAULT_POOL_SIZE",
     "DEFAULT_TEST_SIZE",
+    "TEST_SPLITS",
 ]
 
 DEFAULT_POOL_SIZE = 150_000
 DEFAULT_TEST_SIZE = 3_000
+#: How the test set is held out (see the module docstring).
+TEST_SPLITS = ("pairs", "trajectories")
 
 
 class QueryError(ValueError):
@@ -216,10 +220,9 @@ def sample_segment_pairs(
 
 def sample_success_failure_pairs(
     dataset: TrajectoryDataset, traj_idx: np.ndarray, n: int, rng: np.random.Generator, *, field: str, exclude: set | None = None
-) -> tuple[QuerySet, np.ndarray]:
-    """``n`` distinct (success, failure) pairs of whole trajectories, slot order randomised.
-
-    Returns the pairs and labels y (1.0 where slot a holds the success)."""
+) -> QuerySet:
+    """``n`` distinct (success, failure) pairs of whole trajectories, slot order randomised
+    (which slot holds the success is a fair coin per pair)."""
     succ = traj_idx[dataset.success[traj_idx]]
     fail = traj_idx[~dataset.success[traj_idx]]
     total = succ.size * fail.size - (len(exclude) if exclude else 0)
@@ -243,8 +246,7 @@ def sample_success_failure_pairs(
     si = np.asarray(si, np.int64)
     fi = np.asarray(fi, np.int64)
     qs = QuerySet(dataset.starts[si], dataset.lengths[si], dataset.starts[fi], dataset.lengths[fi], si, fi)
-    flip = rng.random(n) < 0.5
-    return qs.swap(flip), (~flip).astype(np.float32)
+    return qs.swap(rng.random(n) < 0.5)
 
 
 def gather_segments(states: np.ndarray, start: np.ndarray, length: np.ndarray, max_len: int) -> tuple[np.ndarray, np.ndarray]:

@@ -1,4 +1,4 @@
-"""Statistics for comparing sets of runs (SPEC §5): bootstrap confidence intervals,
+"""Statistics for comparing sets of runs (paper appendix "Statistical testing"): bootstrap confidence intervals,
 normalised AUC of a learning curve, one-sided bootstrap tests and Cohen's d.
 
 Pure NumPy. Every resampling function takes a ``seed`` and builds its own
@@ -197,7 +197,6 @@ def one_sided_bootstrap_test(
         raise ValueError(f"n_resamples={n_resamples!r}: must be >= 1")
     rng = np.random.default_rng(seed)
     diff = float(a.mean() - b.mean())
-    pooled = float(np.concatenate([a, b]).mean())
     ca = _resample_counts(rng, a.size, n_resamples)
     cb = _resample_counts(rng, b.size, n_resamples)
     # Bootstrap means of both groups from the same counts: unshifted for the interval,

@@ -8,12 +8,13 @@ from .base import DatasetError, TrajectoryDataset
 from .d4rl_hdf5 import load_d4rl_hdf5, write_d4rl_hdf5
 from .minari_dataset import is_minari_dir, load_minari
 from .mujoco_generated import cache_root, load_generated
-from .registry import BUILTIN_TASKS, DEFAULT_TASK, detect_kind, generate_builtin, list_builtin, load_dataset
+from .registry import BUILTIN_TASKS, DEFAULT_TASK, builtin_cached, detect_kind, generate_builtin, list_builtin, load_dataset
 from .soar import is_soar_dir, load_soar
 from .synthetic import make_synthetic, synthetic_reward
 
 __all__ = [
     "BUILTIN_TASKS",
+    "builtin_cached",
     "DEFAULT_TASK",
     "DatasetError",
     "TrajectoryDataset",

@@ -25,7 +25,7 @@ from .mujoco_generated import DEFAULT_NUM_STATES, GENERATED_TASKS, cache_root, g
 from .soar import is_soar_dir, load_soar
 from .synthetic import _synthetic_arrays, make_synthetic
 
-__all__ = ["BUILTIN_TASKS", "DEFAULT_TASK", "list_builtin", "load_dataset", "generate_builtin", "detect_kind"]
+__all__ = ["BUILTIN_TASKS", "DEFAULT_TASK", "list_builtin", "load_dataset", "generate_builtin", "detect_kind", "builtin_cached"]
 
 BUILTIN_TASKS: dict[str, str] = {
     **{name: recipe.description for name, recipe in GENERATED_TASKS.items()},
@@ -42,12 +42,25 @@ def _canonical(name: str) -> str | None:
     return key if key in BUILTIN_TASKS else None
 
 
-def list_builtin() -> list[dict[str, Any]]:
+def builtin_cached(name: str, *, seed: int = 0, cache_dir: str | os.PathLike[str] | None = None) -> bool | None:
+    """Whether a generated built-in task's file is in the cache (True/False); None for
+    anything that is not generated (the synthetic task, files, folders)."""
+    canon = _canonical(name) if isinstance(name, str) else None
+    if canon not in GENERATED_TASKS:
+        return None
+    from .mujoco_generated import cached_path
+
+    return cached_path(canon, seed=seed, cache_dir=cache_dir).is_file()
+
+
+def list_builtin(*, seed: int = 0, cache_dir: str | os.PathLike[str] | None = None) -> list[dict[str, Any]]:
     """One dict per built-in task: ``name``, ``description``, ``kind``, ``default``,
-    and for generated tasks ``env_id`` and ``num_states``."""
+    ``cached`` (None for the synthetic task, made in memory), and for generated tasks
+    ``env_id`` and ``num_states``."""
     out = []
     for name, desc in BUILTIN_TASKS.items():
-        row: dict[str, Any] = {"name": name, "description": desc, "default": name == DEFAULT_TASK}
+        row: dict[str, Any] = {"name": name, "description": desc, "default": name == DEFAULT_TASK,
+                               "cached": builtin_cached(name, seed=seed, cache_dir=cache_dir)}
         if name in GENERATED_TASKS:
             row.update(kind="generated", env_id=GENERATED_TASKS[name].env_id, num_states=DEFAULT_NUM_STATES)
         else:

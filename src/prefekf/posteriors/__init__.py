@@ -1,79 +1,67 @@
 """Posterior methods behind one protocol, and a registry to build them by name.
 
 ``METHODS[name] = (factory, ConfigClass)``; every factory is
-``factory(model, config, *, beta=1.0) -> PosteriorMethod``. :func:`make_method` builds the
-config from the paper defaults plus keyword overrides.
+``factory(model, config, *, beta=1.0) -> PosteriorMethod``. :func:`method_config` builds a
+method's frozen config from the paper defaults plus validated overrides (nested ones as
+dicts, e.g. ``sgd={"learning_rate": 3e-3}``); :func:`make_method` builds the method.
 
-Fairness variants (SPEC §6.3–6.4): ``num_samples=5`` gives every method the same M (for
-the ensemble ``num_samples`` is accepted as an alias of ``num_members``);
-``update_steps=k`` (or :func:`reduced_compute`) cuts the baselines' per-label gradient
-steps to match the EKF's update cost.
+Fairness variants (paper appendix "Reward learning using same number of model samples", "Training runtime under the same compute budget"): ``num_samples=5`` gives every method the same M (for the
+ensemble ``num_samples`` is an alias of ``num_members``); ``update_steps=k`` (or
+:func:`reduced_compute`) cuts the baselines' per-label gradient steps to match the EKF's
+update cost.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 from typing import Any, Callable
 
+from .._fields import ConfigError, build
 from ..models import RewardMLP
-from .base import PosteriorMethod
+from .base import InitFn, PosteriorMethod, SampleFn, UpdateFn
 from .dropout import DropoutConfig, make_dropout
 from .ensemble import EnsembleConfig, make_ensemble
 from .laplace import LaplaceConfig, make_laplace
 from .llmcmc import LLMCMCConfig, make_llmcmc
-from .training import reduced_compute
+from .retraining import reduced_compute
+from .subspace_ekf import EKFConfig, make_ekf
 
 __all__ = [
-    "PosteriorMethod",
-    "METHODS",
-    "make_method",
-    "reduced_compute",
-    "EnsembleConfig",
-    "make_ensemble",
-    "DropoutConfig",
-    "make_dropout",
-    "LaplaceConfig",
-    "make_laplace",
-    "LLMCMCConfig",
-    "make_llmcmc",
+    "PosteriorMethod", "InitFn", "UpdateFn", "SampleFn", "METHODS", "method_config", "make_method", "reduced_compute",
+    "EKFConfig", "make_ekf", "EnsembleConfig", "make_ensemble", "DropoutConfig", "make_dropout", "LaplaceConfig",
+    "make_laplace", "LLMCMCConfig", "make_llmcmc",
 ]
 
-METHODS: dict[str, tuple[Callable[..., PosteriorMethod], type]] = {}
-
-# The EKF lives in its own module; registered only where that module exists, so this
-# package imports before it does (an error *inside* an existing module still raises).
-if importlib.util.find_spec(f"{__name__}.subspace_ekf") is not None:
-    from .subspace_ekf import EKFConfig, make_ekf
-
-    METHODS["ekf"] = (make_ekf, EKFConfig)
-    __all__ += ["EKFConfig", "make_ekf"]
-
-METHODS.update(
-    {
-        "ensemble": (make_ensemble, EnsembleConfig),
-        "dropout": (make_dropout, DropoutConfig),
-        "laplace": (make_laplace, LaplaceConfig),
-        "llmcmc": (make_llmcmc, LLMCMCConfig),
-    }
-)
+METHODS: dict[str, tuple[Callable[..., PosteriorMethod], type]] = {
+    "ekf": (make_ekf, EKFConfig),
+    "ensemble": (make_ensemble, EnsembleConfig),
+    "dropout": (make_dropout, DropoutConfig),
+    "laplace": (make_laplace, LaplaceConfig),
+    "llmcmc": (make_llmcmc, LLMCMCConfig),
+}
 
 _ALIASES: dict[str, dict[str, str]] = {"ensemble": {"num_samples": "num_members"}}
 
 
-def make_method(name: str, model: RewardMLP, *, beta: float = 1.0, **overrides: Any) -> PosteriorMethod:
-    """Build method ``name`` with its default config updated by ``overrides``.
-
-    Raises ValueError for an unknown method or an override that is not a field of the
-    method's config (the message names both).
-    """
+def method_config(name: str, options: dict[str, Any] | None = None, *, num_samples: int | None = None) -> Any:
+    """Method ``name``'s frozen config: paper defaults, then ``options`` (field names of its
+    config class, nested dataclasses as dicts), then ``num_samples`` if given and not set in
+    ``options``. Raises ConfigError naming an unknown method or option."""
     if name not in METHODS:
-        raise ValueError(f"unknown posterior method {name!r}; known: {sorted(METHODS)}")
-    factory, config_cls = METHODS[name]
+        raise ConfigError(f"method={name!r}: unknown posterior method; known: {', '.join(sorted(METHODS))}")
+    _, config_cls = METHODS[name]
     aliases = _ALIASES.get(name, {})
-    overrides = {aliases.get(k, k): v for k, v in overrides.items()}
+    opts = {aliases.get(k, k): v for k, v in (options or {}).items()}
+    if num_samples is not None:
+        opts.setdefault(aliases.get("num_samples", "num_samples"), num_samples)
     fields = {f.name for f in dataclasses.fields(config_cls)}
-    for key in overrides:
-        if key not in fields:
-            raise ValueError(f"unknown option {key!r} for method {name!r}; options: {sorted(fields)}")
-    return factory(model, config_cls(**overrides), beta=beta)
+    unknown = sorted(set(opts) - fields)
+    if unknown:
+        raise ConfigError(f"method.options: unknown option(s) {', '.join(unknown)} for method {name!r}; options: {', '.join(sorted(fields))}")
+    return build(config_cls, opts, where="method.options")
+
+
+def make_method(name: str, model: RewardMLP, *, beta: float = 1.0, **overrides: Any) -> PosteriorMethod:
+    """Build method ``name`` with its default config updated by ``overrides``."""
+    config = method_config(name, overrides)
+    return METHODS[name][0](model, config, beta=beta)

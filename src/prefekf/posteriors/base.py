@@ -1,8 +1,9 @@
 """The protocol every posterior method implements.
 
 A method is a NamedTuple of pure functions over its own NamedTuple state, so the
-active-learning loop, the benchmarks, sweeps and the web app never branch on the method
-(in the spirit of blackjax's ``SamplingAlgorithm`` and optax's ``GradientTransformation``):
+active-learning loop, the benchmarks, sweeps and the annotation app never branch on the
+method (in the spirit of blackjax's ``SamplingAlgorithm`` and optax's
+``GradientTransformation``):
 
 - ``init(key, warmup, capacity) -> state``: ``warmup`` is a batched
   :class:`~prefekf.models.LabelledPairs` (``n >= 0`` rows); ``capacity`` is the maximum
@@ -18,9 +19,25 @@ None of these is jitted inside the library: the loop jits each once per run.
 
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from typing import Any, NamedTuple, Protocol
 
-__all__ = ["PosteriorMethod"]
+from jax import Array
+
+from ..models import LabelledPairs
+
+__all__ = ["PosteriorMethod", "InitFn", "UpdateFn", "SampleFn"]
+
+
+class InitFn(Protocol):
+    def __call__(self, key: Array, warmup: LabelledPairs, capacity: int = 0) -> Any: ...
+
+
+class UpdateFn(Protocol):
+    def __call__(self, key: Array, state: Any, pair: LabelledPairs) -> tuple[Any, Any]: ...
+
+
+class SampleFn(Protocol):
+    def __call__(self, key: Array, state: Any, n: int) -> Array: ...
 
 
 class PosteriorMethod(NamedTuple):
@@ -31,7 +48,7 @@ class PosteriorMethod(NamedTuple):
     """
 
     name: str
-    init: Callable[..., Any]
-    update: Callable[..., tuple[Any, Any]]
-    sample: Callable[..., Any]
+    init: InitFn
+    update: UpdateFn
+    sample: SampleFn
     num_samples: int

@@ -1,6 +1,6 @@
 """Full-network Laplace approximation with the full generalised Gauss–Newton (GGN).
 
-Paper (SPEC §3, appendix "Baselines"): after gradient descent on all data seen so far,
+Paper (appendix "Baseline algorithms"): after gradient descent on all data seen so far,
 a Laplace approximation over the *entire* reward network with full curvature (GGN) and
 prior precision λ = 1000 is built at the final iterate; M = 100 samples are drawn from it.
 The same happens at initialisation (warm-up data) and after every label.
@@ -33,7 +33,7 @@ Choices, documented:
   hundred labelled pairs Λ is a rank-n update of λI and n per-pair gradients give it
   exactly (n ≪ P). The curvature is the same: laplax's binary-cross-entropy GGN uses the
   output Hessian σ(l)(1 − σ(l)), summed over the data. The direct core
-  (``_ggn_precision`` / ``_laplace_samples``) is tested against closed forms.
+  (``ggn_precision`` / ``laplace_samples``) is tested against closed forms.
 - MAP objective: by default the network is trained on the BT NLL only (``map_prior =
   False``) and λ enters only the posterior precision — the post-hoc Laplace workflow the
   paper uses (laplax: "perform LA on the final SGD iterate"). A zero-mean prior with
@@ -51,35 +51,33 @@ Choices, documented:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Callable, NamedTuple
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 from jax import Array
 
+from .._fields import setting
 from ..linalg import add_jitter, symmetrize
 from ..models import LabelledPairs, RewardMLP, bt_loss, pair_logits
 from .base import PosteriorMethod
-from .training import PairBuffer, append_pair, make_buffer, make_optimizer, train_steps
+from .retraining import Retraining, RetrainState, TrainingConfig, make_optimizer, make_retraining_method, make_trainer
 
-__all__ = ["LaplaceConfig", "LaplaceState", "LaplaceInfo", "make_laplace"]
+__all__ = ["LaplaceConfig", "LaplaceState", "LaplaceInfo", "DenseFactor", "LowRankFactor", "make_laplace", "ggn_precision", "bt_curvature",
+           "precision_cholesky", "laplace_samples", "lowrank_factor", "lowrank_samples", "lowrank_precision"]
 
 
 @dataclass(frozen=True)
-class LaplaceConfig:
+class LaplaceConfig(TrainingConfig):
     """Laplace hyperparameters, paper defaults (see module docstring for the choices)."""
 
-    num_samples: int = 100
-    prior_precision: float = 1000.0
-    learning_rate: float = 1e-4
-    batch_size: int = 8
-    warmup_steps: int = 420
-    update_steps: int = 420
-    optimizer: str = "adam"
-    momentum: float = 0.9
-    map_prior: bool = False
-    curvature: str = "lowrank"
+    num_samples: int = setting(100, ge=1, help="Posterior samples per acquisition/prediction M.")
+    prior_precision: float = setting(1000.0, gt=0.0, help="Prior precision λ of the Laplace posterior.")
+    optimizer: str = setting("adam", choices=("adam", "sgd"), help="MAP optimiser.")
+    momentum: float = setting(0.9, ge=0.0, lt=1.0, help="SGD momentum (optimizer='sgd').")
+    map_prior: bool = setting(False, help="Add the prior to the MAP objective (default: likelihood only, post-hoc prior).")
+    curvature: str = setting("lowrank", choices=("lowrank", "dense"), help="Exact low-rank factor or dense Cholesky of the GGN precision.")
 
 
 class DenseFactor(NamedTuple):
@@ -92,11 +90,9 @@ class LowRankFactor(NamedTuple):
     scale: Array   # scalar  λ^{-1/2}
 
 
-class LaplaceState(NamedTuple):
-    params: Array       # [P]     θ̂, the final gradient-descent iterate
-    opt_state: Any      # optimiser state (training continues from it)
-    factor: Any         # DenseFactor or LowRankFactor of Λ (see module docstring)
-    buffer: PairBuffer  # all labelled pairs so far
+#: The Laplace state: θ̂ ``params [P]``, optimiser state, ``posterior`` = the
+#: DenseFactor or LowRankFactor of Λ (see module docstring), the pair buffer.
+LaplaceState = RetrainState
 
 
 class LaplaceInfo(NamedTuple):
@@ -104,7 +100,7 @@ class LaplaceInfo(NamedTuple):
     curvature_trace: Array  # tr(Σ_i w_i σ'(l_i) J_iᵀ J_i), the data part of Λ
 
 
-def _ggn_precision(jacobians: Array, output_hessians: Array, prior_precision: float | Array) -> Array:
+def ggn_precision(jacobians: Array, output_hessians: Array, prior_precision: float | Array) -> Array:
     """Λ = Σ_i J_iᵀ H_i J_i + λ I.
 
     jacobians ``[n, k, P]`` (∂f_i/∂θ of the k outputs of datum i), output_hessians
@@ -117,7 +113,7 @@ def _ggn_precision(jacobians: Array, output_hessians: Array, prior_precision: fl
     return symmetrize(data) + prior_precision * jnp.eye(p, dtype=jacobians.dtype)
 
 
-def _bt_curvature(logit_fn: Callable[[Array, LabelledPairs], Array], theta: Array, pairs: LabelledPairs) -> tuple[Array, Array]:
+def bt_curvature(logit_fn: Callable[[Array, LabelledPairs], Array], theta: Array, pairs: LabelledPairs) -> tuple[Array, Array]:
     """Jacobians and output Hessians of the w-weighted Bernoulli(σ(l)) NLL.
 
     ``logit_fn(theta [P], one unbatched pair) -> scalar l``. Returns J ``[n, 1, P]`` (one
@@ -130,12 +126,12 @@ def _bt_curvature(logit_fn: Callable[[Array, LabelledPairs], Array], theta: Arra
     return grads[:, None, :], h[:, None, None].astype(grads.dtype)
 
 
-def _precision_cholesky(precision: Array) -> Array:
+def precision_cholesky(precision: Array) -> Array:
     """Lower L with L Lᵀ = Λ (jittered by :data:`~prefekf.linalg.JITTER`)."""
     return jnp.linalg.cholesky(add_jitter(symmetrize(precision)))
 
 
-def _laplace_samples(key: Array, mean: Array, chol_precision: Array, n: int) -> Array:
+def laplace_samples(key: Array, mean: Array, chol_precision: Array, n: int) -> Array:
     """n draws from N(mean, Λ⁻¹) given L = chol(Λ): θ_m = mean + L⁻ᵀ ε_m. ``[n, P]``.
 
     Cov(L⁻ᵀ ε) = L⁻ᵀ L⁻¹ = (L Lᵀ)⁻¹ = Λ⁻¹; one triangular solve for all n.
@@ -144,7 +140,7 @@ def _laplace_samples(key: Array, mean: Array, chol_precision: Array, n: int) -> 
     return mean + jsl.solve_triangular(chol_precision, eps, lower=True, trans="T").T
 
 
-def _lowrank_factor(jacobians: Array, output_hessians: Array, prior_precision: float) -> LowRankFactor:
+def lowrank_factor(jacobians: Array, output_hessians: Array, prior_precision: float) -> LowRankFactor:
     """Exact factor of Λ = Σ_i J_iᵀ H_i J_i + λI for scalar outputs (k = 1).
 
     jacobians ``[n, 1, P]``, output_hessians ``[n, 1, 1]`` (≥ 0). B = √H_i J_i / √λ ``[n, P]``,
@@ -155,14 +151,14 @@ def _lowrank_factor(jacobians: Array, output_hessians: Array, prior_precision: f
     return LowRankFactor(vt=vt, shrink=jax.lax.rsqrt(1.0 + sv**2) - 1.0, scale=jnp.asarray(prior_precision, b.dtype) ** -0.5)
 
 
-def _lowrank_samples(key: Array, mean: Array, factor: LowRankFactor, n: int) -> Array:
+def lowrank_samples(key: Array, mean: Array, factor: LowRankFactor, n: int) -> Array:
     """n draws θ̂ + λ^{-1/2} (ε + V (D ⊙ Vᵀε)), ε ~ N(0, I_P): exactly N(θ̂, Λ⁻¹). ``[n, P]``."""
     eps = jax.random.normal(key, (n, mean.shape[-1]), dtype=mean.dtype)
     proj = (eps @ factor.vt.T) * factor.shrink  # [n, rank]
     return mean + factor.scale * (eps + proj @ factor.vt)
 
 
-def _lowrank_precision(factor: LowRankFactor) -> Array:
+def lowrank_precision(factor: LowRankFactor) -> Array:
     """Λ = λ (I + V S² Vᵀ) rebuilt densely from the factor ``[P, P]`` (tests, diagnostics)."""
     s2 = (1.0 + factor.shrink) ** -2 - 1.0
     p = factor.vt.shape[-1]
@@ -171,20 +167,15 @@ def _lowrank_precision(factor: LowRankFactor) -> Array:
 
 def make_laplace(model: RewardMLP, config: LaplaceConfig = LaplaceConfig(), *, beta: float = 1.0) -> PosteriorMethod:
     """Full-network GGN Laplace behind the posterior-method protocol (see module docstring)."""
-    if config.prior_precision <= 0:
-        raise ValueError(f"prior_precision must be > 0, got {config.prior_precision}")
-    if config.batch_size < 1:
-        raise ValueError(f"batch_size must be >= 1, got {config.batch_size}")
-    if config.curvature not in ("lowrank", "dense"):
-        raise ValueError(f"curvature must be 'lowrank' or 'dense', got {config.curvature!r}")
-    optimizer = make_optimizer(config.optimizer, config.learning_rate, config.momentum)
     lam = float(config.prior_precision)
     dense = config.curvature == "dense"
 
     def logit_fn(theta, pair):
         return pair_logits(model, theta, pair, beta)
 
-    def make_loss(num_data):
+    def make_loss(pairs):
+        num_data = jnp.sum(pairs.w)  # the number of labelled pairs (padding rows have w = 0)
+
         def loss_fn(theta, batch, key):
             del key
             nll = bt_loss(model, theta, batch, beta)
@@ -194,36 +185,19 @@ def make_laplace(model: RewardMLP, config: LaplaceConfig = LaplaceConfig(), *, b
 
         return loss_fn
 
-    def fit(key, theta, opt_state, buffer, num_steps):
-        loss_fn = make_loss(buffer.count.astype(theta.dtype))
-        theta, opt_state, _ = train_steps(
-            key, theta, opt_state, buffer.pairs, num_steps=num_steps, batch_size=config.batch_size, loss_fn=loss_fn, optimizer=optimizer
-        )
-        jac, hess = _bt_curvature(logit_fn, theta, buffer.pairs)
+    def fit(key, theta, buffer, previous):
+        del key, previous
+        jac, hess = bt_curvature(logit_fn, theta, buffer.pairs)
+        factor = DenseFactor(chol=precision_cholesky(ggn_precision(jac, hess, lam))) if dense else lowrank_factor(jac, hess, lam)
+        info = LaplaceInfo(loss=bt_loss(model, theta, buffer.pairs, beta), curvature_trace=jnp.einsum("nkl,nkp,nlp->", hess, jac, jac))
+        return factor, info
+
+    def sample(key, theta, factor, n):
         if dense:
-            factor = DenseFactor(chol=_precision_cholesky(_ggn_precision(jac, hess, lam)))
-        else:
-            factor = _lowrank_factor(jac, hess, lam)
-        info = LaplaceInfo(
-            loss=bt_loss(model, theta, buffer.pairs, beta),
-            curvature_trace=jnp.einsum("nkl,nkp,nlp->", hess, jac, jac),
-        )
-        return LaplaceState(params=theta, opt_state=opt_state, factor=factor, buffer=buffer), info
+            return laplace_samples(key, theta, factor.chol, n)
+        return lowrank_samples(key, theta, factor, n)
 
-    def init(key: Array, warmup: LabelledPairs, capacity: int = 0) -> LaplaceState:
-        buffer = make_buffer(warmup, max(capacity, int(warmup.y.shape[0])))
-        k_init, k_train = jax.random.split(key)
-        theta = model.init(k_init)
-        steps = config.warmup_steps if warmup.y.shape[0] > 0 else 0
-        state, _ = fit(k_train, theta, optimizer.init(theta), buffer, steps)
-        return state
-
-    def update(key: Array, state: LaplaceState, pair: LabelledPairs) -> tuple[LaplaceState, LaplaceInfo]:
-        return fit(key, state.params, state.opt_state, append_pair(state.buffer, pair), config.update_steps)
-
-    def sample(key: Array, state: LaplaceState, n: int) -> Array:
-        if dense:
-            return _laplace_samples(key, state.params, state.factor.chol, n)
-        return _lowrank_samples(key, state.params, state.factor, n)
-
-    return PosteriorMethod(name="laplace", init=init, update=update, sample=sample, num_samples=config.num_samples)
+    optimizer = make_optimizer(config.optimizer, config.learning_rate, config.momentum)
+    spec = Retraining(init_params=model.init, trainer=make_trainer(make_loss, optimizer, config.batch_size), fit=fit, sample=sample)
+    return make_retraining_method("laplace", spec, warmup_steps=config.warmup_steps, update_steps=config.update_steps,
+                                  num_samples=config.num_samples)

@@ -1,6 +1,6 @@
 """LLMCMC: gradient-trained reward MLP, then NUTS over the last layer's parameters only.
 
-Paper (SPEC §3, appendix "Baselines"): train the entire network by gradient descent on all
+Paper (appendix "Baseline algorithms"): train the entire network by gradient descent on all
 data seen so far, then run NUTS (blackjax) over the final layer; belief initialisation
 uses 500 warm-up + 500 sampling iterations; each update builds a new log-density over all
 data so far and runs 20 warm-up + 500 sampling iterations; M models are subsampled from
@@ -38,49 +38,47 @@ Choices, documented:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Callable, NamedTuple
+from typing import Callable, NamedTuple
 
-import blackjax
 import jax
 import jax.numpy as jnp
 import numpy as np
-from blackjax.adaptation.base import get_filter_adapt_info_fn
-from blackjax.adaptation.step_size import dual_averaging_adaptation
 from jax import Array
 
+from .._fields import setting
+from .._optional import require
 from ..models import LabelledPairs, RewardMLP, bt_log_likelihood, bt_loss
 from .base import PosteriorMethod
-from .training import PairBuffer, append_pair, make_buffer, make_optimizer, train_steps
+from .retraining import Retraining, RetrainState, TrainingConfig, make_optimizer, make_retraining_method, make_trainer
 
-__all__ = ["LLMCMCConfig", "LLMCMCState", "LLMCMCInfo", "make_llmcmc"]
+__all__ = ["LLMCMCConfig", "LLMCMCState", "LLMCMCInfo", "LastLayerChain", "NUTSResult", "make_llmcmc", "run_nuts", "last_layer_design",
+           "last_layer_logdensity", "thin_indices"]
 
 
 @dataclass(frozen=True)
-class LLMCMCConfig:
+class LLMCMCConfig(TrainingConfig):
     """Last-layer NUTS hyperparameters, paper defaults (see module docstring)."""
 
-    num_samples: int = 100
-    learning_rate: float = 1e-4
-    batch_size: int = 8
-    warmup_steps: int = 420
-    update_steps: int = 420
-    initial_warmup: int = 500
-    initial_samples: int = 500
-    update_warmup: int = 20
-    update_samples: int = 500
-    prior_std: float = 1.0
-    target_accept: float = 0.8
-    initial_step_size: float = 1.0
-    max_num_doublings: int = 10
+    num_samples: int = setting(100, ge=1, help="Thinned last-layer draws kept, M.")
+    initial_warmup: int = setting(500, ge=0, help="NUTS warm-up steps at initialisation.")
+    initial_samples: int = setting(500, ge=1, help="NUTS draws at initialisation.")
+    update_warmup: int = setting(20, ge=0, help="NUTS step-size warm-up steps after each label.")
+    update_samples: int = setting(500, ge=1, help="NUTS draws after each label.")
+    prior_std: float = setting(1.0, gt=0.0, help="Prior std σ_p of the last layer.")
+    target_accept: float = setting(0.8, gt=0.0, lt=1.0, help="NUTS target acceptance rate.")
+    initial_step_size: float = setting(1.0, gt=0.0, help="Initial NUTS step size.")
+    max_num_doublings: int = setting(10, ge=1, help="Maximum NUTS tree doublings.")
 
 
-class LLMCMCState(NamedTuple):
-    params: Array               # [P]     gradient-trained network (body = feature map)
-    opt_state: Any              # Adam state of the network training
-    buffer: PairBuffer          # all labelled pairs so far
+class LastLayerChain(NamedTuple):
     step_size: Array            # scalar  last adapted NUTS step size
     inverse_mass_matrix: Array  # [K]     last adapted diagonal inverse mass matrix
     samples: Array              # [M, K]  thinned last-layer draws of the latest chain
+
+
+#: The LLMCMC state: the gradient-trained network ``params [P]`` (its body is the feature
+#: map), Adam state, ``posterior`` = :class:`LastLayerChain`, the pair buffer.
+LLMCMCState = RetrainState
 
 
 class LLMCMCInfo(NamedTuple):
@@ -101,7 +99,7 @@ class NUTSResult(NamedTuple):
     mean_num_steps: Array       # mean integration steps per transition
 
 
-def _run_nuts(
+def run_nuts(
     key: Array,
     logdensity: Callable[[Array], Array],
     init_position: Array,
@@ -126,6 +124,10 @@ def _run_nuts(
     Sampling: ``num_samples`` (static) NUTS transitions in ``lax.scan`` with the adapted
     parameters. Returns all draws and the chain/adaptation state to resume from.
     """
+    blackjax = require("blackjax", extra="mcmc", feature="the llmcmc method")
+    from blackjax.adaptation.base import get_filter_adapt_info_fn
+    from blackjax.adaptation.step_size import dual_averaging_adaptation
+
     d = init_position.shape[-1]
     k_warm, k_sample = jax.random.split(key)
     kernel = blackjax.nuts.build_kernel()
@@ -182,7 +184,7 @@ def _run_nuts(
     )
 
 
-def _last_layer_design(model: RewardMLP, theta: Array, pairs: LabelledPairs, beta: float) -> Array:
+def last_layer_design(model: RewardMLP, theta: Array, pairs: LabelledPairs, beta: float) -> Array:
     """Design rows g_i ``[n, K]`` with l_i = g_i·φ for the last layer φ = θ[last_layer_slice]."""
     fa = jnp.sum(model.features(theta, pairs.xa) * pairs.ma[..., None], axis=-2)  # [n, H]
     fb = jnp.sum(model.features(theta, pairs.xb) * pairs.mb[..., None], axis=-2)
@@ -190,7 +192,7 @@ def _last_layer_design(model: RewardMLP, theta: Array, pairs: LabelledPairs, bet
     return beta * jnp.concatenate([fa - fb, ones], axis=-1)
 
 
-def _last_layer_logdensity(design: Array, y: Array, w: Array, prior_std: float) -> Callable[[Array], Array]:
+def last_layer_logdensity(design: Array, y: Array, w: Array, prior_std: float) -> Callable[[Array], Array]:
     """φ ↦ Σ_i w_i log p(y_i | σ(g_i·φ)) − ||φ||²/(2 σ_p²)  (unnormalised log posterior)."""
 
     def logdensity(phi: Array) -> Array:
@@ -199,20 +201,13 @@ def _last_layer_logdensity(design: Array, y: Array, w: Array, prior_std: float) 
     return logdensity
 
 
-def _thin_indices(num_draws: int, m: int) -> np.ndarray:
+def thin_indices(num_draws: int, m: int) -> np.ndarray:
     """m indices evenly spaced over [0, num_draws) (repeats when m > num_draws)."""
     return np.round(np.linspace(0, num_draws - 1, m)).astype(np.int32)
 
 
 def make_llmcmc(model: RewardMLP, config: LLMCMCConfig = LLMCMCConfig(), *, beta: float = 1.0) -> PosteriorMethod:
     """Last-layer NUTS behind the posterior-method protocol (see module docstring)."""
-    if config.initial_samples < 1 or config.update_samples < 1:
-        raise ValueError("initial_samples and update_samples must be >= 1")
-    if config.num_samples < 1:
-        raise ValueError(f"num_samples must be >= 1, got {config.num_samples}")
-    if config.prior_std <= 0:
-        raise ValueError(f"prior_std must be > 0, got {config.prior_std}")
-    optimizer = make_optimizer("adam", config.learning_rate)
     start, _ = model.last_layer_slice
     m = config.num_samples
 
@@ -220,74 +215,29 @@ def make_llmcmc(model: RewardMLP, config: LLMCMCConfig = LLMCMCConfig(), *, beta
         del key
         return bt_loss(model, theta, batch, beta)
 
-    def train(key, theta, opt_state, pairs, num_steps):
-        theta, opt_state, _ = train_steps(
-            key, theta, opt_state, pairs, num_steps=num_steps, batch_size=config.batch_size, loss_fn=loss_fn, optimizer=optimizer
-        )
-        return theta, opt_state
+    def fit(key, theta, buffer, previous):
+        design = last_layer_design(model, theta, buffer.pairs, beta)
+        logdensity = last_layer_logdensity(design, buffer.pairs.y, buffer.pairs.w, config.prior_std)
+        if previous is None:  # initialisation: full window adaptation
+            steps, draws, tuning = config.initial_warmup, config.initial_samples, {"initial_step_size": config.initial_step_size}
+        else:  # restart at the retrained last layer, re-adapt the step size only
+            steps, draws = config.update_warmup, config.update_samples
+            tuning = {"step_size": previous.step_size, "inverse_mass_matrix": previous.inverse_mass_matrix}
+        res = run_nuts(key, logdensity, theta[start:], steps, draws, target_accept=config.target_accept,
+                        max_num_doublings=config.max_num_doublings, **tuning)
+        chain = LastLayerChain(step_size=res.step_size, inverse_mass_matrix=res.inverse_mass_matrix,
+                               samples=res.samples[thin_indices(res.samples.shape[0], m)])
+        info = LLMCMCInfo(loss=bt_loss(model, theta, buffer.pairs, beta), acceptance_rate=res.acceptance_rate,
+                          num_divergent=res.num_divergent, step_size=res.step_size, mean_num_steps=res.mean_num_steps)
+        return chain, info
 
-    def posterior(theta, buffer):
-        design = _last_layer_design(model, theta, buffer.pairs, beta)
-        return _last_layer_logdensity(design, buffer.pairs.y, buffer.pairs.w, config.prior_std)
-
-    def finish(theta, opt_state, buffer, res: NUTSResult):
-        idx = _thin_indices(res.samples.shape[0], m)
-        state = LLMCMCState(
-            params=theta,
-            opt_state=opt_state,
-            buffer=buffer,
-            step_size=res.step_size,
-            inverse_mass_matrix=res.inverse_mass_matrix,
-            samples=res.samples[idx],
-        )
-        info = LLMCMCInfo(
-            loss=bt_loss(model, theta, buffer.pairs, beta),
-            acceptance_rate=res.acceptance_rate,
-            num_divergent=res.num_divergent,
-            step_size=res.step_size,
-            mean_num_steps=res.mean_num_steps,
-        )
-        return state, info
-
-    def init(key: Array, warmup: LabelledPairs, capacity: int = 0) -> LLMCMCState:
-        buffer = make_buffer(warmup, max(capacity, int(warmup.y.shape[0])))
-        k_init, k_train, k_mcmc = jax.random.split(key, 3)
-        theta = model.init(k_init)
-        opt_state = optimizer.init(theta)
-        steps = config.warmup_steps if warmup.y.shape[0] > 0 else 0
-        theta, opt_state = train(k_train, theta, opt_state, buffer.pairs, steps)
-        res = _run_nuts(
-            k_mcmc,
-            posterior(theta, buffer),
-            theta[start:],
-            config.initial_warmup,
-            config.initial_samples,
-            target_accept=config.target_accept,
-            initial_step_size=config.initial_step_size,
-            max_num_doublings=config.max_num_doublings,
-        )
-        state, _ = finish(theta, opt_state, buffer, res)
-        return state
-
-    def update(key: Array, state: LLMCMCState, pair: LabelledPairs) -> tuple[LLMCMCState, LLMCMCInfo]:
-        buffer = append_pair(state.buffer, pair)
-        k_train, k_mcmc = jax.random.split(key)
-        theta, opt_state = train(k_train, state.params, state.opt_state, buffer.pairs, config.update_steps)
-        res = _run_nuts(
-            k_mcmc,
-            posterior(theta, buffer),
-            theta[start:],
-            config.update_warmup,
-            config.update_samples,
-            step_size=state.step_size,
-            inverse_mass_matrix=state.inverse_mass_matrix,
-            target_accept=config.target_accept,
-            max_num_doublings=config.max_num_doublings,
-        )
-        return finish(theta, opt_state, buffer, res)
-
-    def sample(key: Array, state: LLMCMCState, n: int) -> Array:
+    def sample(key, theta, chain, n):
         idx = jax.random.choice(key, m, (n,), replace=n > m)
-        return jax.vmap(lambda phi: state.params.at[start:].set(phi))(state.samples[idx])
+        return jax.vmap(lambda phi: theta.at[start:].set(phi))(chain.samples[idx])
 
-    return PosteriorMethod(name="llmcmc", init=init, update=update, sample=sample, num_samples=m)
+    spec = Retraining(
+        init_params=model.init,
+        trainer=make_trainer(lambda pairs: loss_fn, make_optimizer("adam", config.learning_rate), config.batch_size),
+        fit=fit, sample=sample, fit_needs_key=True,
+    )
+    return make_retraining_method("llmcmc", spec, warmup_steps=config.warmup_steps, update_steps=config.update_steps, num_samples=m)

@@ -1,6 +1,6 @@
 """PreferenceEKF: iterated extended Kalman filtering of reward-network weights in a subspace.
 
-Belief over subspace coordinates z ∈ R^d, θ(z) = A z + θ* (see :mod:`prefekf.subspace`):
+Belief over subspace coordinates z ∈ R^d, θ(z) = A z + θ* (see :mod:`prefekf.posteriors.subspace`):
 
 - prior        b_0 = N(0, W),                       W = 0.07·I
 - dynamics     z_i = z_{i−1} + u,  u ~ N(0, U),     U = 1e-4·I
@@ -18,16 +18,17 @@ memory, O(n_linearize·(d² + cost of one gradient of h)) time; old data are nev
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 from jax import Array
 
+from .._fields import ConfigError, check, setting
 from ..linalg import joseph_update, sample_mvn, symmetrize
 from ..models import LabelledPairs, RewardMLP, pair_probs
-from ..subspace import SGDConfig, build_subspace
+from .subspace import SUBSPACES, SGDConfig, build_subspace
 from .base import PosteriorMethod
 
 __all__ = ["EKFConfig", "EKFState", "EKFInfo", "make_ekf", "predict", "iterated_update"]
@@ -35,16 +36,19 @@ __all__ = ["EKFConfig", "EKFState", "EKFInfo", "make_ekf", "predict", "iterated_
 
 @dataclass(frozen=True)
 class EKFConfig:
-    """PreferenceEKF hyperparameters, paper defaults (SPEC §2)."""
+    """PreferenceEKF hyperparameters, paper defaults (§4 and appendix "Implementation details")."""
 
-    num_samples: int = 100
-    subspace_dim: int = 200
-    subspace: str = "svd"
-    n_linearize: int = 5
-    prior_var: float = 0.07
-    process_var: float = 1e-4
-    obs_var: float = 0.07
-    sgd: SGDConfig = field(default_factory=SGDConfig)
+    num_samples: int = setting(100, ge=1, help="Posterior samples per acquisition/prediction M.")
+    subspace_dim: int = setting(200, ge=1, help="Subspace dimension d.")
+    subspace: str = setting("svd", choices=lambda: sorted(SUBSPACES), help="Subspace construction: svd or random.")
+    n_linearize: int = setting(5, ge=1, help="Iterated-EKF relinearisations per label.")
+    prior_var: float = setting(0.07, gt=0.0, help="Prior variance W of the subspace coordinates.")
+    process_var: float = setting(1e-4, ge=0.0, help="Process-noise variance U per label.")
+    obs_var: float = setting(0.07, gt=0.0, help="Measurement-noise variance V.")
+    sgd: SGDConfig = setting(factory=SGDConfig, help="SGD of the subspace warm-up.")
+
+    def __post_init__(self) -> None:
+        check(self, "method.options")
 
 
 class EKFState(NamedTuple):
@@ -100,11 +104,9 @@ def iterated_update(
 
 def make_ekf(model: RewardMLP, config: EKFConfig = EKFConfig(), *, beta: float = 1.0) -> PosteriorMethod:
     """PreferenceEKF behind the posterior-method protocol."""
-    if config.n_linearize < 1:
-        raise ValueError(f"n_linearize must be >= 1, got {config.n_linearize}")
-    if config.subspace_dim < 1:
-        raise ValueError(f"subspace_dim must be >= 1, got {config.subspace_dim}")
-
+    if config.subspace_dim > model.num_params:
+        raise ConfigError(f"method.options.subspace_dim={config.subspace_dim}: exceeds the reward MLP's {model.num_params} "
+                          "parameters; lower it or widen the network (--hidden)")
     def init(key: Array, warmup: LabelledPairs, capacity: int = 0) -> EKFState:
         del capacity  # the filter keeps no data
         k_net, k_sub = jax.random.split(key)

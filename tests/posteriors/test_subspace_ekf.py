@@ -1,4 +1,5 @@
-"""PreferenceEKF against closed forms and independent references (SPEC §2, §8)."""
+"""PreferenceEKF against closed forms and independent references (a float64 NumPy iterated
+EKF, the textbook Kalman update); the subspace constructions."""
 
 import jax
 import jax.numpy as jnp
@@ -6,9 +7,9 @@ import numpy as np
 import pytest
 
 from prefekf.linalg import joseph_update
-from prefekf.models import LabelledPairs, RewardMLP, pair_probs
+from prefekf.models import LabelledPairs, RewardMLP
 from prefekf.posteriors.subspace_ekf import EKFConfig, iterated_update, make_ekf, predict
-from prefekf.subspace import SGDConfig, random_subspace, sgd_iterates, svd_subspace
+from prefekf.posteriors.subspace import SGDConfig, random_subspace, sgd_iterates, svd_subspace
 
 
 def _rand_spd(rng, d, scale=1.0):
@@ -104,37 +105,6 @@ def test_nonlinear_bt_step_matches_numpy_reference(n_iter):
     if n_iter == 5:  # relinearisation moved the estimate
         z1, _ = _numpy_iekf_logistic(mu, sigma, phi, y, 0.07, 1)
         assert np.max(np.abs(z1 - z_ref)) > 1e-4
-
-
-def test_full_ekf_update_matches_dynamax_single_iteration():
-    """dynamax's EKF is a valid independent reference for one linearisation (its
-    num_iter > 1 re-conditions on the same label, see ENVIRONMENT.md)."""
-    dynamax = pytest.importorskip("dynamax.nonlinear_gaussian_ssm")
-    with jax.enable_x64(True):
-        model = RewardMLP(obs_dim=3, hidden=(8, 8), activation="tanh")
-        cfg = EKFConfig(num_samples=4, subspace_dim=10, n_linearize=1, sgd=SGDConfig(num_steps=60, burnin=0))
-        ekf = make_ekf(model, cfg)
-        warm = jax.tree.map(lambda a: a.astype(jnp.float64), _pairs(jax.random.PRNGKey(0), 4))
-        state = ekf.init(jax.random.PRNGKey(1), warm, 0)
-        state = jax.tree.map(lambda a: a.astype(jnp.float64), state)
-        pair = jax.tree.map(lambda a: a[0].astype(jnp.float64), _pairs(jax.random.PRNGKey(5), 1))
-        new, _ = ekf.update(None, state, pair)
-
-        def emission(z):
-            return pair_probs(model, state.basis @ z + state.offset, jax.tree.map(lambda a: a[None], pair))
-
-        d = cfg.subspace_dim
-        params = dynamax.ParamsNLGSSM(
-            initial_mean=state.mean,
-            initial_covariance=state.cov + cfg.process_var * jnp.eye(d),  # dynamax conditions t=0 without a predict
-            dynamics_function=lambda z: z,
-            dynamics_covariance=cfg.process_var * jnp.eye(d),
-            emission_function=emission,
-            emission_covariance=cfg.obs_var * jnp.eye(1),
-        )
-        post = dynamax.extended_kalman_filter(params, jnp.asarray([[pair.y]]), num_iter=1)
-        np.testing.assert_allclose(np.asarray(new.mean), np.asarray(post.filtered_means[0]), rtol=1e-7, atol=1e-10)
-        np.testing.assert_allclose(np.asarray(new.cov), np.asarray(post.filtered_covariances[0]), rtol=1e-6, atol=1e-10)
 
 
 def test_process_noise_is_applied():

@@ -14,10 +14,11 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from prefekf import sweeps
 from prefekf.cli import app
 from prefekf.config import ConfigError
-from prefekf.runs import RUN_FILES
+from prefekf.experiments import sweeps
+from prefekf.experiments.rundir import FINAL_FILES, is_complete, run_status
+from prefekf.experiments.sweeps.presets import SMALL_BASE
 
 TINY = {"budget": 3, "pool_size": 200, "test_size": 100, "subspace_dim": 10, "num_samples": 8, "segment_length": 10}
 TINY_FLAGS = ["--budget", "3", "--pool-size", "200", "--test-size", "100", "--subspace-dim", "10",
@@ -32,8 +33,8 @@ def _cli(args):
 def test_random_querying_is_in_the_grid_by_default():
     spec = sweeps.SweepSpec(tasks=("synthetic",), seeds=(0, 1), methods=("ekf",), base=TINY)
     runs = sweeps.plan(spec)
-    assert sorted((r.config.acquisition, r.config.seed) for r in runs) == [("infogain", 0), ("infogain", 1), ("random", 0), ("random", 1)]
-    assert all(r.config.budget == 3 and r.config.dataset == "synthetic" for r in runs)
+    assert sorted((r.config.acquisition.name, r.config.seed) for r in runs) == [("infogain", 0), ("infogain", 1), ("random", 0), ("random", 1)]
+    assert all(r.config.budget == 3 and r.config.task.dataset == "synthetic" for r in runs)
     assert len(sweeps.plan(spec.replace(include_random=False))) == 2
     assert len(sweeps.plan(spec.replace(acquisitions=("infogain", "random", "entropy")))) == 6
 
@@ -53,8 +54,8 @@ def test_run_ids_deterministic_readable_and_config_sensitive():
 
 def test_method_options_apply_to_methods_that_have_them():
     spec = sweeps.SweepSpec(tasks=("synthetic",), methods=("ekf", "ensemble"), base={**TINY, "method_options": {"update_steps": 7}})
-    by_method = {r.config.method: r.config.method_options for r in sweeps.plan(spec)}
-    assert by_method == {"ekf": {}, "ensemble": {"update_steps": 7}}
+    by_method = {r.config.method.name: r.config.method.options for r in sweeps.plan(spec)}
+    assert by_method == {"ekf": {"subspace_dim": 10}, "ensemble": {"update_steps": 7}}
     with pytest.raises(ConfigError, match="bogus"):
         sweeps.plan(spec.replace(base={"method_options": {"bogus": 1}}))
     strict = spec.replace(base=TINY, method_overrides={"ensemble": {"method_options": {"n_linearize": 2}}})
@@ -77,10 +78,10 @@ def test_spec_file_and_flags_override(tmp_path, suffix):
     path.write_text(text)
     spec = sweeps.resolve_spec(spec_file=path, seeds=[7], base={"pool_size": 200})
     assert spec.name == "main" and spec.seeds == (7,) and spec.methods == ("ekf", "ensemble")
-    assert spec.base["budget"] == 3 and spec.base["pool_size"] == 200 and spec.base["test_size"] == sweeps.SMALL_BASE["test_size"]
+    assert spec.base["budget"] == 3 and spec.base["pool_size"] == 200 and spec.base["test_size"] == SMALL_BASE["test_size"]
     runs = sweeps.plan(spec)
     assert len(runs) == 2 * 2 * 2
-    assert {r.config.method_options.get("update_steps") for r in runs if r.config.method == "ensemble"} == {5}
+    assert {r.config.method.options.get("update_steps") for r in runs if r.config.method.name == "ensemble"} == {5}
     bad = tmp_path / f"bad{suffix}"
     bad.write_text("tasks = 3\n" if suffix == ".toml" else "tasks: 3\n")
     with pytest.raises(ConfigError, match=rf"bad{suffix}.*tasks"):
@@ -108,15 +109,19 @@ def test_presets_small_and_paper_scale(tmp_path):
     assert sweeps.preset("acquisition").all_acquisitions == ("disagreement", "entropy", "random")
     assert sweeps.preset("same-m").base["num_samples"] == 5
     sc = sweeps.plan(sweeps.preset("same-compute"))
-    assert {r.config.method_options.get("update_steps") for r in sc if r.config.method != "ekf"} == {sweeps.SAME_COMPUTE_UPDATE_STEPS}
-    assert all(r.config.warmup == 0 and r.config.subspace == "random" for r in sweeps.plan(sweeps.preset("no-warmup")))
+    assert {r.config.method.options.get("update_steps") for r in sc if r.config.method.name != "ekf"} == {sweeps.SAME_COMPUTE_UPDATE_STEPS}
+    assert all(r.config.task.warmup == 0 and r.config.get("subspace") in ("random", None) for r in sweeps.plan(sweeps.preset("no-warmup")))
+    assert all(r.config.get("subspace") == "random" for r in sweeps.plan(sweeps.preset("no-warmup")) if r.config.method.name == "ekf")
     assert sweeps.preset("scaling-m", paper_scale=True).grid["num_samples"] == (5, 15, 30, 50, 75, 100, 150)
     hidden = sweeps.preset("scaling-params", paper_scale=True).grid["hidden"]
     assert (32, 32) in hidden and (1024, 1024, 1024) in hidden
     assert set(sweeps.preset("subspace-ablation").grid["subspace"]) == {"svd", "random"}
     assert len(sweeps.preset("soar", soar_root=soar).tasks) == 2
+    (tmp_path / "empty").mkdir()
     with pytest.raises(ConfigError, match="no SOAR task"):
         sweeps.preset("soar", soar_root=tmp_path / "empty")
+    with pytest.raises(ConfigError, match="no such directory"):
+        sweeps.preset("soar", soar_root=tmp_path / "missing")
     with pytest.raises(ConfigError, match="preset"):
         sweeps.preset("nope")
 
@@ -150,7 +155,8 @@ def test_failed_run_is_recorded_not_fatal(tmp_path):
     assert len(failures) == 1 and "Traceback" in failures[0]["error"] and "segment_length" in failures[0]["error"]
     sweep = json.loads((tmp_path / "res" / "sweep.json").read_text())
     assert sweep["counts"]["failed"] == 1 and sweep["runs"][0]["status"] == "failed" and sweep["status"] == "finished"
-    assert not any(sweeps.is_complete(p) for p in (tmp_path / "res" / "runs").rglob("*"))
+    assert not any(is_complete(p) for p in (tmp_path / "res" / "runs").rglob("*"))
+    assert {run_status(p) for p in (tmp_path / "res" / "runs").glob("*/*")} == {"failed"}  # marked, kept
 
 
 def _rows_without_timing(run_dir: Path):
@@ -171,13 +177,14 @@ def test_sweep_killed_mid_way_resumes_each_run_once_with_identical_results(tmp_p
     done = subprocess.run(cmd(ref), env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     planned = sweeps.plan(sweeps.SweepSpec(tasks=("synthetic",), seeds=(0, 1), methods=("ekf",), base=TINY))
-    assert len(planned) == 4 and all(sweeps.is_complete(ref / "runs" / p.run_id) for p in planned)
+    assert len(planned) == 4 and all(is_complete(ref / "runs" / p.run_id) for p in planned)
 
     proc = subprocess.Popen(cmd(out), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 240
     try:
         while time.monotonic() < deadline:
-            if any(sweeps.is_complete(out / "runs" / p.run_id) for p in planned):
+            if any(is_complete(out / "runs" / p.run_id) for p in planned) and \
+                    any(run_status(out / "runs" / p.run_id) == "running" for p in planned):
                 break
             assert proc.poll() is None, proc.stderr.read()[-3000:]
             time.sleep(0.05)
@@ -185,23 +192,21 @@ def test_sweep_killed_mid_way_resumes_each_run_once_with_identical_results(tmp_p
     finally:
         proc.kill()
         proc.wait()
-    complete = [p for p in planned if sweeps.is_complete(out / "runs" / p.run_id)]
+    complete = [p for p in planned if is_complete(out / "runs" / p.run_id)]
     assert 1 <= len(complete) < len(planned)
     stamps = {p.run_id: (out / "runs" / p.run_id / "metrics.json").stat().st_mtime_ns for p in complete}
-    # What a kill during a write leaves behind: a temp sibling and a half-written directory.
+    started = [p for p in planned if run_status(out / "runs" / p.run_id) in ("running", "failed")]
+    # A leftover of the earlier write-then-rename layout beside a run: cleaned, never reported as a run.
     todo = [p for p in planned if p not in complete]
-    half = out / "runs" / todo[0].run_id
-    half.mkdir(parents=True, exist_ok=True)
-    (half / "config.json").write_text("{}")
-    partial = half.parent / f".{half.name}.partial-abc123"
-    partial.mkdir()
+    partial = (out / "runs" / todo[0].run_id).parent / f".{todo[0].run_id.split('/')[1]}.partial-abc123"
+    partial.mkdir(parents=True)
     (partial / "metrics.json").write_text("{")
 
     again = subprocess.run(cmd(out), env=env, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0, again.stderr[-3000:]
     sweep = json.loads((out / "sweep.json").read_text())
     assert sweep["counts"]["skipped"] == len(complete) and sweep["counts"]["done"] == len(planned) - len(complete)
-    assert sweep["counts"]["failed"] == 0 and sweep["status"] == "finished"
+    assert sweep["counts"]["resumed"] == len(started) and sweep["counts"]["failed"] == 0 and sweep["status"] == "finished"
     assert not partial.exists()
     for p in complete:  # not run again
         assert (out / "runs" / p.run_id / "metrics.json").stat().st_mtime_ns == stamps[p.run_id]
@@ -209,7 +214,7 @@ def test_sweep_killed_mid_way_resumes_each_run_once_with_identical_results(tmp_p
     assert entries == sorted(p.run_id.split("/")[1] for p in planned)  # each run exactly once, nothing left over
     for p in planned:
         d = out / "runs" / p.run_id
-        assert all((d / f).is_file() for f in RUN_FILES)
+        assert all((d / f).is_file() for f in FINAL_FILES)
         assert _rows_without_timing(d) == _rows_without_timing(ref / "runs" / p.run_id), p.run_id
 
 
@@ -229,9 +234,9 @@ def test_tiny_preset_on_local_ray_then_report(tmp_path, monkeypatch):
     assert res.exit_code == 0, res.output
     sweep = json.loads((out / "sweep.json").read_text())
     assert sweep["backend"] == "ray" and sweep["ray_address"] and sweep["name"] == "main"
-    assert sweep["counts"] == {"planned": 16, "done": 16, "skipped": 0, "failed": 0, "redone": 0}
+    assert sweep["counts"] == {"planned": 16, "done": 16, "skipped": 0, "failed": 0, "resumed": 0}
     assert not (out / "failures.json").exists()
-    run_dirs = [d for d in (out / "runs").glob("*/*") if sweeps.is_complete(d)]
+    run_dirs = [d for d in (out / "runs").glob("*/*") if is_complete(d)]
     assert len(run_dirs) == 16 and {d.parent.name for d in run_dirs} == {"synthetic", "synthetic-seed1"}
 
     again = _cli([*args, "--backend", "serial"])  # the same sweep again: everything is complete

@@ -26,7 +26,7 @@ def test_infogain_hand_computed():
     h09 = -(0.9 * math.log2(0.9) + 0.1 * math.log2(0.1))
     got = infogain(None, jnp.array([[0.9, 0.1], [0.5, 0.5], [1.0, 0.0], [1.0, 1.0]]))
     np.testing.assert_allclose(np.asarray(got), [1 - h09, 0.0, 1.0, 0.0], atol=1e-6)
-    # literal SPEC formula (1/M) Σ_y Σ_m P_m(y) log2(M P_m(y) / Σ_m' P_m'(y))
+    # literal formula of the paper's appendix "Acquisition functions": (1/M) Σ_y Σ_m P_m(y) log2(M P_m(y) / Σ_m' P_m'(y))
     p = np.array([0.2, 0.7, 0.4])
     lit = 0.0
     for py in (p, 1 - p):

@@ -1,6 +1,6 @@
 """Affine parameter subspaces θ(z) = A z + θ* for subspace inference.
 
-Two constructions (SPEC §2), picked by name from :data:`SUBSPACES`:
+Two constructions (paper §4 and appendix "Implementation details"), picked by name from :data:`SUBSPACES`:
 
 - ``"svd"``: run plain SGD (lr 1e-4, momentum 0.9, batch size 1) on the warm-up pairs
   for 420 steps, drop the first 20 iterates and keep every other one (200 iterates);
@@ -24,21 +24,27 @@ import jax.numpy as jnp
 import optax
 from jax import Array
 
-from .models import LabelledPairs, RewardMLP, bt_loss
+from .._fields import ConfigError, check, setting
+from ..models import LabelledPairs, RewardMLP, bt_loss
 
 __all__ = ["SGDConfig", "Subspace", "sgd_iterates", "svd_subspace", "random_subspace", "SUBSPACES", "build_subspace"]
 
 
 @dataclass(frozen=True)
 class SGDConfig:
-    """SGD used to find θ* and the SVD directions (SPEC §2 defaults)."""
+    """SGD used to find θ* and the SVD directions (paper appendix defaults)."""
 
-    learning_rate: float = 1e-4
-    momentum: float = 0.9
-    batch_size: int = 1
-    num_steps: int = 420
-    burnin: int = 20
-    thin: int = 2
+    learning_rate: float = setting(1e-4, gt=0.0, help="SGD learning rate of the subspace warm-up.")
+    momentum: float = setting(0.9, ge=0.0, lt=1.0, help="SGD momentum.")
+    batch_size: int = setting(1, ge=1, help="SGD minibatch size.")
+    num_steps: int = setting(420, ge=1, help="SGD steps on the warm-up pairs.")
+    burnin: int = setting(20, ge=0, help="Iterates dropped before the SVD.")
+    thin: int = setting(2, ge=1, help="Keep every thin-th iterate.")
+
+    def __post_init__(self) -> None:
+        check(self, "method.options.sgd")
+        if self.burnin >= self.num_steps:
+            raise ConfigError(f"method.options.sgd.burnin={self.burnin}: must be < num_steps={self.num_steps}")
 
 
 class Subspace(NamedTuple):

@@ -1,19 +1,19 @@
-"""Queries, oracle and pool scoring: SPEC §8 traps and brute-force references."""
+"""Queries, oracle, task and pool scoring: the correctness traps (disjoint sets, training-only
+normalisation, randomised slots, never asking twice) and brute-force references."""
 
 import dataclasses
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from prefekf.config import RunConfig
 from prefekf.datasets import TrajectoryDataset, make_synthetic
-from prefekf.loop import build_method, prepare_task, run_loop
+from prefekf import build_method, prepare_task, run_loop
 from prefekf.models import RewardMLP, segment_returns
 from prefekf.oracles import BTOracle, bt_labels, flip_rate
 from prefekf.predictive import build_pair_index, make_pair_prob_fn
-from prefekf.queries import QueryError, QuerySet, fit_normalizer, gather_segments, touched_states
+from prefekf.queries import QueryError, QuerySet, gather_segments, touched_states
 
 CFG = RunConfig(dataset="synthetic", segment_length=10, pool_size=2000, test_size=500, budget=10, num_samples=8,
                 subspace_dim=20, warmup=8)

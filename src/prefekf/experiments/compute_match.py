@@ -1,4 +1,5 @@
-"""The "same compute budget" variant (SPEC §6.4): cut the baselines' gradient steps per
+"""The "same compute budget" variant (paper appendix "Training runtime under the same compute
+budget"): cut the baselines' gradient steps per
 update until one update costs what a PreferenceEKF update costs *on this machine*.
 
     t_ekf      = median wall time of one jitted EKF update (same task, model, seed)
@@ -10,7 +11,7 @@ update until one update costs what a PreferenceEKF update costs *on this machine
 A baseline whose fixed part alone exceeds the EKF update (Laplace's Cholesky, LLMCMC's
 NUTS) gets the minimum of one gradient step per label. The result depends on the machine
 (and its load), so it is recorded in the run's ``config.json``
-(``method_options.update_steps``) and ``summary.json`` (``same_compute``); rerun with ``--option update_steps=K`` to reproduce a run exactly.
+(``method.options.update_steps``) and ``summary.json`` (``same_compute``); rerun with ``--option update_steps=K`` to reproduce a run exactly.
 """
 
 from __future__ import annotations
@@ -21,8 +22,9 @@ from typing import Any
 import jax
 import numpy as np
 
-from .config import RunConfig
-from .loop import Task, build_method
+from ..config import RunConfig
+from ..loop import build_method
+from ..task import Task
 
 __all__ = ["matched_update_steps"]
 
@@ -43,9 +45,9 @@ def matched_update_steps(config: RunConfig, task: Task, *, probe_steps: int = 40
     Returns ``{"update_steps", "ekf_update_s", "fixed_s", "step_s"}``. Raises ValueError for
     a method without gradient steps (``ekf``).
     """
-    if config.method == "ekf":
+    if config.method.name == "ekf":
         raise ValueError("same_compute applies to the baselines; the EKF is the reference")
-    key = jax.random.PRNGKey(config.seed)
+    key = jax.random.key(config.seed)
     capacity = task.warmup.size + max(config.budget, 1)
     warm, one = task.warmup_pairs(), task.pool_pair(0)
     obs_dim = task.dataset.obs_dim
@@ -57,7 +59,7 @@ def matched_update_steps(config: RunConfig, task: Task, *, probe_steps: int = 40
 
     ekf_cfg = config.replace(method="ekf", num_samples=None, method_options={})
     t_ekf = update_time(ekf_cfg)
-    opts = {k: v for k, v in config.method_options.items() if k != "update_steps"}
+    opts = {k: v for k, v in config.method.options.items() if k != "update_steps"}
     t0 = update_time(config.replace(method_options={**opts, "update_steps": 0}))
     tk = update_time(config.replace(method_options={**opts, "update_steps": probe_steps}))
     t_step = max((tk - t0) / probe_steps, 1e-9)

@@ -1,0 +1,24 @@
+"""Command-line interface (thin: parses flags, calls library functions, prints)."""
+
+from __future__ import annotations
+
+import typer
+
+from .experiments import MultiValueCommand, datasets, report, sweep
+from .run import run
+
+__all__ = ["app", "main"]
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="prefekf: active preference-based reward learning with subspace EKF.")
+app.command()(run)
+app.command(cls=MultiValueCommand)(sweep)
+app.command()(report)
+app.command()(datasets)
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,392 @@
+"""The run directory: the one owner of its layout, its writes, its status and its loading.
+
+A run directory holds::
+
+    prefekf-run.json   marker: format version, status running | complete | failed, step,
+                       budget, timestamps, the error of a failed run
+    config.json        every setting (nested RunConfig) plus ``resolved`` sizes
+    metrics.json       {"columns": [...], "rows": [...]}, rewritten after every step
+    checkpoint/        while running: the method state after the last step (one .npy per
+                       state leaf, written only when it changed, and meta.json — the
+                       commit point — with the rows, asked queries and timings)
+    metrics.csv, summary.json, posterior.npz, metrics.png    once complete
+
+Safety rules (:meth:`RunWriter.open`): a directory is a run directory only if it holds
+the marker (or, for runs written before the marker existed, every legacy run file).
+Nothing else is ever deleted or overwritten: ``--out`` on a non-empty folder that is not a
+run directory is refused, a complete run is replaced only with ``overwrite`` (and then
+only the files prefekf wrote are removed), an incomplete one is continued with
+``resume`` or replaced with ``overwrite``. The target is checked, created and locked
+before any computation; the lock (``fcntl.flock`` on ``.prefekf-lock``) refuses a second
+writer and is released by the OS when the process dies. Every file is written to a
+temporary name and moved into place, so a kill leaves the previous version; leftover
+temporary files are cleaned the next time the directory is opened.
+"""
+
+from __future__ import annotations
+
+import csv
+import errno
+import fcntl
+import json
+import math
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+
+__all__ = [
+    "RunDirError", "RunWriter", "RunFiles", "RUN_FORMAT_VERSION", "MARKER", "run_status", "is_complete", "is_run_dir",
+    "read_run", "iter_run_dirs", "json_safe", "os_error", "write_json", "read_json", "clean_leftovers", "save_arrays", "load_arrays",
+]
+
+RUN_FORMAT_VERSION = 2
+MARKER = "prefekf-run.json"
+LOCK = ".prefekf-lock"
+CHECKPOINT = "checkpoint"
+FINAL_FILES = ("config.json", "metrics.json", "metrics.csv", "summary.json", "posterior.npz", "metrics.png")
+#: What a run written before the marker existed (format version 1) holds when complete.
+LEGACY_FILES = FINAL_FILES
+_OWN = (MARKER, LOCK, CHECKPOINT, *FINAL_FILES)
+_TMP = ".tmp-"
+
+
+class RunDirError(ValueError):
+    """A run directory cannot be used as asked; the message names the path and the way out."""
+
+
+def json_safe(x: Any) -> Any:
+    """JSON-ready copy: NaN/inf → None, NumPy scalars/arrays → Python, tuples → lists."""
+    if isinstance(x, dict):
+        return {str(k): json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [json_safe(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        return None if not math.isfinite(float(x)) else float(x)
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    if isinstance(x, np.ndarray):
+        return json_safe(x.tolist())
+    return x
+
+
+def os_error(path: Path, e: OSError) -> RunDirError:
+    what = {errno.ENOSPC: "no space left on the device", errno.EACCES: "permission denied", errno.EROFS: "read-only file system",
+            errno.ENOTDIR: "a parent is not a directory", errno.EEXIST: "it exists"}.get(e.errno, e.strerror or str(e))
+    return RunDirError(f"{path}: cannot write ({what})")
+
+
+def _replace_into(path: Path, write: Callable[[Path], None]) -> None:
+    tmp = path.with_name(f".{path.name}{_TMP}{os.getpid()}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise os_error(path, e) from None
+
+
+def write_json(path: str | os.PathLike, obj: Any) -> None:
+    """Atomically write ``obj`` as JSON (NaN → null)."""
+    text = json.dumps(json_safe(obj), indent=2, allow_nan=False) + "\n"
+    _replace_into(Path(path), lambda t: t.write_text(text))
+
+
+def read_json(path: str | os.PathLike, *, expect: type | None = dict) -> Any:
+    """Read a JSON file; RunDirError naming the file if it is missing, unreadable or not of
+    type ``expect``."""
+    p = Path(path)
+    try:
+        obj = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise RunDirError(f"{p}: missing") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise RunDirError(f"{p}: unreadable ({e})") from None
+    if expect is not None and not isinstance(obj, expect):
+        raise RunDirError(f"{p}: expected a JSON {expect.__name__}, got {type(obj).__name__}")
+    return obj
+
+
+def save_arrays(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> None:
+    """Atomically write an ``.npz`` of named arrays."""
+    def write(t: Path) -> None:
+        with open(t, "wb") as f:
+            np.savez(f, **arrays)
+
+    _replace_into(Path(path), write)
+
+
+def load_arrays(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Every array of an ``.npz``; RunDirError naming the file if it is missing or damaged."""
+    p = Path(path)
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise RunDirError(f"{p}: missing") from None
+    except Exception as e:  # zipfile.BadZipFile, ValueError, OSError on a truncated file
+        raise RunDirError(f"{p}: damaged or truncated ({type(e).__name__}: {e})") from None
+
+
+def run_status(path: str | os.PathLike) -> str | None:
+    """``"complete"``, ``"running"``, ``"failed"`` for a run directory (``"complete"`` for a
+    complete legacy one), ``None`` for anything else."""
+    p = Path(path)
+    if not p.is_dir():
+        return None
+    if (p / MARKER).is_file():
+        try:
+            marker = read_json(p / MARKER)
+        except RunDirError:
+            return "failed"
+        status = marker.get("status")
+        return status if status in ("running", "complete", "failed") else "failed"
+    if all((p / f).is_file() for f in LEGACY_FILES):
+        return "complete"
+    return None
+
+
+def is_complete(path: str | os.PathLike) -> bool:
+    return run_status(path) == "complete"
+
+
+def is_run_dir(path: str | os.PathLike) -> bool:
+    return run_status(path) is not None
+
+
+def clean_leftovers(path: str | os.PathLike) -> list[Path]:
+    """Remove temporary files an interrupted write left in a run directory, and the
+    ``.NAME.partial-*`` / ``.NAME.old-*`` siblings of the earlier write-then-rename
+    layout; returns what was removed."""
+    p = Path(path)
+    removed: list[Path] = []
+    for d in (p, p / CHECKPOINT):
+        if d.is_dir():
+            for left in d.glob(f".*{_TMP}*"):
+                left.unlink(missing_ok=True)
+                removed.append(left)
+    if p.parent.is_dir():
+        for pattern in (f".{p.name}.partial-*", f".{p.name}.old-*"):
+            for left in p.parent.glob(pattern):
+                shutil.rmtree(left, ignore_errors=True)
+                removed.append(left)
+    return removed
+
+
+@dataclass
+class RunFiles:
+    """A run directory's JSON files, read back."""
+
+    path: Path
+    marker: dict[str, Any]
+    config: dict[str, Any]
+    rows: list[dict[str, Any]]
+    summary: dict[str, Any] | None
+
+
+def read_run(path: str | os.PathLike, *, require_complete: bool = True) -> RunFiles:
+    """Read config, metrics, summary and marker; RunDirError (naming the file) when the
+    directory is not a run directory, is incomplete (with ``require_complete``), was
+    written by a newer prefekf, or has unreadable files."""
+    p = Path(path)
+    status = run_status(p)
+    if status is None:
+        raise RunDirError(f"{p}: not a prefekf run directory (no {MARKER})" if p.is_dir() else f"{p}: run directory does not exist")
+    marker = read_json(p / MARKER) if (p / MARKER).is_file() else {"format_version": 1, "status": "complete"}
+    version = marker.get("format_version")
+    if not isinstance(version, int) or version > RUN_FORMAT_VERSION:
+        raise RunDirError(f"{p / MARKER}: run directory format version {version!r}; this prefekf reads versions 1–{RUN_FORMAT_VERSION}")
+    if require_complete and status != "complete":
+        raise RunDirError(f"{p}: incomplete run (status {status}, step {marker.get('step')}/{marker.get('budget')}); "
+                          f"continue it with `prefekf run --resume {p}`")
+    config = read_json(p / "config.json")
+    metrics = read_json(p / "metrics.json") if status == "complete" or (p / "metrics.json").is_file() else {"rows": []}
+    rows = metrics.get("rows")
+    if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
+        raise RunDirError(f"{p / 'metrics.json'}: field 'rows' must be a list of objects")
+    summary = read_json(p / "summary.json") if status == "complete" else None
+    return RunFiles(p, marker, config, rows, summary)
+
+
+def iter_run_dirs(root: str | os.PathLike) -> Iterable[Path]:
+    """Complete run directories under ``root`` (any depth; hidden folders skipped)."""
+    base = Path(root)
+    for cfg in sorted(base.rglob("config.json")):
+        rel = cfg.parent.relative_to(base)
+        if any(part.startswith(".") for part in rel.parts):
+            continue
+        if is_complete(cfg.parent):
+            yield cfg.parent
+
+
+class RunWriter:
+    """Writes one run directory (see the module docstring); holds its lock while open."""
+
+    def __init__(self, path: Path, lock_fd: int, marker: dict[str, Any]):
+        self.path, self._lock_fd, self.marker = path, lock_fd, marker
+        self._leaf_ids: dict[int, tuple[int, str]] = {}
+
+    # -- opening
+    @staticmethod
+    def check(path: str | os.PathLike, *, overwrite: bool = False, resume: bool = False) -> str | None:
+        """Whether :meth:`open` would accept the target (RunDirError naming the path and the
+        flag that would help if not); returns its run status. Changes nothing."""
+        p = Path(path).expanduser().absolute()
+        if p.exists() and not p.is_dir():
+            raise RunDirError(f"{p}: exists and is not a directory; choose another --out")
+        parent = next((a for a in p.parents if a.exists()), None)
+        if parent is not None and not parent.is_dir():
+            raise RunDirError(f"{p}: {parent} is not a directory; choose another --out")
+        status = run_status(p)
+        if status is None and p.is_dir() and any(p.iterdir()):
+            raise RunDirError(f"{p}: not empty and not a prefekf run directory; nothing there is touched — choose another --out")
+        if resume and status is None:
+            raise RunDirError(f"{p}: no run to resume here")
+        if status == "complete" and not overwrite and not resume:
+            raise RunDirError(f"{p}: holds a complete run; pass --overwrite to replace it (or choose another --out)")
+        if status in ("running", "failed") and not (overwrite or resume):
+            raise RunDirError(f"{p}: holds an incomplete run (status {status}); continue it with --resume {p} "
+                              "or replace it with --overwrite")
+        return status
+
+    @classmethod
+    def open(cls, path: str | os.PathLike, *, overwrite: bool = False, resume: bool = False, budget: int | None = None) -> "RunWriter":
+        """Check the target, create it if needed, take the lock; raise RunDirError (naming
+        the path and the flag that would help) before any computation."""
+        p = Path(path).expanduser().absolute()
+        status = cls.check(p, overwrite=overwrite, resume=resume)
+        try:
+            p.mkdir(parents=True, exist_ok=True)
+            fd = os.open(p / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:
+            raise os_error(p, e) from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            raise RunDirError(f"{p}: another prefekf process is writing this run directory") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        clean_leftovers(p)
+        if overwrite and status is not None and not resume:
+            for name in _OWN:
+                if name != LOCK:
+                    target = p / name
+                    shutil.rmtree(target) if target.is_dir() else target.unlink(missing_ok=True)
+            status = None
+        now = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+        marker = read_json(p / MARKER) if status is not None and (p / MARKER).is_file() else \
+            {"format": "prefekf-run", "format_version": RUN_FORMAT_VERSION, "created": now}
+        if status is not None and marker.get("format_version") != RUN_FORMAT_VERSION:
+            os.close(fd)
+            raise RunDirError(f"{p}: written in run directory format version {marker.get('format_version', 1)}; "
+                              f"resuming needs version {RUN_FORMAT_VERSION} (rerun it with --overwrite)")
+        writer = cls(p, fd, marker)
+        if status != "complete":
+            writer._set_marker(status="running", budget=budget, step=marker.get("step"))
+        return writer
+
+    def close(self) -> None:
+        if self._lock_fd >= 0:
+            os.close(self._lock_fd)  # releases the lock
+            self._lock_fd = -1
+
+    def __enter__(self) -> "RunWriter":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    @property
+    def status(self) -> str:
+        return str(self.marker.get("status"))
+
+    def _set_marker(self, **changes: Any) -> None:
+        self.marker.update({k: v for k, v in changes.items() if v is not None}, updated=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+        write_json(self.path / MARKER, self.marker)
+
+    # -- while running
+    def write_config(self, config: dict[str, Any]) -> None:
+        write_json(self.path / "config.json", config)
+
+    def write_metrics(self, rows: Sequence[dict[str, Any]], columns: Sequence[str]) -> None:
+        cols = list(columns) + sorted({k for r in rows for k in r} - set(columns))
+        write_json(self.path / "metrics.json", {"columns": cols, "rows": list(rows)})
+
+    def checkpoint(self, leaves: Sequence[Any], meta: dict[str, Any]) -> None:
+        """Commit the state after a step: leaves that changed since the last checkpoint
+        (by identity) get new files; ``meta.json`` (the commit point) names every leaf's
+        file; stale files go after it."""
+        d = self.path / CHECKPOINT
+        try:
+            d.mkdir(exist_ok=True)
+        except OSError as e:
+            raise os_error(d, e) from None
+        step = int(meta["step"])
+        names = []
+        for i, leaf in enumerate(leaves):
+            known = self._leaf_ids.get(i)
+            if known is not None and known[0] == id(leaf) and (d / known[1]).is_file():
+                names.append(known[1])
+                continue
+            name = f"leaf{i}.step{step}.npy"
+            _replace_into(d / name, lambda t, a=np.asarray(leaf): _save_npy(t, a))
+            self._leaf_ids[i] = (id(leaf), name)
+            names.append(name)
+        write_json(d / "meta.json", {**meta, "leaves": names})
+        for f in d.glob("leaf*.npy"):
+            if f.name not in names:
+                f.unlink(missing_ok=True)
+        self._set_marker(step=step)
+
+    def fail(self, error: str) -> None:
+        self._set_marker(status="failed", error=error)
+
+    def complete(self, *, config: dict[str, Any], rows: Sequence[dict[str, Any]], columns: Sequence[str], summary: dict[str, Any],
+                 posterior: dict[str, np.ndarray], figure: Callable[[Path], None] | None = None) -> None:
+        """Write the final files, then mark the run complete and drop the checkpoint."""
+        self.write_config(config)
+        self.write_metrics(rows, columns)
+        cols = read_json(self.path / "metrics.json")["columns"]
+
+        def write_csv(t: Path) -> None:
+            with open(t, "w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=cols)
+                w.writeheader()
+                for r in rows:
+                    w.writerow({k: r.get(k, "") for k in cols})
+
+        _replace_into(self.path / "metrics.csv", write_csv)
+        write_json(self.path / "summary.json", summary)
+        save_arrays(self.path / "posterior.npz", posterior)
+        if figure is not None:
+            _replace_into(self.path / "metrics.png", figure)
+        self._set_marker(status="complete", step=int(rows[-1]["step"]) if rows else 0, error=None)
+        self.marker.pop("error", None)
+        write_json(self.path / MARKER, self.marker)
+        shutil.rmtree(self.path / CHECKPOINT, ignore_errors=True)
+
+    def read_checkpoint(self) -> tuple[dict[str, Any], list[np.ndarray]] | None:
+        """``(meta, leaves)`` of the last committed checkpoint, or None if there is none."""
+        d = self.path / CHECKPOINT
+        if not (d / "meta.json").is_file():
+            return None
+        meta = read_json(d / "meta.json")
+        leaves = []
+        for name in meta.get("leaves", []):
+            try:
+                leaves.append(np.load(d / name, allow_pickle=False))
+            except (OSError, ValueError) as e:
+                raise RunDirError(f"{d / name}: damaged checkpoint ({e}); rerun with --overwrite") from None
+        return meta, leaves
+
+
+def _save_npy(path: Path, a: np.ndarray) -> None:
+    with open(path, "wb") as f:
+        np.save(f, a)

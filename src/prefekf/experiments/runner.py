@@ -1,0 +1,284 @@
+"""Runs: the public ``run(config) -> Result``, resuming, and loading a run back.
+
+:func:`run` loads the data, prepares the task, builds the method and drives the loop;
+with ``out_dir`` it writes a run directory (:mod:`prefekf.experiments.rundir`) that is
+checked and locked before any computation and flushed after every label, so a killed
+run continues with ``resume=True`` to the same final metrics.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..config import ConfigError, RunConfig, config_from_dict
+from ..datasets import load_dataset
+from ..loop import METRIC_COLUMNS, LoopCheckpoint, LoopResult, build_method, resolve_beta, run_loop
+from ..models import LabelledPairs, RewardMLP
+from ..posteriors import PosteriorMethod
+from ..queries import Normalizer
+from ..task import Task, prepare_task
+from .figures import plot_metrics
+from .rundir import RunDirError, RunWriter, load_arrays, read_run
+
+__all__ = ["Result", "run", "write_run", "load_run", "LoadedRun", "NonFiniteMetricError", "environment"]
+
+_METRICS = ("test_loglik", "test_acc", "ece", "brier")
+
+
+class NonFiniteMetricError(RuntimeError):
+    """A metric became NaN or infinite; the message names the step and the metric."""
+
+
+@dataclass
+class Result:
+    """What :func:`run` returns."""
+
+    config: RunConfig
+    rows: list[dict[str, Any]]
+    summary: dict[str, Any]
+    state: Any
+    model: RewardMLP
+    method: PosteriorMethod
+    normalizer: Normalizer
+    task: Task
+    out_dir: Path | None = None
+
+    @property
+    def final(self) -> dict[str, Any]:
+        return self.rows[-1]
+
+    def metric(self, name: str) -> np.ndarray:
+        return np.asarray([r[name] for r in self.rows], np.float64)
+
+
+def environment() -> dict[str, Any]:
+    """Versions and machine of this process (recorded in summary.json)."""
+    import importlib.metadata as md
+
+    def ver(p):
+        try:
+            return md.version(p)
+        except md.PackageNotFoundError:
+            return None
+
+    return {"python": platform.python_version(), "machine": platform.machine(), "processor": platform.processor() or platform.machine(),
+            "hostname": platform.node(), "cpu_count": os.cpu_count(), "jax": ver("jax"), "jax_backend": jax.default_backend(),
+            "prefekf": ver("prefekf"), "date": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+
+
+def _resolved(config: RunConfig, task: Task, method: PosteriorMethod) -> dict[str, Any]:
+    from .._fields import to_dict
+
+    return {"pool_size": task.pool.size, "test_size": task.test.size, "num_samples": method.num_samples,
+            "segment_length": task.max_len, "mode": task.mode, "model_beta": resolve_beta(config, task.max_len),
+            "method": to_dict(config.method.method_config())}
+
+
+def _config_record(config: RunConfig, task: Task, method: PosteriorMethod) -> dict[str, Any]:
+    return {**config.to_dict(), "resolved": _resolved(config, task, method)}
+
+
+def _posterior_arrays(state: Any, model: RewardMLP, task: Task, capacity: int) -> dict[str, np.ndarray]:
+    import json
+
+    leaves = jax.tree.leaves(state)
+    arrays = {f"state_{i}": np.asarray(x) for i, x in enumerate(leaves)}
+    arrays["normalizer_mean"] = task.normalizer.mean
+    arrays["normalizer_std"] = task.normalizer.std
+    meta = {"obs_dim": model.obs_dim, "warmup": task.warmup.size, "max_len": task.max_len, "capacity": capacity, "num_leaves": len(leaves)}
+    arrays["meta_json"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    return arrays
+
+
+def _state_treedef(method: PosteriorMethod, obs_dim: int, warmup: int, max_len: int, capacity: int) -> Any:
+    n, L, D = warmup, max_len, obs_dim
+    warm = LabelledPairs(jnp.zeros((n, L, D)), jnp.ones((n, L)), jnp.zeros((n, L, D)), jnp.ones((n, L)), jnp.zeros(n), jnp.ones(n))
+    return jax.tree.structure(jax.eval_shape(lambda k, w: method.init(k, w, capacity), jax.random.key(0), warm))
+
+
+def _check_finite(row: dict[str, Any]) -> None:
+    for k in _METRICS:
+        v = row.get(k)
+        if v is None or not np.isfinite(v):
+            raise NonFiniteMetricError(f"step {row['step']}: metric {k} is {v} (the belief diverged; check the method options)")
+
+
+def _summary(config, ds, task, model, method, loop: LoopResult, timing: dict[str, float], same_compute) -> dict[str, Any]:
+    rows = loop.rows
+    return {
+        "final": {k: rows[-1][k] for k in _METRICS},
+        "warmup_metrics": {k: rows[0][k] for k in _METRICS},
+        "best_test_loglik": float(max(r["test_loglik"] for r in rows)),
+        "timing": {**loop.summary, **timing},
+        "dataset": ds.summary(),
+        "task": task.summary(),
+        "method": method.name,
+        "num_params": model.num_params,
+        "same_compute": same_compute,
+        "asked": loop.asked.tolist(),
+        "reliability": loop.reliability,
+        "environment": environment(),
+    }
+
+
+def _resume_point(writer: RunWriter, config: RunConfig, method: PosteriorMethod, model: RewardMLP, task: Task) -> LoopCheckpoint | None:
+    saved = writer.read_checkpoint()
+    if saved is None:
+        return None
+    meta, leaves = saved
+    treedef = _state_treedef(method, model.obs_dim, task.warmup.size, task.max_len, task.warmup.size + config.budget)
+    if treedef.num_leaves != len(leaves):
+        raise RunDirError(f"{writer.path}: checkpoint holds {len(leaves)} arrays, method {config.method.name!r} needs "
+                          f"{treedef.num_leaves}; rerun with --overwrite")
+    belief = jax.tree.unflatten(treedef, [jnp.asarray(x) for x in leaves])
+    return LoopCheckpoint(belief=belief, rows=meta["rows"], asked=[int(i) for i in meta["asked"]], init_s=float(meta.get("init_s", 0.0)))
+
+
+def run(
+    config: RunConfig,
+    out_dir: str | os.PathLike | None = None,
+    *,
+    overwrite: bool = False,
+    resume: bool = False,
+    on_step: Callable[[dict[str, Any]], None] | None = None,
+    on_ready: Callable[[Task], None] | None = None,
+    on_phase: Callable[[str], None] | None = None,
+) -> Result:
+    """Run active preference learning as ``config`` says; write ``out_dir`` if given.
+
+    ``out_dir`` is checked and locked first (:meth:`RunWriter.open`: ``overwrite``
+    replaces an earlier run, ``resume`` continues an incomplete one with the same config).
+    ``on_phase`` hears "loading dataset", "preparing queries", "compiling", … as they start.
+    """
+    t0 = time.perf_counter()
+    phase = on_phase or (lambda _: None)
+    writer = RunWriter.open(out_dir, overwrite=overwrite, resume=resume, budget=config.budget) if out_dir is not None else None
+    try:
+        if writer is not None and resume and (writer.path / "config.json").is_file():
+            recorded = config_from_dict(read_run(writer.path, require_complete=False).config, where=str(writer.path / "config.json"))
+            if recorded != config:
+                raise ConfigError(f"{writer.path}: the run was started with another config; resume it with its own (prefekf run --resume DIR)")
+        if writer is not None and writer.status == "complete":
+            raise RunDirError(f"{writer.path}: the run is already complete; nothing to do")
+        if writer is not None and not resume:  # recorded first, so a run killed at any point can be resumed
+            writer.write_config(config.to_dict())
+        result = _run(config, writer, t0, phase, on_step, on_ready)
+    except BaseException as e:
+        if writer is not None and writer.status != "complete" and not isinstance(e, RunDirError):
+            writer.fail(f"{type(e).__name__}: {e}")
+        raise
+    finally:
+        if writer is not None:
+            writer.close()
+    return result
+
+
+def _run(config, writer, t0, phase, on_step, on_ready) -> Result:
+    phase("loading dataset")
+    ds = load_dataset(config.task.dataset, seed=config.task.dataset_seed)
+    t_data = time.perf_counter() - t0
+    phase("preparing queries")
+    task = prepare_task(config, ds)
+    t_task = time.perf_counter() - t0 - t_data
+    if on_ready is not None:
+        on_ready(task)
+    same_compute = None
+    if config.method.same_compute and config.method.name != "ekf" and "update_steps" not in config.method.options:
+        from .compute_match import matched_update_steps
+
+        phase("measuring the EKF update cost (same compute)")
+        same_compute = matched_update_steps(config, task)
+        config = config.replace(**{"method.options.update_steps": same_compute["update_steps"]})
+    model, method = build_method(config, ds.obs_dim, task.max_len)
+    capacity = task.warmup.size + config.budget
+    resume_from = _resume_point(writer, config, method, model, task) if writer is not None else None
+    if writer is not None:
+        writer.write_config(_config_record(config, task, method))
+
+    def step_done(row: dict[str, Any], point: LoopCheckpoint) -> None:
+        _check_finite(row)
+        if writer is not None:
+            writer.write_metrics(point.rows, METRIC_COLUMNS)
+            writer.checkpoint(jax.tree.leaves(point.belief), {"step": row["step"], "rows": point.rows, "asked": point.asked,
+                                                              "init_s": point.init_s})
+        if on_step is not None:
+            on_step(row)
+
+    loop = run_loop(config, task, model, method, on_step=step_done, resume=resume_from, on_phase=phase)
+    timing = {"load_data_s": t_data, "prepare_task_s": t_task, "total_s": time.perf_counter() - t0,
+              "resumed_at_step": None if resume_from is None else len(resume_from.rows) - 1}
+    summary = _summary(config, ds, task, model, method, loop, timing, same_compute)
+    result = Result(config, loop.rows, summary, loop.state, model, method, task.normalizer, task)
+    if writer is not None:
+        _complete(writer, result, capacity)
+        result.out_dir = writer.path
+    return result
+
+
+def _complete(writer: RunWriter, result: Result, capacity: int) -> None:
+    title = f"{result.config.method.name} / {result.config.acquisition.name} on {result.summary['dataset']['name']}"
+    writer.complete(config=_config_record(result.config, result.task, result.method), rows=result.rows, columns=METRIC_COLUMNS,
+                    summary=result.summary, posterior=_posterior_arrays(result.state, result.model, result.task, capacity),
+                    figure=lambda path: plot_metrics(result.rows, path, title=title))
+
+
+def write_run(result: Result, out_dir: str | os.PathLike, *, overwrite: bool = False) -> Path:
+    """Write a finished :class:`Result` as a complete run directory."""
+    with RunWriter.open(out_dir, overwrite=overwrite, budget=result.config.budget) as writer:
+        _complete(writer, result, result.summary["timing"]["capacity"])
+        return writer.path
+
+
+@dataclass
+class LoadedRun:
+    """A run directory loaded back: config, metrics, summary, and the live posterior."""
+
+    path: Path
+    config: RunConfig
+    rows: list[dict[str, Any]]
+    summary: dict[str, Any]
+    model: RewardMLP
+    method: PosteriorMethod
+    state: Any
+    normalizer: Normalizer
+
+    def sample_rewards(self, key: jax.Array, observations: np.ndarray, n: int | None = None) -> np.ndarray:
+        """Per-state rewards ``[n, T]`` of ``n`` posterior samples on raw observations."""
+        n = n or self.method.num_samples
+        thetas = self.method.sample(key, self.state, n)
+        x = jnp.asarray(self.normalizer(np.asarray(observations, np.float32)))
+        return np.asarray(jax.vmap(self.model.reward, in_axes=(0, None))(thetas, x))
+
+
+def load_run(run_dir: str | os.PathLike) -> LoadedRun:
+    """Load a complete run directory, including its posterior (any format version this
+    prefekf reads; older ones are refused with a message naming their version)."""
+    import json
+
+    files = read_run(run_dir)
+    p = files.path
+    config = config_from_dict(files.config, where=str(p / "config.json"))
+    arrays = load_arrays(p / "posterior.npz")
+    try:
+        meta = json.loads(bytes(arrays["meta_json"]).decode())
+        leaves = [arrays[f"state_{i}"] for i in range(meta["num_leaves"])]
+        normalizer = Normalizer(arrays["normalizer_mean"], arrays["normalizer_std"])
+    except (KeyError, ValueError, UnicodeDecodeError) as e:
+        raise RunDirError(f"{p / 'posterior.npz'}: missing or unreadable field ({e})") from None
+    model, method = build_method(config, meta["obs_dim"], meta["max_len"])
+    treedef = _state_treedef(method, meta["obs_dim"], meta["warmup"], meta["max_len"], meta["capacity"])
+    if treedef.num_leaves != len(leaves):
+        version = files.marker.get("format_version", 1)
+        raise RunDirError(f"{p / 'posterior.npz'}: holds {len(leaves)} arrays, method {config.method.name!r} needs "
+                          f"{treedef.num_leaves} (run directory format version {version}, written by an older prefekf)")
+    state = jax.tree.unflatten(treedef, [jnp.asarray(x) for x in leaves])
+    return LoadedRun(p, config, files.rows, files.summary, model, method, state, normalizer)

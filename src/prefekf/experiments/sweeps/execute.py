@@ -1,0 +1,329 @@
+"""Executing a sweep: every incomplete run, on Ray (local, or a cluster by address) or in
+this process; resumable.
+
+On (re-)start a sweep skips complete runs and *resumes* incomplete ones from their last
+checkpoint (a killed process or worker loses at most the label in flight of each run).
+Each run directory is written by :func:`prefekf.experiments.runner.run`, which locks it,
+so two sweeps on one RESULTS_DIR cannot write the same run. ``backend="ray"`` runs one
+Ray task per run (``num_cpus=cpus_per_run``); ``backend="serial"`` runs them one after
+another in this process. A Python exception in a run is caught in the worker and returned
+as its traceback; a crashed worker process (killed, out of memory) is retried by Ray
+``max_retries`` times and then recorded as failed. Failures go to
+``RESULTS_DIR/failures.json`` and never stop the sweep; ``RESULTS_DIR/sweep.json`` records
+the spec, machine, date, Ray address and counts.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+import tempfile
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from ...config import ConfigError, RunConfig
+from ..runner import environment
+from ..rundir import RunDirError, is_complete, is_run_dir, read_json, write_json
+from .plan import RESULTS_SUBDIR, PlannedRun, plan
+from .spec import SweepSpec, spec_summary
+
+__all__ = ["SweepResult", "run_sweep"]
+
+
+@dataclass
+class SweepResult:
+    """What :func:`run_sweep` returns."""
+
+    out: Path
+    planned: list[PlannedRun]
+    counts: dict[str, int]
+    failures: list[dict[str, Any]]
+    ray_address: str | None = None
+
+
+def _execute(config_dict: dict[str, Any], out_dir: str, jax_cache: str | None = None) -> dict[str, Any]:
+    """Run one config into ``out_dir`` (in a worker or in-process); never raises an
+    ``Exception``: failures come back with their traceback."""
+    t0 = time.perf_counter()
+    try:
+        if jax_cache:
+            import jax
+
+            jax.config.update("jax_compilation_cache_dir", jax_cache)
+        from ..runner import run
+
+        result = run(RunConfig.from_dict(config_dict), out_dir, resume=is_run_dir(out_dir))
+        return {"ok": True, "seconds": time.perf_counter() - t0, "test_loglik": result.final["test_loglik"],
+                "host": socket.gethostname()}
+    except Exception:
+        return {"ok": False, "seconds": time.perf_counter() - t0, "error": traceback.format_exc(),
+                "host": socket.gethostname()}
+
+
+def _prepare_dataset(dataset: str, seed: int) -> str | None:
+    """Generate (and cache) a built-in dataset once before its runs start, so concurrent
+    runs of the same task and seed do not all generate it. Returns an error or None."""
+    try:
+        from ...datasets import load_dataset
+
+        load_dataset(dataset, seed=seed)
+        return None
+    except Exception as e:  # the runs will fail with the same error, with a traceback
+        return f"{type(e).__name__}: {e}"
+
+
+class _Tracker:
+    """Counts, failures, sweep.json / failures.json and the rich progress display."""
+
+    def __init__(self, out: Path, spec: SweepSpec, planned: list[PlannedRun], backend: str, show_progress: bool,
+                 on_result: Callable[[PlannedRun, dict], None] | None):
+        self.out, self.spec, self.planned, self.backend = out, spec, planned, backend
+        self.on_result = on_result
+        self.counts = {"planned": len(planned), "done": 0, "skipped": 0, "failed": 0, "running": 0, "resumed": 0}
+        self.status: dict[str, str] = {}
+        self.failures: list[dict[str, Any]] = []
+        self.ray_address: str | None = None
+        self.extra: dict[str, Any] = {}
+        self.started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+        self.history = _previous_invocations(out / "sweep.json")
+        self.progress = None
+        if show_progress:
+            from rich.console import Console
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+            self.progress = Progress(TextColumn("[bold]sweep {task.description}"), BarColumn(), MofNCompleteColumn(),
+                                     TextColumn("done {task.fields[done]} · running {task.fields[running]} · "
+                                                "failed {task.fields[failed]} · skipped {task.fields[skipped]}"),
+                                     TimeElapsedColumn(), console=Console(stderr=True))
+            self.bar = self.progress.add_task(spec.name, total=len(planned), done=0, running=0, failed=0, skipped=0)
+
+    def __enter__(self):
+        if self.progress is not None:
+            self.progress.start()
+        return self
+
+    def __exit__(self, *exc):
+        if self.progress is not None:
+            self.progress.stop()
+        self.write_sweep_json(finished=exc[0] is None)
+
+    def refresh(self) -> None:
+        if self.progress is not None:
+            c = self.counts
+            self.progress.update(self.bar, completed=c["done"] + c["skipped"] + c["failed"], done=c["done"],
+                                 running=c["running"], failed=c["failed"], skipped=c["skipped"])
+
+    def skip(self, p: PlannedRun) -> None:
+        self.counts["skipped"] += 1
+        self.status[p.run_id] = "skipped"
+        self.refresh()
+
+    def record(self, p: PlannedRun, res: dict[str, Any]) -> None:
+        if res.get("ok"):
+            self.counts["done"] += 1
+            self.status[p.run_id] = "done"
+        else:
+            self.counts["failed"] += 1
+            self.status[p.run_id] = "failed"
+            self.failures.append({"run_id": p.run_id, "settings": p.settings, "config": p.config.to_dict(),
+                                  "error": res.get("error", "unknown error"), "host": res.get("host"),
+                                  "seconds": res.get("seconds")})
+            write_json(self.out / "failures.json", self.failures)
+        if self.on_result is not None:
+            self.on_result(p, res)
+        self.refresh()
+
+    def write_sweep_json(self, *, finished: bool) -> None:
+        c = {k: v for k, v in self.counts.items() if k != "running"}
+        d = {
+            "name": self.spec.name,
+            "grid": spec_summary(self.spec),
+            "spec": self.spec.to_dict(),
+            "backend": self.backend,
+            "ray_address": self.ray_address,
+            "machine": environment(),
+            "started": self.started,
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z") if finished else None,
+            "status": "finished" if finished else "interrupted or running",
+            "counts": c,
+            **self.extra,
+            "runs": [{"run_id": p.run_id, "settings": p.settings, "status": self.status.get(p.run_id, "pending")}
+                     for p in self.planned],
+            "history": self.history,
+        }
+        write_json(self.out / "sweep.json", d)
+
+
+def run_sweep(
+    spec: SweepSpec,
+    out: str | os.PathLike,
+    *,
+    backend: str = "ray",
+    address: str | None = None,
+    num_cpus: int | None = None,
+    cpus_per_run: float = 1.0,
+    max_retries: int = 1,
+    worker_max_calls: int = 10,
+    jax_cache: str | os.PathLike | None = None,
+    show_progress: bool = True,
+    on_result: Callable[[PlannedRun, dict], None] | None = None,
+) -> SweepResult:
+    """Run every incomplete run of ``spec`` into ``out`` (RESULTS_DIR) and return the counts.
+
+    Args:
+        backend: ``"ray"`` or ``"serial"`` (in this process, one run after another).
+        address: Ray cluster address (``ray.init(address=...)``); None starts a local Ray
+            instance with ``num_cpus`` CPUs (default: all), no dashboard, its temp files
+            in a fresh ``/tmp/prefekf-ray-*`` folder removed afterwards.
+        cpus_per_run: Ray CPUs reserved per run (the runs' concurrency = CPUs / this).
+        max_retries: Ray retries of a run whose worker process died (crash, kill, out of
+            memory) before it is recorded as failed; exceptions inside a run are not
+            retried (they are deterministic) but recorded with their traceback.
+        worker_max_calls: a Ray worker process is replaced after this many runs, which
+            bounds memory growth from per-run JIT caches (0 = never).
+        jax_cache: a folder for JAX's persistent compilation cache, shared by the runs
+            (on a cluster: a path every node can write). Runs with the same shapes then
+            compile once, which saves most of a small run's time — but later runs report
+            smaller compile and total times, so leave it off for runtime comparisons.
+        on_result: called with (run, result dict) after every executed run.
+    """
+    if backend not in ("ray", "serial"):
+        raise ConfigError(f"backend={backend!r}: must be 'ray' or 'serial'")
+    if cpus_per_run <= 0:
+        raise ConfigError(f"cpus_per_run={cpus_per_run!r}: must be > 0")
+    out = Path(out).expanduser().resolve()
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()) and not (out / "sweep.json").is_file() and not (out / RESULTS_SUBDIR).is_dir():
+        raise ConfigError(f"--out {out}: not empty and not a sweep's RESULTS_DIR; nothing there is touched — choose another --out")
+    cache = str(Path(jax_cache).expanduser().resolve()) if jax_cache else None
+    planned = plan(spec)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ConfigError(f"--out {out}: cannot create ({e.strerror})") from None
+    (out / "failures.json").unlink(missing_ok=True)
+    todo: list[PlannedRun] = []
+    with _Tracker(out, spec, planned, backend, show_progress, on_result) as tr:
+        for p in planned:
+            d = out / RESULTS_SUBDIR / p.run_id
+            if is_complete(d):
+                tr.skip(p)
+            else:
+                if is_run_dir(d):
+                    tr.counts["resumed"] += 1
+                todo.append(p)
+        tr.write_sweep_json(finished=False)
+        if todo:
+            if backend == "serial":
+                _run_serial(todo, out, tr, cache)
+            else:
+                _run_ray(todo, out, tr, address=address, num_cpus=num_cpus, cpus_per_run=cpus_per_run,
+                         max_retries=max_retries, worker_max_calls=worker_max_calls, jax_cache=cache)
+        tr.counts["running"] = 0
+    counts = {k: v for k, v in tr.counts.items() if k != "running"}
+    return SweepResult(out, planned, counts, tr.failures, tr.ray_address)
+
+
+def _previous_invocations(path: Path) -> list[dict[str, Any]]:
+    """The invocation history kept in an existing sweep.json, plus that file's own entry."""
+    try:
+        old = read_json(path)
+    except RunDirError:
+        return []
+    keep = ("name", "grid", "started", "finished", "status", "counts", "backend", "ray_address")
+    return (list(old.get("history") or []) + [{k: old.get(k) for k in keep}])[-50:]
+
+
+def _run_serial(todo: list[PlannedRun], out: Path, tr: _Tracker, jax_cache: str | None) -> None:
+    for p in todo:
+        tr.counts["running"] = 1
+        tr.refresh()
+        res = _execute(p.config.to_dict(), str(out / RESULTS_SUBDIR / p.run_id), jax_cache)
+        tr.counts["running"] = 0
+        tr.record(p, res)
+
+
+def _run_ray(todo: list[PlannedRun], out: Path, tr: _Tracker, *, address: str | None, num_cpus: int | None,
+             cpus_per_run: float, max_retries: int, worker_max_calls: int, jax_cache: str | None) -> None:
+    if address is None:
+        # A private local instance: no token authentication (nothing else connects to it; a
+        # token would be written to ~/.ray) and no usage statistics. Ray reads these on import.
+        os.environ.setdefault("RAY_AUTH_MODE", "disabled")
+        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    import ray
+
+    temp_dir = None
+    pending: dict[Any, PlannedRun] = {}
+    started_here = not ray.is_initialized()
+    try:
+        if started_here and address is None:
+            # Short path: Ray's unix sockets live under it (length limit ~107 characters).
+            temp_dir = tempfile.mkdtemp(prefix="prefekf-ray-", dir="/tmp" if os.path.isdir("/tmp") else None)
+            ray.init(num_cpus=num_cpus or os.cpu_count(), include_dashboard=False, _temp_dir=temp_dir,
+                     log_to_driver=False, configure_logging=False)
+        elif started_here:
+            env = {k: v for k, v in os.environ.items() if k.startswith("PREFEKF_")}
+            try:
+                ray.init(address=address, log_to_driver=False, configure_logging=False,
+                         runtime_env={"env_vars": env} if env else None)
+            except (ConnectionError, TimeoutError, RuntimeError, ValueError) as e:
+                raise ConfigError(f"address={address!r}: cannot connect to a Ray cluster ({type(e).__name__}: {e})") from e
+        ctx = ray.get_runtime_context()
+        tr.ray_address = getattr(ctx, "gcs_address", None) or address or "local"
+        cpus = float(ray.cluster_resources().get("CPU", 1.0))
+        slots = max(1, int(cpus // cpus_per_run))
+        tr.extra["ray"] = {"address": tr.ray_address, "cluster_cpus": cpus, "cpus_per_run": cpus_per_run,
+                           "max_retries": max_retries, "nodes": len(ray.nodes())}
+        tr.write_sweep_json(finished=False)
+        prep = ray.remote(num_cpus=cpus_per_run, max_retries=max_retries)(_prepare_dataset)
+        run_remote = ray.remote(num_cpus=cpus_per_run, max_retries=max_retries, retry_exceptions=False,
+                                max_calls=worker_max_calls)(_execute_after)
+        generated = _generated_builtin_names()
+        prep_refs: dict[tuple[str, int], Any] = {}
+        for p in todo:
+            key = (p.config.task.dataset, p.config.task.dataset_seed)
+            if p.config.task.dataset in generated and key not in prep_refs:
+                prep_refs[key] = prep.remote(*key)
+            dep = prep_refs.get(key)
+            ref = run_remote.remote(dep, p.config.to_dict(), str(out / RESULTS_SUBDIR / p.run_id), jax_cache)
+            pending[ref] = p
+        while pending:
+            tr.counts["running"] = min(len(pending), slots)
+            tr.refresh()
+            ready, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
+            for ref in ready:
+                p = pending.pop(ref)
+                try:
+                    res = ray.get(ref)
+                except Exception as e:  # worker died more than max_retries times, or the task was cancelled
+                    res = {"ok": False, "error": f"{type(e).__name__}: {e}"}
+                tr.counts["running"] = min(len(pending), slots)
+                tr.record(p, res)
+    except BaseException:  # Ctrl-C or a driver error: stop the runs in flight
+        for ref in pending:
+            try:
+                ray.cancel(ref, force=True)
+            except Exception:
+                pass
+        raise
+    finally:
+        if started_here and ray.is_initialized():
+            ray.shutdown()
+        if temp_dir is not None:
+            shutil.rmtree(temp_dir, ignore_errors=True)
+
+
+def _execute_after(_dependency: Any, config_dict: dict[str, Any], out_dir: str, jax_cache: str | None) -> dict[str, Any]:
+    """:func:`_execute` once ``_dependency`` (a dataset preparation, or None) is done."""
+    return _execute(config_dict, out_dir, jax_cache)
+
+
+def _generated_builtin_names() -> set[str]:
+    from ...datasets import list_builtin
+
+    return {b["name"] for b in list_builtin() if b.get("kind") == "generated"}

@@ -1,0 +1,176 @@
+"""The command line: what a run writes, and every refusal of the trust issue — nothing the
+tool did not create is touched, every bad input is one line naming the file, field or flag
+(exit 2), and the target is checked before any computation."""
+
+from __future__ import annotations
+
+import errno
+import json
+
+import jax
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+import prefekf
+from prefekf.cli import app
+from prefekf.experiments.rundir import RunWriter, run_status
+
+S = ["--dataset", "synthetic", "--segment-length", "10", "--budget", "2", "--pool-size", "500", "--test-size", "100",
+     "--num-samples", "8", "--subspace-dim", "20", "--quiet"]
+
+
+def cli(args):
+    return CliRunner().invoke(app, [str(a) for a in args], catch_exceptions=False)
+
+
+def one_line_error(res, needle, code=2):
+    text = res.output.strip()
+    assert res.exit_code == code, text
+    assert "Traceback" not in text and needle in text, text
+    assert text.startswith("error:") and len(text.splitlines()) <= 3, text  # one message (rich may wrap it)
+
+
+def test_run_writes_a_complete_run_directory_that_loads_back(tmp_path):
+    out = tmp_path / "run"
+    res = cli(["run", *S, "--out", out])
+    assert res.exit_code == 0, res.output
+    for name in ("prefekf-run.json", "config.json", "metrics.json", "metrics.csv", "summary.json", "posterior.npz", "metrics.png"):
+        assert (out / name).is_file(), name
+    marker = json.loads((out / "prefekf-run.json").read_text())
+    assert marker["status"] == "complete" and marker["format_version"] == 2 and marker["step"] == 2
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["budget"] == 2 and cfg["method"]["name"] == "ekf" and cfg["resolved"]["pool_size"] == 500
+    assert cfg["resolved"]["method"]["n_linearize"] == 5  # the method's full config is recorded
+    rows = json.loads((out / "metrics.json").read_text())["rows"]
+    assert [r["step"] for r in rows] == [0, 1, 2]
+    assert not (out / "checkpoint").exists() and not list(out.glob(".*tmp-*"))
+    run = prefekf.load_run(out)
+    assert run.config.budget == 2 and run.rows == rows
+    r = run.sample_rewards(jax.random.key(1), np.zeros((7, 4), np.float32), 3)
+    assert r.shape == (3, 7) and np.all(np.isfinite(r))
+
+
+def test_out_never_touches_what_prefekf_did_not_create(tmp_path, monkeypatch):
+    src = tmp_path / "p" / "src"
+    src.mkdir(parents=True)
+    (src / "a.py").write_text("x")
+    monkeypatch.chdir(tmp_path / "p")
+    one_line_error(cli(["run", *S, "--out", "."]), "not a prefekf run directory")
+    assert (src / "a.py").read_text() == "x"
+    (tmp_path / "notes.txt").write_text("keep")
+    one_line_error(cli(["run", *S, "--out", tmp_path / "notes.txt"]), "not a directory")
+    assert (tmp_path / "notes.txt").read_text() == "keep"
+    one_line_error(cli(["run", *S, "--out", tmp_path / "notes.txt" / "run"]), "not a directory")
+
+
+def test_a_finished_run_is_replaced_only_with_overwrite(tmp_path):
+    out = tmp_path / "run"
+    assert cli(["run", *S, "--budget", "3", "--out", out]).exit_code == 0
+    (out / "my-notes.md").write_text("mine")
+    before = (out / "metrics.json").read_text()
+    one_line_error(cli(["run", *S, "--out", out]), "--overwrite")
+    assert (out / "metrics.json").read_text() == before  # the 3-label run is intact
+    res = cli(["run", *S, "--out", out, "--overwrite"])
+    assert res.exit_code == 0, res.output
+    assert len(json.loads((out / "metrics.json").read_text())["rows"]) == 3  # now the 2-label run
+    assert (out / "my-notes.md").read_text() == "mine"  # only prefekf's files were replaced
+    before = (out / "metrics.json").read_text()
+    res = cli(["run", "--resume", out])
+    assert res.exit_code == 0 and "already complete" in res.output, res.output
+    assert (out / "metrics.json").read_text() == before
+
+
+def test_incomplete_runs_are_continued_or_replaced_never_clobbered(tmp_path):
+    out = tmp_path / "run"
+    with RunWriter.open(out, budget=2) as w:
+        w.write_config(prefekf.RunConfig(dataset="synthetic").to_dict())
+        w.fail("KeyboardInterrupt")
+    one_line_error(cli(["run", *S, "--out", out]), "--resume")
+    one_line_error(cli(["run", "--resume", out, "--budget", "3"]), "recorded config")
+    with RunWriter.open(out, overwrite=True, budget=2):  # the lock: a second writer is refused while this one runs
+        one_line_error(cli(["run", *S, "--out", out, "--overwrite"]), "another prefekf process")
+    assert run_status(out) == "running"
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--dataset", "/nonexistent/file.hdf5"], "/nonexistent/file.hdf5"),
+    (["--dataset", "no-such-task"], "no-such-task"),
+    (["--budget", "100000"], "budget"),
+    (["--budget", "-1"], "budget"),
+    (["--seed", "-1"], "seed"),
+    (["--pool-size", "100000000"], "pool_size"),
+    (["--acquisition", "bogus"], "acquisition"),
+    (["--method", "bogus"], "bogus"),
+    (["--segment-length", "5000"], "segment_length"),
+    (["--hidden", "abc"], "--hidden"),
+    (["--hidden", "64,,64"], "--hidden"),
+    (["--hidden", "2", "--subspace-dim", "200"], "subspace_dim"),
+    (["-o", "obs_var=-1"], "obs_var"),
+    (["-o", "process_var=abc"], "process_var"),
+    (["-o", "n_linearize=abc"], "n_linearize"),
+    (["-o", "n_linearize=2.5"], "n_linearize"),
+    (["-o", "num_samples=0"], "num_samples"),
+    (["-o", "bogus=1"], "bogus"),
+    (["-o", "=1"], "--option"),
+    (["-o", "sgd.learning_rate=-1"], "learning_rate"),
+])
+def test_bad_input_is_one_line_before_any_computation(tmp_path, args, needle):
+    base = list(S)
+    for flag in args[::2]:
+        if flag in base:
+            i = base.index(flag)
+            del base[i : i + 2]
+    one_line_error(cli(["run", *base, *args, "--out", tmp_path / "r"]), needle)
+    assert not (tmp_path / "r").exists() or run_status(tmp_path / "r") != "complete"
+
+
+def test_os_errors_at_the_target_are_one_line(tmp_path, monkeypatch):
+    import os
+
+    real_open = os.open
+
+    def full(path, *a, **k):
+        if str(path).endswith(".prefekf-lock"):
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return real_open(path, *a, **k)
+
+    monkeypatch.setattr(os, "open", full)
+    one_line_error(cli(["run", *S, "--out", tmp_path / "r"]), "no space left")
+
+    def denied(path, *a, **k):
+        raise PermissionError(errno.EACCES, "Permission denied", str(path))
+
+    monkeypatch.setattr(os, "open", denied)
+    one_line_error(cli(["run", *S, "--out", tmp_path / "r2"]), "permission denied")
+
+
+def test_bad_hdf5_names_file_and_field(tmp_path):
+    import h5py
+
+    path = tmp_path / "broken.hdf5"
+    with h5py.File(path, "w") as f:
+        f["observations"] = np.zeros((10, 3), np.float32)
+        f["actions"] = np.zeros((10, 2), np.float32)
+        f["rewards"] = np.zeros(9, np.float32)
+        f["terminals"] = np.zeros(10, bool)
+        f["timeouts"] = np.zeros(10, bool)
+    one_line_error(cli(["run", "--dataset", path, "--quiet", "--out", tmp_path / "r"]), "rewards")
+
+
+def test_datasets_lists_builtin_tasks_and_their_cache_state(tmp_path, monkeypatch):
+    monkeypatch.setenv("PREFEKF_CACHE_DIR", str(tmp_path))
+    res = cli(["datasets"])
+    assert res.exit_code == 0, res.output
+    for name in ("halfcheetah-mixed", "hopper-mixed", "walker2d-mixed", "synthetic"):
+        assert name in res.output
+    assert "n/a" not in res.output and " no " in res.output and "in memory" in res.output
+
+
+def test_sweep_refusals(tmp_path):
+    (tmp_path / "file").write_text("x")
+    res = cli(["sweep", "--tasks", "synthetic", "--out", tmp_path / "file"])
+    assert res.exit_code == 2 and "not a directory" in res.output and "Traceback" not in res.output
+    for args, needle in [(["--seeds", "-1"], "seed"), (["--budget", "2.5"], "budget"), (["--grid", "budget=2.5"], "budget")]:
+        res = cli(["sweep", "--tasks", "synthetic", *args, "--out", tmp_path / "res", "--dry-run"])
+        assert res.exit_code == 2 and needle in res.output and "Traceback" not in res.output, (args, res.output)
