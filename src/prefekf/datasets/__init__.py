@@ -1,13 +1,16 @@
 """Trajectory datasets: D4RL HDF5, Minari, SOAR, generated MuJoCo and synthetic tasks.
 
 Every reader returns a :class:`TrajectoryDataset`; :func:`load_dataset` picks the reader
-from a built-in name or from the path's contents.
+from a built-in name or from the path's contents. Importing this package needs only
+NumPy: h5py, gymnasium/MuJoCo and the optional minari are imported when a reader or the
+generator runs.
 """
 
 from .base import DatasetError, TrajectoryDataset
+from .cache import cache_root
 from .d4rl_hdf5 import load_d4rl_hdf5, write_d4rl_hdf5
 from .minari_dataset import is_minari_dir, load_minari
-from .mujoco_generated import cache_root, load_generated
+from .mujoco_generated import load_generated
 from .registry import BUILTIN_TASKS, DEFAULT_TASK, detect_kind, generate_builtin, list_builtin, load_dataset
 from .soar import is_soar_dir, load_soar
 from .synthetic import make_synthetic, synthetic_reward

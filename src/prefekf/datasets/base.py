@@ -7,6 +7,10 @@ folder, a generated MuJoCo dataset or the synthetic task.
 Trajectories are stored concatenated: ``observations[starts[i] : starts[i] + lengths[i]]``
 is trajectory ``i``. Only valid timesteps are stored (SOAR masks are applied by the
 reader), so a trajectory is always a contiguous block.
+
+A dataset may have no rewards (``rewards is None``): a user's own trajectories, to be
+labelled by a person rather than by a synthetic oracle. Readers return such datasets only
+when asked (``require_rewards=False``); return statistics are then null.
 """
 
 from __future__ import annotations
@@ -31,7 +35,8 @@ class TrajectoryDataset:
         name: short human-readable name (e.g. ``"halfcheetah-mixed"``).
         observations: float32 ``[T, obs_dim]``, all trajectories concatenated.
         rewards: float32 ``[T]`` ground-truth per-step reward (env reward; zeros for
-            SOAR, whose preferences come from ``success`` instead).
+            SOAR, whose preferences come from ``success`` instead), or None for a
+            dataset without rewards.
         starts: int64 ``[N]`` index of the first step of each trajectory.
         lengths: int64 ``[N]`` number of valid steps of each trajectory (>= 1).
         success: bool ``[N]`` or None; per-trajectory success flag (SOAR).
@@ -43,7 +48,7 @@ class TrajectoryDataset:
 
     name: str
     observations: np.ndarray
-    rewards: np.ndarray
+    rewards: np.ndarray | None
     starts: np.ndarray
     lengths: np.ndarray
     success: np.ndarray | None = None
@@ -58,14 +63,16 @@ class TrajectoryDataset:
             raise DatasetError(f"{where}: field 'observations' must be 2-D [T, obs_dim], got shape {obs.shape}")
         if obs.shape[0] == 0:
             raise DatasetError(f"{where}: field 'observations' is empty")
-        if self.rewards.shape != (obs.shape[0],):
+        if obs.shape[1] == 0:
+            raise DatasetError(f"{where}: field 'observations' has shape {obs.shape}: no state features (obs_dim 0)")
+        if self.rewards is not None and self.rewards.shape != (obs.shape[0],):
             raise DatasetError(
                 f"{where}: field 'rewards' has shape {self.rewards.shape}, expected ({obs.shape[0]},)"
             )
         if not np.all(np.isfinite(obs)):
             bad = int(np.argwhere(~np.isfinite(obs))[0, 0])
             raise DatasetError(f"{where}: field 'observations' has a non-finite value at step {bad}")
-        if not np.all(np.isfinite(self.rewards)):
+        if self.rewards is not None and not np.all(np.isfinite(self.rewards)):
             bad = int(np.argwhere(~np.isfinite(self.rewards))[0, 0])
             raise DatasetError(f"{where}: field 'rewards' has a non-finite value at step {bad}")
         if self.starts.shape != self.lengths.shape or self.starts.ndim != 1 or self.starts.size == 0:
@@ -89,13 +96,24 @@ class TrajectoryDataset:
     def obs_dim(self) -> int:
         return int(self.observations.shape[1])
 
+    @property
+    def has_rewards(self) -> bool:
+        return self.rewards is not None
+
     def trajectory_returns(self) -> np.ndarray:
-        """Ground-truth undiscounted return of each trajectory, float64 ``[N]``."""
+        """Ground-truth undiscounted return of each trajectory, float64 ``[N]``.
+
+        Raises:
+            DatasetError: the dataset has no rewards.
+        """
+        if self.rewards is None:
+            raise DatasetError(f"{self.source or self.name}: no field 'rewards', so no trajectory returns")
         csum = np.concatenate([[0.0], np.cumsum(self.rewards, dtype=np.float64)])
         return csum[self.starts + self.lengths] - csum[self.starts]
 
     def summary(self) -> dict[str, Any]:
-        rets = self.trajectory_returns()
+        """Counts and return statistics (``return_*`` are None without rewards); JSON-ready."""
+        rets = self.trajectory_returns() if self.rewards is not None else None
         out = {
             "name": self.name,
             "kind": self.kind,
@@ -103,9 +121,10 @@ class TrajectoryDataset:
             "num_trajectories": self.num_trajectories,
             "num_states": self.num_states,
             "obs_dim": self.obs_dim,
-            "return_min": float(rets.min()),
-            "return_mean": float(rets.mean()),
-            "return_max": float(rets.max()),
+            "has_rewards": self.rewards is not None,
+            "return_min": None if rets is None else float(rets.min()),
+            "return_mean": None if rets is None else float(rets.mean()),
+            "return_max": None if rets is None else float(rets.max()),
             "length_min": int(self.lengths.min()),
             "length_max": int(self.lengths.max()),
         }

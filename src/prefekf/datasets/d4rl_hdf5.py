@@ -16,11 +16,22 @@ A trajectory ends after every step whose ``terminals`` or ``timeouts`` flag is s
 trailing run of steps with neither flag (an unfinished episode) is kept as a last
 trajectory. Files written by :func:`write_d4rl_hdf5` carry their metadata in the file
 attributes (the whole dict as JSON under ``prefekf_metadata`` plus each scalar entry as
-its own attribute, for other tools).
+its own attribute, for other tools) and a checksum of their content under
+``prefekf_checksums``: JSON ``{"algorithm": "sha256", "datasets": {path: hex},
+"metadata": hex}`` with one SHA-256 per HDF5 dataset (over its dtype, shape and C-order
+little-endian bytes, see :func:`dataset_sha256`) and one over the ``prefekf_metadata``
+string. ``load_d4rl_hdf5(..., verify_checksum=True)`` recomputes them and refuses a file
+whose content changed after it was written, naming the field; the built-in dataset
+cache uses this. Files from other tools need no checksum.
+
+A dataset without rewards (a user's own trajectories, labelled by a person) is read
+with ``require_rewards=False``; its ``rewards`` are then ``None``.
 """
 
 from __future__ import annotations
 
+import hashlib
+import io
 import json
 import logging
 import os
@@ -31,12 +42,14 @@ from typing import Any, Mapping
 import numpy as np
 
 from .base import DatasetError, TrajectoryDataset
+from .cache import os_reason
 
-__all__ = ["load_d4rl_hdf5", "write_d4rl_hdf5", "split_episodes"]
+__all__ = ["CHECKSUM_ATTR", "dataset_sha256", "load_d4rl_hdf5", "write_d4rl_hdf5", "split_episodes"]
 
 log = logging.getLogger(__name__)
 
 METADATA_ATTR = "prefekf_metadata"
+CHECKSUM_ATTR = "prefekf_checksums"
 _REQUIRED = ("observations", "actions", "rewards", "terminals")
 _OPTIONAL = ("timeouts", "next_observations", "infos/qpos", "infos/qvel")
 
@@ -59,6 +72,68 @@ def split_episodes(ends: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     starts = np.concatenate([[0], stops[:-1]]).astype(np.int64)
     lengths = (stops - starts).astype(np.int64)
     return starts, lengths
+
+
+def dataset_sha256(arr: np.ndarray) -> str:
+    """SHA-256 (hex) of one array: ``dtype.str``, shape, then its C-order bytes, little-endian.
+
+    The header makes a reshaped or re-typed array with the same bytes hash differently.
+    """
+    a = np.asarray(arr)
+    if a.dtype.kind in "OUSV":
+        raise TypeError(f"cannot checksum an array of dtype {a.dtype}")
+    a = np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<"))
+    h = hashlib.sha256(f"{a.dtype.str}|{a.shape}|".encode())
+    h.update(memoryview(a).cast("B"))
+    return h.hexdigest()
+
+
+def _checksums(arrays: Mapping[str, np.ndarray], metadata_json: str) -> dict[str, Any]:
+    """The ``prefekf_checksums`` record of a file holding ``arrays`` and this metadata."""
+    return {
+        "algorithm": "sha256",
+        "datasets": {k: dataset_sha256(arrays[k]) for k in sorted(arrays)},
+        "metadata": hashlib.sha256(metadata_json.encode()).hexdigest(),
+    }
+
+
+def _read_verified(f: Any, where: str) -> dict[str, np.ndarray]:
+    """Every dataset of an open file, after checking it against ``prefekf_checksums``.
+
+    Raises:
+        DatasetError: no checksum attribute, an unreadable checksum record, a dataset
+            added, missing or changed, or changed metadata; the message names the field.
+    """
+    import h5py
+
+    if CHECKSUM_ATTR not in f.attrs:
+        raise DatasetError(f"{where}: no checksum (attribute '{CHECKSUM_ATTR}' missing)")
+    try:
+        rec = json.loads(_jsonable(f.attrs[CHECKSUM_ATTR]))
+        expected = rec["datasets"]
+        if rec.get("algorithm") != "sha256" or not isinstance(expected, dict):
+            raise ValueError("unknown layout")
+    except (TypeError, ValueError, KeyError) as exc:
+        raise DatasetError(f"{where}: attribute '{CHECKSUM_ATTR}' is not a valid checksum record ({exc})") from exc
+    names: list[str] = []
+    f.visititems(lambda k, obj: names.append(k) if isinstance(obj, h5py.Dataset) else None)
+    odd = sorted(set(names) ^ set(expected))
+    if odd:
+        state = "is not in the checksum record (added after writing)" if odd[0] in names else "is missing"
+        raise DatasetError(f"{where}: field '{odd[0]}' {state} (attribute '{CHECKSUM_ATTR}')")
+    arrays = {}
+    for k in sorted(names):
+        arrays[k] = _read_field(f, where, k)
+        try:
+            ok = dataset_sha256(arrays[k]) == expected[k]
+        except TypeError:
+            ok = False
+        if not ok:
+            raise DatasetError(f"{where}: field '{k}' does not match its checksum (the data changed after writing)")
+    md_json = _jsonable(f.attrs.get(METADATA_ATTR, ""))
+    if not isinstance(md_json, str) or hashlib.sha256(md_json.encode()).hexdigest() != rec.get("metadata"):
+        raise DatasetError(f"{where}: attribute '{METADATA_ATTR}' does not match its checksum (changed after writing)")
+    return arrays
 
 
 def _jsonable(value: Any) -> Any:
@@ -94,58 +169,27 @@ def _check_finite(where: str, name: str, arr: np.ndarray) -> None:
         raise DatasetError(f"{where}: field '{name}' has a non-finite value (NaN/inf) at row {int(bad[0])}")
 
 
-def load_d4rl_hdf5(path: str | os.PathLike[str], *, name: str | None = None) -> TrajectoryDataset:
-    """Load a D4RL-schema HDF5 file.
+def _read_fields(f: Any, where: str, *, require_rewards: bool, verify_checksum: bool) -> dict[str, np.ndarray]:
+    """The schema's fields present in an open file (required ones must be there)."""
+    verified = _read_verified(f, where) if verify_checksum else {}
+    if require_rewards and "rewards" not in f:
+        raise DatasetError(
+            f"{where}: missing required field 'rewards' (a dataset without rewards needs require_rewards=False)"
+        )
+    names = [k for k in _REQUIRED if k != "rewards" or "rewards" in f] + [k for k in _OPTIONAL if k in f]
+    return {k: verified[k] if k in verified else _read_field(f, where, k) for k in names}
 
-    Args:
-        path: the ``.hdf5`` / ``.h5`` file.
-        name: dataset name; defaults to the file stem.
 
-    Returns:
-        A :class:`TrajectoryDataset` with ``kind="d4rl"`` whose observations are float32
-        ``[T, obs_dim]`` and rewards float32 ``[T]``; trajectories are split after each
-        step where ``terminals`` or ``timeouts`` is true. ``metadata`` holds the file's
-        metadata (see :func:`write_d4rl_hdf5`) plus ``format``, ``has_timeouts``,
-        ``num_terminals``, ``num_timeouts``, ``action_dim``, the optional fields present
-        and the raw HDF5 attributes under ``attrs``.
-
-    Raises:
-        DatasetError: missing file, not an HDF5 file, a missing required field,
-            mismatched lengths, wrong shapes or non-finite values; the message names the
-            file and the field.
-    """
-    import h5py
-
-    p = Path(path)
-    where = str(p)
-    if not p.exists():
-        raise DatasetError(f"{where}: no such file")
-    if not p.is_file():
-        raise DatasetError(f"{where}: not a file (expected a D4RL HDF5 file)")
-    try:
-        ok = h5py.is_hdf5(p)
-    except OSError as exc:
-        raise DatasetError(f"{where}: cannot be opened ({exc})") from exc
-    if not ok:
-        raise DatasetError(f"{where}: not an HDF5 file")
-    try:
-        f = h5py.File(p, "r")
-    except OSError as exc:
-        raise DatasetError(f"{where}: not a readable HDF5 file ({exc})") from exc
-
-    with f:
-        fields = {k: _read_field(f, where, k) for k in _REQUIRED}
-        for k in _OPTIONAL:
-            if k in f:
-                fields[k] = _read_field(f, where, k)
-        attrs = {str(k): _jsonable(v) for k, v in f.attrs.items()}
-
+def _check_fields(where: str, fields: dict[str, np.ndarray]) -> None:
+    """Shapes, dtypes and finiteness of the fields; ``[T, 1]`` flags/rewards become ``[T]`` in place."""
     obs = fields["observations"]
     if obs.ndim != 2:
         raise DatasetError(f"{where}: field 'observations' must be 2-D [T, obs_dim], got shape {obs.shape}")
     T = obs.shape[0]
     if T == 0:
         raise DatasetError(f"{where}: field 'observations' is empty")
+    if obs.shape[1] == 0:
+        raise DatasetError(f"{where}: field 'observations' has shape {obs.shape}: no state features (obs_dim 0)")
     for k, arr in fields.items():
         if arr.ndim == 0 or arr.shape[0] != T:
             rows = arr.shape[0] if arr.ndim else "no"
@@ -167,6 +211,67 @@ def load_d4rl_hdf5(path: str | os.PathLike[str], *, name: str | None = None) -> 
         if arr.dtype.kind not in "biuf":
             raise DatasetError(f"{where}: field '{k}' has non-numeric dtype {arr.dtype}")
         _check_finite(where, k, arr)
+
+
+def load_d4rl_hdf5(
+    path: str | os.PathLike[str],
+    *,
+    name: str | None = None,
+    require_rewards: bool = True,
+    verify_checksum: bool = False,
+) -> TrajectoryDataset:
+    """Load a D4RL-schema HDF5 file.
+
+    Args:
+        path: the ``.hdf5`` / ``.h5`` file.
+        name: dataset name; defaults to the file stem.
+        require_rewards: when False, a file without a ``rewards`` field is accepted
+            and the dataset's ``rewards`` are None.
+        verify_checksum: check every dataset against the ``prefekf_checksums``
+            attribute written by :func:`write_d4rl_hdf5`; a missing or failing checksum
+            is an error.
+
+    Returns:
+        A :class:`TrajectoryDataset` with ``kind="d4rl"`` whose observations are float32
+        ``[T, obs_dim]`` and rewards float32 ``[T]`` (or None, see ``require_rewards``);
+        trajectories are split after each step where ``terminals`` or ``timeouts`` is
+        true. ``metadata`` holds the file's metadata (see :func:`write_d4rl_hdf5`) plus
+        ``format``, ``has_timeouts``, ``num_terminals``, ``num_timeouts``,
+        ``action_dim``, the optional fields present, the raw HDF5 attributes under
+        ``attrs``, ``has_rewards: False`` when there are none and
+        ``checksum_verified: True`` when ``verify_checksum`` passed.
+
+    Raises:
+        DatasetError: missing file, not an HDF5 file, a missing required field,
+            mismatched lengths, wrong shapes, non-finite values or (with
+            ``verify_checksum``) a failing checksum; the message names the file and the
+            field.
+    """
+    import h5py
+
+    p = Path(path)
+    where = str(p)
+    if not p.exists():
+        raise DatasetError(f"{where}: no such file")
+    if not p.is_file():
+        raise DatasetError(f"{where}: not a file (expected a D4RL HDF5 file)")
+    try:
+        ok = h5py.is_hdf5(p)
+    except OSError as exc:
+        raise DatasetError(f"{where}: cannot be opened ({exc})") from exc
+    if not ok:
+        raise DatasetError(f"{where}: not an HDF5 file")
+    try:
+        f = h5py.File(p, "r")
+    except OSError as exc:
+        raise DatasetError(f"{where}: not a readable HDF5 file ({os_reason(exc)})") from exc
+
+    with f:
+        fields = _read_fields(f, where, require_rewards=require_rewards, verify_checksum=verify_checksum)
+        attrs = {str(k): _jsonable(v) for k, v in f.attrs.items() if k != CHECKSUM_ATTR}
+    _check_fields(where, fields)
+    obs = fields["observations"]
+    T = obs.shape[0]
 
     terminals = fields["terminals"] != 0
     has_timeouts = "timeouts" in fields
@@ -203,10 +308,15 @@ def load_d4rl_hdf5(path: str | os.PathLike[str], *, name: str | None = None) -> 
     )
     if not has_timeouts:
         md["note"] = "no 'timeouts' field (older D4RL file): trajectories split at 'terminals' only"
+    if "rewards" not in fields:
+        md["has_rewards"] = False
+    if verify_checksum:
+        md["checksum_verified"] = True
+    rewards = fields.get("rewards")
     return TrajectoryDataset(
         name=name or p.stem,
         observations=np.ascontiguousarray(obs, dtype=np.float32),
-        rewards=np.ascontiguousarray(fields["rewards"], dtype=np.float32),
+        rewards=None if rewards is None else np.ascontiguousarray(rewards, dtype=np.float32),
         starts=starts,
         lengths=lengths,
         success=None,
@@ -214,6 +324,30 @@ def load_d4rl_hdf5(path: str | os.PathLike[str], *, name: str | None = None) -> 
         source=where,
         metadata=md,
     )
+
+
+def _hdf5_image(data: Mapping[str, np.ndarray], md: Mapping[str, Any], md_json: str, compression: str | None) -> memoryview:
+    """The bytes of the whole HDF5 file, built in memory.
+
+    Building in memory keeps HDF5 away from the disk: a full disk or a refused write then
+    fails in one plain ``write`` call (HDF5 writing to a full disk raises from several
+    places, also while objects are garbage-collected, and can crash the interpreter).
+    """
+    import h5py
+
+    buf = io.BytesIO()
+    with h5py.File(buf, "w") as f:
+        for k, arr in data.items():
+            comp = compression if arr.dtype != bool else None
+            f.create_dataset(k, data=arr, compression=comp)
+        f.attrs[METADATA_ATTR] = md_json
+        f.attrs[CHECKSUM_ATTR] = json.dumps(_checksums(data, md_json), sort_keys=True)
+        for k, v in md.items():
+            if k in (METADATA_ATTR, CHECKSUM_ATTR):
+                continue
+            if isinstance(v, (str, bool, int, float)) and not (isinstance(v, str) and len(v) > 4096):
+                f.attrs[k] = v
+    return buf.getbuffer()
 
 
 def write_d4rl_hdf5(
@@ -231,7 +365,8 @@ def write_d4rl_hdf5(
     extra_fields: Mapping[str, np.ndarray] | None = None,
     compression: str | None = "gzip",
 ) -> Path:
-    """Write a D4RL-schema HDF5 file atomically (temp file in the same folder + ``os.replace``).
+    """Write a D4RL-schema HDF5 file atomically (temp file in the same folder + ``os.replace``)
+    with a checksum of every dataset and of the metadata (attribute ``prefekf_checksums``).
 
     Args:
         path: destination file; parent folders are created.
@@ -252,10 +387,10 @@ def write_d4rl_hdf5(
         The path written.
 
     Raises:
-        DatasetError: inconsistent lengths/shapes or non-finite values (naming the field).
+        DatasetError: inconsistent lengths/shapes or non-finite values (naming the field),
+            or an OS error while writing (permission denied, disk full, the path is a
+            folder; naming the file). No partial file is left behind.
     """
-    import h5py
-
     p = Path(path)
     where = str(p)
     obs = np.asarray(observations, dtype=np.float32)
@@ -297,26 +432,23 @@ def write_d4rl_hdf5(
     except (TypeError, ValueError) as exc:
         raise DatasetError(f"{where}: metadata is not JSON-serialisable ({exc})") from exc
 
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    os.close(fd)
+    image = _hdf5_image(data, md, md_json, compression)
     try:
-        with h5py.File(tmp, "w") as f:
-            for k, arr in data.items():
-                comp = compression if arr.dtype != bool else None
-                f.create_dataset(k, data=arr, compression=comp)
-            f.attrs[METADATA_ATTR] = md_json
-            for k, v in md.items():
-                if k == METADATA_ATTR:
-                    continue
-                if isinstance(v, (str, bool, int, float)) and not (isinstance(v, str) and len(v) > 4096):
-                    f.attrs[k] = v
+        p.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    except OSError as exc:
+        raise DatasetError(f"{where}: cannot write the file ({os_reason(exc)})") from exc
+    try:
+        with os.fdopen(fd, "wb") as out:
+            out.write(image)
         os.chmod(tmp, 0o644)  # mkstemp creates 0600; make it an ordinary readable file
         os.replace(tmp, p)
-    except BaseException:
+    except BaseException as exc:
         try:
             os.unlink(tmp)
         except OSError:
             pass
+        if isinstance(exc, OSError):
+            raise DatasetError(f"{where}: cannot write the file ({os_reason(exc)})") from exc
         raise
     return p

@@ -8,12 +8,14 @@ folders instead). Each episode ``episode_N`` has ``observations`` with ``T + 1``
 
 :func:`load_minari` opens the folder through ``minari.MinariDataset(<dir>/data)``, which
 reads a local path directly (no ``MINARI_DATASETS_PATH``, no network) and handles both
-storage formats. If the ``minari`` package is not importable, or cannot open the
-folder, the HDF5 file is read directly with h5py. Either way the final observation of
+storage formats. If the ``minari`` package is not installed (it is the optional extra
+``prefekf[minari]``), or cannot open the folder, the HDF5 file is read directly with
+h5py; only Arrow-format datasets need the package. Either way the final observation of
 each episode is dropped so that ``observations[t]`` is the state in which ``rewards[t]``
 was received. Dict / tuple observations are flattened per step into one float vector:
 dict keys in sorted order (recursively), tuple entries in index order, each entry
-reshaped to ``[T, -1]``.
+reshaped to ``[T, -1]``. Episodes without ``rewards`` are accepted with
+``require_rewards=False`` (the dataset's rewards are then None).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from .._optional import require
 from .base import DatasetError, TrajectoryDataset
 
 __all__ = ["load_minari", "is_minari_dir"]
@@ -65,7 +68,9 @@ def _flatten_obs(obs: Any, where: str, key: str = "observations") -> np.ndarray:
         arr = np.asarray(obs)
         if arr.dtype.kind not in "biuf":
             raise DatasetError(f"{where}: field '{key}' has non-numeric dtype {arr.dtype}")
-        return arr.reshape(arr.shape[0], -1).astype(np.float32)
+        if arr.ndim == 0:
+            raise DatasetError(f"{where}: field '{key}' is a scalar, expected one row per step")
+        return arr.reshape(arr.shape[0], int(np.prod(arr.shape[1:]))).astype(np.float32)
     n = {p.shape[0] for p in parts}
     if len(n) != 1:
         raise DatasetError(f"{where}: field '{key}' has sub-fields with different numbers of rows {sorted(n)}")
@@ -73,12 +78,12 @@ def _flatten_obs(obs: Any, where: str, key: str = "observations") -> np.ndarray:
 
 
 def _episodes_via_minari(data_dir: Path) -> list[dict[str, Any]]:
-    import minari  # noqa: F401  (ImportError handled by the caller)
-    from minari import MinariDataset
+    # MissingExtraError (an ImportError) when minari is absent: the caller falls back to h5py
+    minari = require("minari", "minari", "reading Arrow-format Minari datasets")
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        ds = MinariDataset(str(data_dir))
+        ds = minari.MinariDataset(str(data_dir))
         out = []
         for ep in ds.iterate_episodes():
             out.append(
@@ -101,13 +106,14 @@ def _read_group(g: Any) -> Any:
     return {k: _read_group(g[k]) for k in g.keys()}
 
 
-def _episodes_via_hdf5(data_dir: Path) -> list[dict[str, Any]]:
+def _episodes_via_hdf5(data_dir: Path, *, require_rewards: bool = True, no_minari: str = "") -> list[dict[str, Any]]:
     import h5py
 
     f_path = data_dir / "main_data.hdf5"
     where = str(f_path)
     if not f_path.is_file():
-        raise DatasetError(f"{where}: no such file (only HDF5-format Minari datasets can be read without minari)")
+        hint = f"; {no_minari}" if no_minari else ""
+        raise DatasetError(f"{where}: no such file (only HDF5-format Minari datasets can be read without minari){hint}")
     try:
         f = h5py.File(f_path, "r")
     except OSError as exc:
@@ -123,32 +129,109 @@ def _episodes_via_hdf5(data_dir: Path) -> list[dict[str, Any]]:
             g = f[k]
             ep: dict[str, Any] = {"id": int(k.split("_", 1)[1])}
             for field in ("observations", "rewards", "terminations", "truncations"):
+                if field == "rewards" and field not in g and not require_rewards:
+                    ep[field] = None
+                    continue
                 if field not in g:
-                    raise DatasetError(f"{where}: episode '{k}' is missing field '{field}'")
+                    hint = " (a dataset without rewards needs require_rewards=False)" if field == "rewards" else ""
+                    raise DatasetError(f"{where}: episode '{k}' is missing field '{field}'{hint}")
                 ep[field] = _read_group(g[field])
             out.append(ep)
     return out
 
 
-def load_minari(path: str | os.PathLike[str], *, name: str | None = None) -> TrajectoryDataset:
+def _read_meta(meta_path: Path) -> dict[str, Any]:
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, ValueError) as exc:
+        raise DatasetError(f"{meta_path}: cannot be read as JSON ({exc})") from exc
+    if not isinstance(meta, dict):
+        raise DatasetError(f"{meta_path}: expected a JSON object of dataset metadata, got a JSON {type(meta).__name__}")
+    return meta
+
+
+def _read_episodes(data_dir: Path, where: str, require_rewards: bool) -> tuple[list[dict[str, Any]], str]:
+    """Episodes through the minari package if it can read them, else with h5py; and which reader."""
+    try:
+        return _episodes_via_minari(data_dir), "minari"
+    except ImportError as exc:
+        log.info("%s: %s; reading main_data.hdf5 with h5py", where, exc)
+        return _episodes_via_hdf5(data_dir, require_rewards=require_rewards, no_minari=str(exc)), "h5py"
+    except DatasetError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - minari raises assorted errors on bad data
+        log.warning("%s: minari could not open the dataset (%s); reading the HDF5 file directly", where, exc)
+        return _episodes_via_hdf5(data_dir, require_rewards=require_rewards), "h5py"
+
+
+def _numeric(value: Any, tag: str, field: str) -> np.ndarray:
+    """``value`` as a flat float64 array ``[T]``, or a DatasetError naming the field."""
+    arr = np.asarray(value)
+    if arr.dtype.kind not in "biuf":
+        raise DatasetError(f"{tag}: field '{field}' has non-numeric dtype {arr.dtype}")
+    return arr.astype(np.float64).reshape(-1)
+
+
+def _check_episode(ep: dict[str, Any], tag: str) -> tuple[np.ndarray, np.ndarray | None, int]:
+    """``(observations [T, D] float32, rewards [T] float64 or None, T)`` of one episode.
+
+    ``T`` is the number of steps (rows of ``rewards``, or of ``terminations`` when the
+    episode has no rewards); ``observations`` holds ``T + 1`` rows in the file.
+    """
+    flags = {f: _numeric(ep[f], tag, f) for f in ("terminations", "truncations")}
+    rew = None if ep["rewards"] is None else _numeric(ep["rewards"], tag, "rewards")
+    ref = "rewards" if rew is not None else "terminations"
+    T = (rew if rew is not None else flags["terminations"]).shape[0]
+    obs = _flatten_obs(ep["observations"], tag)
+    if obs.shape[0] != T + 1:
+        raise DatasetError(f"{tag}: field 'observations' has {obs.shape[0]} rows, expected {T + 1} (len('{ref}') + 1)")
+    if obs.shape[1] == 0:
+        raise DatasetError(f"{tag}: field 'observations' has shape {obs.shape}: no state features (obs_dim 0)")
+    for fld, a in flags.items():
+        if a.shape[0] != T:
+            raise DatasetError(f"{tag}: field '{fld}' has {a.shape[0]} rows, expected {T} (same as '{ref}')")
+    if not np.all(np.isfinite(obs[:T])):
+        bad = int(np.argwhere(~np.isfinite(obs[:T]))[0, 0])
+        raise DatasetError(f"{tag}: field 'observations' has a non-finite value (NaN/inf) at step {bad}")
+    if rew is not None and not np.all(np.isfinite(rew)):
+        bad = int(np.argwhere(~np.isfinite(rew))[0, 0])
+        raise DatasetError(f"{tag}: field 'rewards' has a non-finite value (NaN/inf) at step {bad}")
+    return obs[:T], rew, T
+
+
+def _env_id(meta: dict[str, Any]) -> Any:
+    try:
+        spec = json.loads(meta["env_spec"]) if isinstance(meta.get("env_spec"), str) else None
+    except ValueError:
+        return None
+    return spec.get("id") if isinstance(spec, dict) else None
+
+
+def load_minari(
+    path: str | os.PathLike[str], *, name: str | None = None, require_rewards: bool = True
+) -> TrajectoryDataset:
     """Load a local Minari dataset folder.
 
     Args:
         path: the dataset folder (holding ``data/metadata.json`` and
             ``data/main_data.hdf5``), or its ``data/`` subfolder.
         name: dataset name; defaults to the Minari ``dataset_id`` (or the folder name).
+        require_rewards: when False, episodes without a ``rewards`` field are accepted
+            (all of them or none) and the dataset's ``rewards`` are None.
 
     Returns:
         A :class:`TrajectoryDataset` with ``kind="minari"``: one trajectory per episode
         with at least one step, observations float32 ``[T, obs_dim]`` (the final
         observation of each episode dropped; dict observations flattened in sorted key
-        order), rewards float32 ``[T]``. ``metadata`` has ``dataset_id``, ``env_id``,
-        ``algorithm_name``, ``minari_version``, ``total_episodes``, ``total_steps``,
-        ``num_terminated``, ``num_truncated``, ``reader`` ("minari" or "h5py") and, for
-        dict observations, ``observation_keys`` (the flattening order).
+        order), rewards float32 ``[T]`` or None. ``metadata`` has ``dataset_id``,
+        ``env_id``, ``algorithm_name``, ``minari_version``, ``total_episodes``,
+        ``total_steps``, ``num_terminated``, ``num_truncated``, ``reader`` ("minari" or
+        "h5py") and, for dict observations, ``observation_keys`` (the flattening order).
 
     Raises:
-        DatasetError: not a Minari folder, unreadable data, inconsistent episode fields.
+        DatasetError: not a Minari folder, ``metadata.json`` not a JSON object,
+            unreadable data, inconsistent or non-numeric episode fields; one line naming
+            the file, the episode and the field.
     """
     p = Path(path)
     where = str(p)
@@ -157,24 +240,8 @@ def load_minari(path: str | os.PathLike[str], *, name: str | None = None) -> Tra
     data_dir = _data_dir(p) if p.is_dir() else None
     if data_dir is None:
         raise DatasetError(f"{where}: not a Minari dataset folder (expected data/metadata.json and data/main_data.hdf5)")
-    meta_path = data_dir / "metadata.json"
-    try:
-        meta = json.loads(meta_path.read_text())
-    except (OSError, ValueError) as exc:
-        raise DatasetError(f"{meta_path}: cannot be read as JSON ({exc})") from exc
-
-    reader = "minari"
-    try:
-        episodes = _episodes_via_minari(data_dir)
-    except ImportError:
-        reader = "h5py"
-        episodes = _episodes_via_hdf5(data_dir)
-    except DatasetError:
-        raise
-    except Exception as exc:  # noqa: BLE001 - minari raises assorted errors on bad data
-        log.warning("%s: minari could not open the dataset (%s); reading the HDF5 file directly", where, exc)
-        reader = "h5py"
-        episodes = _episodes_via_hdf5(data_dir)
+    meta = _read_meta(data_dir / "metadata.json")
+    episodes, reader = _read_episodes(data_dir, where, require_rewards)
 
     data_file = data_dir / "main_data.hdf5"
     ewhere = str(data_file if data_file.exists() else data_dir)
@@ -183,36 +250,21 @@ def load_minari(path: str | os.PathLike[str], *, name: str | None = None) -> Tra
     obs_keys: list[str] | None = None
     for ep in episodes:
         tag = f"{ewhere}: episode {ep['id']}"
-        rew = np.asarray(ep["rewards"], dtype=np.float64).reshape(-1)
-        T = rew.shape[0]
         if isinstance(ep["observations"], dict) and obs_keys is None:
             obs_keys = _key_order(ep["observations"])
-        obs = _flatten_obs(ep["observations"], tag)
-        if obs.shape[0] != T + 1:
-            raise DatasetError(
-                f"{tag}: field 'observations' has {obs.shape[0]} rows, expected {T + 1} (len('rewards') + 1)"
-            )
-        for fld in ("terminations", "truncations"):
-            if np.asarray(ep[fld]).reshape(-1).shape[0] != T:
-                raise DatasetError(
-                    f"{tag}: field '{fld}' has {np.asarray(ep[fld]).reshape(-1).shape[0]} rows, expected {T} (same as 'rewards')"
-                )
+        obs, rew, T = _check_episode(ep, tag)
+        if (rew is None) != (episodes[0]["rewards"] is None):
+            raise DatasetError(f"{tag}: field 'rewards' is present in some episodes but not in others")
         if T == 0:
             n_empty += 1
             continue
-        if not np.all(np.isfinite(obs[:T])):
-            bad = int(np.argwhere(~np.isfinite(obs[:T]))[0, 0])
-            raise DatasetError(f"{tag}: field 'observations' has a non-finite value (NaN/inf) at step {bad}")
-        if not np.all(np.isfinite(rew)):
-            bad = int(np.argwhere(~np.isfinite(rew))[0, 0])
-            raise DatasetError(f"{tag}: field 'rewards' has a non-finite value (NaN/inf) at step {bad}")
         if obs_parts and obs.shape[1] != obs_parts[0].shape[1]:
             raise DatasetError(
                 f"{tag}: field 'observations' has dimension {obs.shape[1]}, other episodes have {obs_parts[0].shape[1]}"
             )
         n_term += int(np.any(ep["terminations"]))
         n_trunc += int(np.any(ep["truncations"]))
-        obs_parts.append(obs[:T])
+        obs_parts.append(obs)
         rew_parts.append(rew)
         lengths.append(T)
     if not lengths:
@@ -220,18 +272,12 @@ def load_minari(path: str | os.PathLike[str], *, name: str | None = None) -> Tra
 
     lengths_a = np.asarray(lengths, dtype=np.int64)
     starts = np.concatenate([[0], np.cumsum(lengths_a)[:-1]]).astype(np.int64)
-    env_id = None
-    if isinstance(meta.get("env_spec"), str):
-        try:
-            env_id = json.loads(meta["env_spec"]).get("id")
-        except ValueError:
-            env_id = None
     md: dict[str, Any] = {
         "format": "minari",
         "path": str(p),
         "reader": reader,
         "dataset_id": meta.get("dataset_id"),
-        "env_id": env_id,
+        "env_id": _env_id(meta),
         "algorithm_name": meta.get("algorithm_name"),
         "minari_version": meta.get("minari_version"),
         "data_format": meta.get("data_format"),
@@ -243,11 +289,14 @@ def load_minari(path: str | os.PathLike[str], *, name: str | None = None) -> Tra
     }
     if obs_keys is not None:
         md["observation_keys"] = obs_keys
+    has_rewards = rew_parts[0] is not None
+    if not has_rewards:
+        md["has_rewards"] = False
     ds_name = name or meta.get("dataset_id") or (p.name if p.name != "data" else p.parent.name)
     return TrajectoryDataset(
         name=str(ds_name),
         observations=np.concatenate(obs_parts, axis=0),
-        rewards=np.concatenate(rew_parts).astype(np.float32),
+        rewards=np.concatenate(rew_parts).astype(np.float32) if has_rewards else None,
         starts=starts,
         lengths=lengths_a,
         success=None,

@@ -1,73 +1,40 @@
-"""Built-in MuJoCo datasets generated locally with gymnasium (no download).
+"""Built-in MuJoCo datasets generated locally with gymnasium (no download), cached.
 
 Tasks (see :data:`GENERATED_TASKS`): ``halfcheetah-mixed`` (HalfCheetah-v5),
 ``hopper-mixed`` (Hopper-v5), ``walker2d-mixed`` (Walker2d-v5). Like D4RL's
-"medium-replay" / "medium-expert" they mix poor to good behaviour. Recipe version
-:data:`RECIPE_VERSION`, exactly:
+"medium-replay" / "medium-expert" they mix poor to good behaviour; the recipe (version
+:data:`RECIPE_VERSION`) is documented in :mod:`prefekf.datasets.mujoco_recipe`. Files are
+cached under :func:`cache_root` ``/ "datasets"`` in the D4RL schema, with names like
+``hopper-mixed-seed0-n50000-r1.hdf5`` (plus a hash of non-default options) and reused.
 
-1. **Controller family.** For an env with ``nj`` actuated joints, observation ``o``
-   (``o[1]`` torso pitch, ``o[2:2+nj]`` joint angles ``q``, ``o[4+nj]`` pitch velocity,
-   ``o[5+nj:5+2nj]`` joint velocities ``qd`` -- the layout shared by the three envs) and
-   step ``t`` (time ``t * dt``), a parameter vector ``theta`` of size ``5 nj + 4`` gives
-   a PD controller tracking a sinusoidal gait with torso-pitch feedback::
-
-       target_j = b_j + A_j sin(2 pi f t dt + pi phi_j) + c_j (pitch - p_ref) + d_j pitch_vel
-       a_j      = clip(kp (target_j - q_j) - kd qd_j, -1, 1)
-
-   with ``f = 1 + tanh(theta_f)`` Hz, ``kp = 2 exp(theta_kp / 2)``,
-   ``kd = 0.1 exp(theta_kd / 2)``, ``p_ref = 0.3 theta_p`` (``theta = 0`` is a PD
-   controller holding every joint at 0).
-2. **Search.** Cross-entropy method over ``theta``: start at mean 0, std 0.5; each of
-   ``search_iters`` iterations samples ``search_pop`` candidates, scores each by the
-   undiscounted env return of one rollout of at most ``search_horizon`` steps, refits a
-   diagonal Gaussian to the top 20 % (std + 0.05). The means at the start of each
-   iteration are the "search iterates" (the first is the hold-still controller); each
-   of them and the final mean is scored by one more rollout, and the best-scoring one
-   is ``pi_best``. Defaults: HalfCheetah 12 x 20 x 300 steps,
-   Hopper 12 x 20 x 1000, Walker2d 14 x 20 x 1000 (rollouts that fall end early).
-3. **Data.** Episodes of at most ``max_episode_steps = 1000`` steps (truncation at the
-   limit is a ``timeout``; falling is a ``terminal``) are recorded in three groups,
-   filling cumulative shares of ``num_states``:
-
-   * 5 % ``random``: uniform random actions in [-1, 1];
-   * 30 % ``iterate``: the search iterates in turn, each episode with action noise
-     ``eps ~ U(0, 0.2)``;
-   * 65 % ``mixture``: ``pi_best`` with noise level ``eps_k = frac(k * 0.618...)``
-     (``0, 0.618, 0.236, 0.854, ...``, so any prefix spreads over [0, 1)).
-
-   A noisy action is ``clip((1 - eps) * pi(o, t) + eps * u, -1, 1)`` with
-   ``u ~ U(-1, 1)^nj`` drawn fresh every step. The last episode is cut so that exactly
-   ``num_states`` steps are stored; its last step is marked as a timeout.
-4. **Determinism.** One ``np.random.SeedSequence(seed)`` spawns a search and a data
-   stream; every episode (search or data) resets the env with its own seed drawn from
-   them. Same seed and options give identical arrays.
-
-Each step stores ``observations``, ``actions``, ``rewards`` (env reward), ``terminals``,
-``timeouts``, ``next_observations``, and ``infos/qpos`` / ``infos/qvel`` (the simulator
-state before the step, from ``env.unwrapped.data``), plus ``infos/epsilon`` (noise
-level) and ``infos/policy`` (-1 random, k = search iterate k, ``search_iters`` = ``pi_best``), in the
-D4RL schema. Files are cached under :func:`cache_root` ``/ "datasets"`` with names like
-``hopper-mixed-seed0-n50000-r1.hdf5`` (plus a hash of non-default options) and reused;
-an unreadable or mismatching cached file is regenerated.
+**Cache integrity.** Every file carries a SHA-256 checksum of each of its datasets and
+of its metadata, written with it (attribute ``prefekf_checksums``, see
+:mod:`prefekf.datasets.d4rl_hdf5`). A cached file is reused only when it reads, every
+checksum matches and its metadata names this recipe, seed and size; otherwise it is
+regenerated with a logged warning naming the cause (e.g. a flipped byte in the
+uncompressed ``terminals``). A cached file without checksums (written before they were
+introduced, with the same recipe version) is treated as stale and regenerated once:
+verifying it would cost a full regeneration anyway. The cache folder is checked for
+writability before a generation starts, and a folder standing where the file should be
+is reported, never removed.
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import hashlib
 import json
 import logging
 import os
-import time
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import numpy as np
 
 from .base import DatasetError, TrajectoryDataset
-from .d4rl_hdf5 import load_d4rl_hdf5, split_episodes, write_d4rl_hdf5
+from .cache import cache_root, check_cache_file
+from .d4rl_hdf5 import load_d4rl_hdf5, write_d4rl_hdf5
+from .mujoco_recipe import RECIPE_VERSION, GenRecipe, generate_arrays
 
 __all__ = [
     "GENERATED_TASKS",
@@ -82,23 +49,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-RECIPE_VERSION = 1
 DEFAULT_NUM_STATES = 50_000
-_GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0
-_SHARES = (("random", 0.05), ("iterate", 0.30), ("mixture", 0.65))
-
-
-@dataclass(frozen=True)
-class GenRecipe:
-    """Generation settings of one built-in MuJoCo task."""
-
-    env_id: str
-    description: str
-    search_iters: int = 12
-    search_pop: int = 20
-    search_horizon: int = 1000
-    max_episode_steps: int = 1000
-
 
 GENERATED_TASKS: dict[str, GenRecipe] = {
     "halfcheetah-mixed": GenRecipe(
@@ -111,20 +62,6 @@ GENERATED_TASKS: dict[str, GenRecipe] = {
 }
 
 _OPTION_NAMES = ("search_iters", "search_pop", "search_horizon", "max_episode_steps")
-
-
-def cache_root(cache_dir: str | os.PathLike[str] | None = None) -> Path:
-    """The prefekf cache folder: ``cache_dir`` if given, else ``$PREFEKF_CACHE_DIR``,
-    else ``$XDG_CACHE_HOME/prefekf``, else ``~/.cache/prefekf``."""
-    if cache_dir is not None:
-        return Path(cache_dir).expanduser()
-    env = os.environ.get("PREFEKF_CACHE_DIR")
-    if env:
-        return Path(env).expanduser()
-    xdg = os.environ.get("XDG_CACHE_HOME")
-    if xdg:
-        return Path(xdg).expanduser() / "prefekf"
-    return Path.home() / ".cache" / "prefekf"
 
 
 def _recipe(name: str, options: dict[str, Any]) -> GenRecipe:
@@ -159,246 +96,9 @@ def cached_path(
     return cache_root(cache_dir) / "datasets" / fname
 
 
-# --------------------------------------------------------------------------- controller
-
-
-class _Controller:
-    """The PD + sinusoid gait controller of the module docstring, for one ``theta``."""
-
-    def __init__(self, theta: np.ndarray, nj: int, dt: float) -> None:
-        th = np.asarray(theta, dtype=np.float64)
-        self.b = th[0:nj]
-        self.A = th[nj : 2 * nj]
-        self.phi = th[2 * nj : 3 * nj] * np.pi
-        self.c = th[3 * nj : 4 * nj]
-        self.d = th[4 * nj : 5 * nj]
-        self.omega = 2.0 * np.pi * (1.0 + np.tanh(th[5 * nj])) * dt
-        self.kp = 2.0 * np.exp(0.5 * th[5 * nj + 1])
-        self.kd = 0.1 * np.exp(0.5 * th[5 * nj + 2])
-        self.pref = 0.3 * th[5 * nj + 3]
-        self.nj = nj
-
-    def __call__(self, o: np.ndarray, t: int) -> np.ndarray:
-        nj = self.nj
-        q = o[2 : 2 + nj]
-        qd = o[5 + nj : 5 + 2 * nj]
-        tgt = self.b + self.A * np.sin(self.omega * t + self.phi) + self.c * (o[1] - self.pref) + self.d * o[4 + nj]
-        return np.clip(self.kp * (tgt - q) - self.kd * qd, -1.0, 1.0)
-
-
-def _num_params(nj: int) -> int:
-    return 5 * nj + 4
-
-
-@contextlib.contextmanager
-def _mujoco_warnings_to_log() -> Iterator[None]:
-    """Route MuJoCo's warnings (e.g. HalfCheetah's deprecated 'settotalmass', or
-    simulation-instability warnings) to logging instead of stderr / MUJOCO_LOG.TXT."""
-    import mujoco
-
-    prev = mujoco.get_mju_user_warning()
-    mujoco.set_mju_user_warning(lambda msg: log.debug("mujoco: %s", msg))
-    try:
-        yield
-    finally:
-        mujoco.set_mju_user_warning(prev)
-
-
-def _make_env(env_id: str, max_episode_steps: int) -> Any:
-    import gymnasium as gym
-
-    return gym.make(env_id, max_episode_steps=max_episode_steps, disable_env_checker=True)
-
-
-def _episode(
-    env: Any,
-    policy: Callable[[np.ndarray, int], np.ndarray] | None,
-    eps: float,
-    reset_seed: int,
-    rng: np.random.Generator | None,
-    max_steps: int,
-    record: bool,
-) -> tuple[float, dict[str, np.ndarray] | None]:
-    """Run one episode; returns its return and (if ``record``) its per-step arrays."""
-    o, _ = env.reset(seed=int(reset_seed))
-    act_dim = env.action_space.shape[0]
-    data = env.unwrapped.data
-    rows: dict[str, list[Any]] = {k: [] for k in ("obs", "act", "rew", "term", "trunc", "next", "qpos", "qvel")}
-    total = 0.0
-    for t in range(max_steps):
-        if policy is None:
-            a = rng.uniform(-1.0, 1.0, act_dim)  # type: ignore[union-attr]
-        else:
-            a = policy(o, t)
-            if eps > 0.0:
-                a = np.clip((1.0 - eps) * a + eps * rng.uniform(-1.0, 1.0, act_dim), -1.0, 1.0)  # type: ignore[union-attr]
-        if record:
-            rows["obs"].append(o)
-            rows["qpos"].append(data.qpos.copy())
-            rows["qvel"].append(data.qvel.copy())
-        o2, r, term, trunc, _ = env.step(a.astype(np.float32))
-        total += float(r)
-        if record:
-            rows["act"].append(a)
-            rows["rew"].append(r)
-            rows["term"].append(term)
-            rows["trunc"].append(trunc)
-            rows["next"].append(o2)
-        o = o2
-        if term or trunc:
-            break
-    if not record:
-        return total, None
-    return total, {k: np.asarray(v) for k, v in rows.items()}
-
-
-def _cem_search(
-    env: Any, recipe: GenRecipe, rng: np.random.Generator
-) -> tuple[list[np.ndarray], np.ndarray, list[float], list[float]]:
-    """CEM over controller parameters.
-
-    Returns ``(iterates, best, candidate_best_scores, mean_scores)``: the mean at the start
-    of each iteration, the evaluated mean (start-of-iteration means and the final mean,
-    one rollout each) with the highest return, the best candidate score and the
-    evaluated mean score per iteration (the final mean's score appended last).
-    """
-    nj = env.action_space.shape[0]
-    dt = float(env.unwrapped.dt)
-    P = _num_params(nj)
-    mu, sd = np.zeros(P), np.full(P, 0.5)
-    n_elite = max(2, recipe.search_pop // 5)
-    iterates: list[np.ndarray] = []
-    cand_scores: list[float] = []
-    mean_scores: list[float] = []
-
-    def evaluate(theta: np.ndarray) -> float:
-        s = int(rng.integers(0, 2**31 - 1))
-        return _episode(env, _Controller(theta, nj, dt), 0.0, s, None, recipe.search_horizon, record=False)[0]
-
-    for _ in range(recipe.search_iters):
-        iterates.append(mu.copy())
-        mean_scores.append(evaluate(mu))
-        cands = mu + sd * rng.standard_normal((recipe.search_pop, P))
-        rets = np.array([evaluate(th) for th in cands])
-        elite = cands[np.argsort(rets)[-n_elite:]]
-        mu, sd = elite.mean(axis=0), elite.std(axis=0) + 0.05
-        cand_scores.append(float(rets.max()))
-    mean_scores.append(evaluate(mu))
-    evaluated = [*iterates, mu]
-    best = evaluated[int(np.argmax(mean_scores))]
-    return iterates, best, cand_scores, mean_scores
-
-
 def _generate_arrays(name: str, seed: int, num_states: int, recipe: GenRecipe) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """Run the whole recipe; returns the D4RL arrays and the metadata dict."""
-    with _mujoco_warnings_to_log():
-        return _generate_arrays_impl(name, seed, num_states, recipe)
-
-
-def _generate_arrays_impl(
-    name: str, seed: int, num_states: int, recipe: GenRecipe
-) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    t0 = time.perf_counter()
-    env = _make_env(recipe.env_id, recipe.max_episode_steps)
-    try:
-        nj = env.action_space.shape[0]
-        dt = float(env.unwrapped.dt)
-        ss_search, ss_data = np.random.SeedSequence(int(seed)).spawn(2)
-        rng_search, rng = np.random.default_rng(ss_search), np.random.default_rng(ss_data)
-        iterates, best, search_scores, mean_scores = _cem_search(env, recipe, rng_search)
-        t_search = time.perf_counter() - t0
-        pi_best = _Controller(best, nj, dt)
-        K = len(iterates)
-
-        chunks: list[dict[str, np.ndarray]] = []
-        labels: list[tuple[str, int, float, int]] = []  # (group, policy id, eps, n steps)
-        total = 0
-        target = 0.0
-        counters = {"iterate": 0, "mixture": 0}
-        for group, share in _SHARES:
-            target += share * num_states
-            limit = num_states if group == _SHARES[-1][0] else int(round(target))
-            while total < limit:
-                if group == "random":
-                    policy, pid, eps = None, -1, 1.0
-                elif group == "iterate":
-                    k = counters["iterate"] % K
-                    policy, pid, eps = _Controller(iterates[k], nj, dt), k, float(rng.uniform(0.0, 0.2))
-                else:
-                    k = counters["mixture"]
-                    policy, pid, eps = pi_best, K, float((k * _GOLDEN) % 1.0)
-                if group in counters:
-                    counters[group] += 1
-                reset_seed = int(rng.integers(0, 2**31 - 1))
-                _, ep = _episode(env, policy, eps, reset_seed, rng, recipe.max_episode_steps, record=True)
-                assert ep is not None
-                n = int(ep["rew"].shape[0])
-                if total + n > num_states:  # cut the last episode to hit num_states exactly
-                    n = num_states - total
-                    ep = {k2: v[:n] for k2, v in ep.items()}
-                    ep["trunc"] = ep["trunc"].copy()
-                    ep["trunc"][-1] = True
-                chunks.append(ep)
-                labels.append((group, pid, eps, n))
-                total += n
-    finally:
-        env.close()
-
-    cat = {k: np.concatenate([c[k] for c in chunks], axis=0) for k in chunks[0]}
-    eps_steps = np.concatenate([np.full(n, e, dtype=np.float32) for _, _, e, n in labels])
-    pid_steps = np.concatenate([np.full(n, p, dtype=np.int32) for _, p, _, n in labels])
-    arrays = {
-        "observations": cat["obs"],
-        "actions": cat["act"],
-        "rewards": cat["rew"],
-        "terminals": cat["term"],
-        "timeouts": cat["trunc"],
-        "next_observations": cat["next"],
-        "qpos": cat["qpos"],
-        "qvel": cat["qvel"],
-        "epsilon": eps_steps,
-        "policy": pid_steps,
-    }
-    starts, lengths = split_episodes(cat["term"] | cat["trunc"])
-    csum = np.concatenate([[0.0], np.cumsum(cat["rew"], dtype=np.float64)])
-    rets = csum[starts + lengths] - csum[starts]
-    groups = np.array([g for g, *_ in labels])
-    q = np.quantile(rets, [0.0, 0.1, 0.5, 0.9, 1.0])
-    composition = {
-        g: {"episodes": int(np.sum(groups == g)), "states": int(sum(n for gg, *_, n in labels if gg == g))}
-        for g, _ in _SHARES
-    }
-    random_rets = rets[groups == "random"] if len(rets) == len(groups) else np.array([])
-    md: dict[str, Any] = {
-        "name": name,
-        "env_id": recipe.env_id,
-        "description": recipe.description,
-        "recipe": "cem-pd-sinusoid-gait + eps-mixture (see prefekf.datasets.mujoco_generated)",
-        "recipe_version": RECIPE_VERSION,
-        "seed": int(seed),
-        "num_states": int(num_states),
-        "search_iters": recipe.search_iters,
-        "search_pop": recipe.search_pop,
-        "search_horizon": recipe.search_horizon,
-        "max_episode_steps": recipe.max_episode_steps,
-        "search_best_scores": [round(s, 3) for s in search_scores],
-        "search_mean_scores": [round(s, 3) for s in mean_scores],
-        "best_params": [round(float(x), 6) for x in best],
-        "composition": composition,
-        "num_trajectories": int(len(rets)),
-        "return_quantiles": {
-            "min": float(q[0]),
-            "p10": float(q[1]),
-            "p50": float(q[2]),
-            "p90": float(q[3]),
-            "max": float(q[4]),
-        },
-        "return_mean": float(rets.mean()),
-        "random_return_mean": float(random_rets.mean()) if random_rets.size else None,
-        "search_seconds": round(t_search, 3),
-        "generation_seconds": round(time.perf_counter() - t0, 3),
-    }
-    return arrays, md
+    """Run the recipe (:func:`prefekf.datasets.mujoco_recipe.generate_arrays`)."""
+    return generate_arrays(name, seed, num_states, recipe)
 
 
 def generate_mujoco(
@@ -423,18 +123,30 @@ def generate_mujoco(
 
     Returns:
         Path of the cached HDF5 file.
+
+    Raises:
+        DatasetError: the cache cannot hold the file (folder not writable, a folder at
+            the file's path, an OS error while writing); one line naming the path.
     """
+    return _ensure_cached(name, seed=seed, num_states=num_states, cache_dir=cache_dir, force=force, **options)[0]
+
+
+def _ensure_cached(
+    name: str, *, seed: int, num_states: int, cache_dir: Any, force: bool, **options: Any
+) -> tuple[Path, TrajectoryDataset | None]:
+    """The cache file's path, and the verified dataset when an existing file was reused."""
     if int(num_states) < 1:
         raise ValueError(f"num_states must be >= 1, got {num_states}")
     recipe = _recipe(name, options)
     path = cached_path(name, seed=seed, num_states=num_states, cache_dir=cache_dir, **options)
-    if not force and path.exists():
+    if not force and path.is_file():
         try:
-            ds = load_d4rl_hdf5(path)
+            ds = load_d4rl_hdf5(path, name=name, verify_checksum=True)
             _check_cached(ds, name, seed, num_states, recipe)
-            return path
+            return path, ds
         except DatasetError as exc:
-            log.warning("cached dataset %s is unusable (%s); regenerating", path, exc)
+            log.warning("cached dataset %s is stale or damaged (%s); regenerating", path, exc)
+    check_cache_file(path)  # before the generation, not after it
     log.info("generating %s (seed=%d, num_states=%d) into %s", name, seed, num_states, path)
     arrays, md = _generate_arrays(name, int(seed), int(num_states), recipe)
     write_d4rl_hdf5(
@@ -451,7 +163,7 @@ def generate_mujoco(
         extra_fields={"infos/epsilon": arrays["epsilon"], "infos/policy": arrays["policy"]},
     )
     log.info("generated %s in %.1f s: %d trajectories", name, md["generation_seconds"], md["num_trajectories"])
-    return path
+    return path, None
 
 
 def _check_cached(ds: TrajectoryDataset, name: str, seed: int, num_states: int, recipe: GenRecipe) -> None:
@@ -490,14 +202,19 @@ def load_generated(
         observations float32 ``[num_states, obs_dim]``, env rewards ``[num_states]``;
         ``metadata`` has the env id, the recipe settings, the composition, the return
         quantiles (``return_quantiles``) and ``cache_path``.
+
+    Raises:
+        DatasetError: see :func:`generate_mujoco`.
     """
-    path = generate_mujoco(name, seed=seed, num_states=num_states, cache_dir=cache_dir, force=force, **options)
-    try:
-        ds = load_d4rl_hdf5(path, name=name)
-    except DatasetError as exc:  # e.g. the file was damaged between writing and reading
-        log.warning("generated dataset %s unreadable (%s); regenerating", path, exc)
-        path = generate_mujoco(name, seed=seed, num_states=num_states, cache_dir=cache_dir, force=True, **options)
-        ds = load_d4rl_hdf5(path, name=name)
+    kw = dict(seed=seed, num_states=num_states, cache_dir=cache_dir, **options)
+    path, ds = _ensure_cached(name, force=force, **kw)
+    if ds is None:
+        try:
+            ds = load_d4rl_hdf5(path, name=name, verify_checksum=True)
+        except DatasetError as exc:  # e.g. the file was damaged between writing and reading
+            log.warning("generated dataset %s unreadable (%s); regenerating", path, exc)
+            path, _ = _ensure_cached(name, force=True, **kw)
+            ds = load_d4rl_hdf5(path, name=name, verify_checksum=True)
     md = dict(ds.metadata)
     md["cache_path"] = str(path)
     return dataclasses.replace(ds, kind="generated", source=f"builtin:{name}", metadata=md)

@@ -7,11 +7,14 @@
 * a local Minari dataset folder (``data/metadata.json`` + ``data/main_data.hdf5``),
 * a SOAR task folder (with ``success/`` and ``failure/``),
 
-and detects which one it is from the name or the path's contents.
+and detects which one it is from the name or the path's contents. With
+``require_rewards=False`` D4RL files and Minari folders without rewards are accepted
+(``rewards`` is then None); the default refuses them, naming the field.
 """
 
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 from typing import Any
@@ -19,13 +22,16 @@ from typing import Any
 import numpy as np
 
 from .base import DatasetError, TrajectoryDataset
+from .cache import cache_root, check_cache_file
 from .d4rl_hdf5 import load_d4rl_hdf5, write_d4rl_hdf5
 from .minari_dataset import is_minari_dir, load_minari
-from .mujoco_generated import DEFAULT_NUM_STATES, GENERATED_TASKS, cache_root, generate_mujoco, load_generated
+from .mujoco_generated import DEFAULT_NUM_STATES, GENERATED_TASKS, cached_path, generate_mujoco, load_generated
 from .soar import is_soar_dir, load_soar
 from .synthetic import _synthetic_arrays, make_synthetic
 
 __all__ = ["BUILTIN_TASKS", "DEFAULT_TASK", "list_builtin", "load_dataset", "generate_builtin", "detect_kind"]
+
+log = logging.getLogger(__name__)
 
 BUILTIN_TASKS: dict[str, str] = {
     **{name: recipe.description for name, recipe in GENERATED_TASKS.items()},
@@ -42,14 +48,16 @@ def _canonical(name: str) -> str | None:
     return key if key in BUILTIN_TASKS else None
 
 
-def list_builtin() -> list[dict[str, Any]]:
+def list_builtin(*, cache_dir: str | os.PathLike[str] | None = None) -> list[dict[str, Any]]:
     """One dict per built-in task: ``name``, ``description``, ``kind``, ``default``,
-    and for generated tasks ``env_id`` and ``num_states``."""
+    and for generated tasks ``env_id``, ``num_states`` and ``cached`` (whether the
+    default seed-0 file exists in the cache; not verified here, loading verifies it)."""
     out = []
     for name, desc in BUILTIN_TASKS.items():
         row: dict[str, Any] = {"name": name, "description": desc, "default": name == DEFAULT_TASK}
         if name in GENERATED_TASKS:
             row.update(kind="generated", env_id=GENERATED_TASKS[name].env_id, num_states=DEFAULT_NUM_STATES)
+            row["cached"] = cached_path(name, cache_dir=cache_dir).is_file()
         else:
             row.update(kind="synthetic")
         out.append(row)
@@ -90,6 +98,7 @@ def load_dataset(
     seed: int = 0,
     cache_dir: str | os.PathLike[str] | None = None,
     num_states: int | None = None,
+    require_rewards: bool = True,
 ) -> TrajectoryDataset:
     """Load a dataset by built-in name or path, detecting its kind.
 
@@ -100,6 +109,9 @@ def load_dataset(
         seed: seed of built-in datasets (ignored for files).
         cache_dir: cache root for generated datasets (default: see ``cache_root``).
         num_states: size of generated datasets (default 50,000; ignored otherwise).
+        require_rewards: when False, a D4RL file or Minari folder without rewards is
+            accepted and ``rewards`` is None (built-in and SOAR datasets always have
+            rewards; SOAR's are zeros).
 
     Raises:
         DatasetError: unknown name / missing path (listing the built-in names) or any
@@ -114,9 +126,9 @@ def load_dataset(
         return load_generated(name, seed=seed, num_states=num_states or DEFAULT_NUM_STATES, cache_dir=cache_dir)
     p = Path(name_or_path).expanduser()
     if kind == "d4rl":
-        return load_d4rl_hdf5(p)
+        return load_d4rl_hdf5(p, require_rewards=require_rewards)
     if kind == "minari":
-        return load_minari(p)
+        return load_minari(p, require_rewards=require_rewards)
     return load_soar(p)
 
 
@@ -132,7 +144,12 @@ def generate_builtin(
 
     Generated MuJoCo tasks are generated once and reused (``force`` regenerates). The
     ``synthetic`` task is exported (states, state increments as actions, rewards, a
-    timeout at the end of each trajectory) to ``<cache>/datasets/synthetic-seed{seed}.hdf5``.
+    timeout at the end of each trajectory) to ``<cache>/datasets/synthetic-seed{seed}.hdf5``;
+    an existing export is reused when its checksums match (else rewritten).
+
+    Raises:
+        DatasetError: unknown name, or the cache cannot hold the file (one line naming
+            the path).
     """
     canon = _canonical(name)
     if canon is None:
@@ -140,12 +157,13 @@ def generate_builtin(
     if canon != "synthetic":
         return generate_mujoco(canon, seed=seed, num_states=num_states or DEFAULT_NUM_STATES, cache_dir=cache_dir, force=force)
     path = cache_root(cache_dir) / "datasets" / f"synthetic-seed{int(seed)}.hdf5"
-    if path.exists() and not force:
+    if path.is_file() and not force:
         try:
-            load_d4rl_hdf5(path)
+            load_d4rl_hdf5(path, verify_checksum=True)
             return path
-        except DatasetError:
-            pass
+        except DatasetError as exc:
+            log.warning("cached dataset %s is stale or damaged (%s); rewriting it", path, exc)
+    check_cache_file(path)
     ds = make_synthetic(seed=seed)
     n, L, D = ds.num_trajectories, int(ds.lengths[0]), ds.obs_dim
     _, actions = _synthetic_arrays(seed, n, L, D)

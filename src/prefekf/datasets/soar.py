@@ -11,8 +11,9 @@ Layout (see ``shared/data/soar/README.md``)::
 
 Only the valid (masked-in) timesteps of each rollout are stored, in time order; a mask
 need not be a contiguous prefix (masked-in steps are then concatenated in order). A
-rollout with no valid step is dropped (counted in ``metadata``). Successful rollouts
-come first, then failed ones. Rewards are all zeros: SOAR preferences come from the
+rollout with no valid step is dropped (counted in ``metadata``); a task must keep at
+least one successful and one failed rollout (success-vs-failure labels need both).
+Successful rollouts come first, then failed ones. Rewards are all zeros: SOAR preferences come from the
 per-trajectory ``success`` flag. ``actions.npy`` and ``sources.json`` are not read.
 """
 
@@ -65,6 +66,8 @@ def _load_split(folder: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         raise DatasetError(f"{pf}: field 'proprio' must be 3-D [n, horizon, dim], got shape {proprio.shape}")
     if proprio.dtype.kind not in "biuf":
         raise DatasetError(f"{pf}: field 'proprio' has non-numeric dtype {proprio.dtype}")
+    if proprio.shape[2] == 0:
+        raise DatasetError(f"{pf}: field 'proprio' has shape {proprio.shape}: no state features (dim 0)")
     if masks.shape != proprio.shape[:2]:
         raise DatasetError(
             f"{mf}: field 'masks' has shape {masks.shape}, expected {proprio.shape[:2]} (first two dims of 'proprio' in {pf.name})"
@@ -73,6 +76,8 @@ def _load_split(folder: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if masks.dtype.kind not in "biuf" or not np.all(np.isin(masks, (0, 1))):
             raise DatasetError(f"{mf}: field 'masks' must be boolean (or 0/1), got dtype {masks.dtype}")
         masks = masks.astype(bool)
+    if returns.dtype.kind not in "biuf":
+        raise DatasetError(f"{rf}: field 'returns' has non-numeric dtype {returns.dtype}")
     returns = returns.reshape(-1) if returns.ndim == 2 and returns.shape[1] == 1 else returns
     if returns.shape != (proprio.shape[0],):
         raise DatasetError(
@@ -106,7 +111,8 @@ def load_soar(task_dir: str | os.PathLike[str], *, name: str | None = None) -> T
 
     Raises:
         DatasetError: missing folders/files, shape mismatches between proprio, masks and
-            returns, non-finite values; the message names the file and the field.
+            returns, non-numeric or non-finite values, no usable success or no usable
+            failure; the message names the file (or folder) and the field.
     """
     p = Path(task_dir)
     if not p.is_dir():
@@ -153,6 +159,12 @@ def load_soar(task_dir: str | os.PathLike[str], *, name: str | None = None) -> T
             kept[split] += 1
     if not lengths:
         raise DatasetError(f"{p}: no rollout has a valid timestep (all masks empty)")
+    if min(kept.values()) == 0:
+        raise DatasetError(
+            f"{p}: a SOAR task needs at least one success and one failure with a valid timestep; "
+            f"found {kept['success']} in success/ and {kept['failure']} in failure/ "
+            f"({n_dropped} rollout(s) with an all-False 'masks' dropped)"
+        )
 
     counts = meta.get("counts") if isinstance(meta.get("counts"), dict) else None
     if counts is not None:
