@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import warnings
 from pathlib import Path
 
@@ -30,7 +31,9 @@ from prefekf.datasets import (
 )
 from prefekf.datasets import minari_dataset
 
-SOAR_ROOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "soar"
+# SOAR data is not part of the repository: tests read it from $PREFEKF_SOAR_DIR or a
+# shared/ folder beside the checkout, and skip when it is absent.
+SOAR_ROOT = Path(os.environ.get("PREFEKF_SOAR_DIR") or Path(__file__).resolve().parents[2] / "shared" / "data" / "soar")
 
 
 # --------------------------------------------------------------------------- D4RL

@@ -124,3 +124,59 @@ def test_other_seed_differs(tmp_path: Path) -> None:
     b = mg.load_generated("halfcheetah-mixed", seed=1, num_states=600, cache_dir=tmp_path, max_episode_steps=100, search_iters=1, search_pop=4, search_horizon=50)
     assert a.num_trajectories == 6 and np.all(a.lengths == 100)
     assert not np.array_equal(a.observations, b.observations)
+
+
+def _flip_byte(path: Path, field: str, index: int) -> None:
+    """Set one element of an uncompressed dataset to 1 in the file itself, bypassing HDF5."""
+    with h5py.File(path, "r") as f:
+        assert f[field].compression is None
+        offset = f[field].id.get_offset() + index * f[field].dtype.itemsize
+    with open(path, "r+b") as fh:
+        fh.seek(offset)
+        fh.write(b"\x01")
+
+
+def test_cache_checksum_catches_changed_flags_and_missing_checksum(
+    tmp_path: Path, counter: list[int], caplog: pytest.LogCaptureFixture
+) -> None:
+    kw = dict(seed=0, num_states=600, cache_dir=tmp_path, max_episode_steps=100, search_iters=1, search_pop=4, search_horizon=50)
+    ds = mg.load_generated("halfcheetah-mixed", **kw)
+    path = Path(ds.metadata["cache_path"])
+    assert len(counter) == 1 and ds.num_trajectories == 6 and ds.metadata["checksum_verified"]
+
+    # the issue's reproduction: bytes changed in the uncompressed 'timeouts' / 'terminals'
+    for field in ("timeouts", "terminals"):
+        _flip_byte(path, field, 10)
+        assert load_d4rl_hdf5(path).num_trajectories == 7  # what an unchecked reader sees
+        caplog.clear()
+        with caplog.at_level("WARNING", logger="prefekf.datasets"):
+            again = mg.load_generated("halfcheetah-mixed", **kw)
+        assert f"field '{field}' does not match its checksum" in caplog.text and "regenerating" in caplog.text
+        assert again.num_trajectories == 6
+        np.testing.assert_array_equal(again.observations, ds.observations)
+    assert len(counter) == 3
+
+    # a file of this recipe version without checksums (written before them): regenerated once
+    with h5py.File(path, "r+") as f:
+        del f.attrs["prefekf_checksums"]
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="prefekf.datasets"):
+        mg.load_generated("halfcheetah-mixed", **kw)
+    assert "no checksum" in caplog.text and len(counter) == 4
+    mg.load_generated("halfcheetah-mixed", **kw)
+    assert len(counter) == 4
+
+
+def test_unusable_cache_refused_before_generating(tmp_path: Path, counter: list[int]) -> None:
+    kw = dict(seed=0, num_states=600, max_episode_steps=100, search_iters=1, search_pop=4, search_horizon=50)
+    blocker = tmp_path / "afile"
+    blocker.write_text("x")
+    with pytest.raises(DatasetError, match=r"afile/datasets: cache folder cannot be created") as e:
+        mg.load_generated("halfcheetah-mixed", cache_dir=blocker, **kw)
+    assert "\n" not in str(e.value)
+    target = mg.cached_path("halfcheetah-mixed", cache_dir=tmp_path / "c", **kw)
+    (target / "keep").mkdir(parents=True)
+    with pytest.raises(DatasetError, match=r"cache file path is a folder; prefekf will not remove it"):
+        mg.load_generated("halfcheetah-mixed", cache_dir=tmp_path / "c", **kw)
+    assert (target / "keep").is_dir()
+    assert counter == []  # nothing was computed
