@@ -332,6 +332,14 @@ def test_soar_returns_holding_strings(tmp_path: Path) -> None:
     _one_line(e)
 
 
+def test_soar_meta_counts_that_are_not_numbers_are_only_logged(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    task = _soar(tmp_path / "t")
+    (task / "meta.json").write_text(json.dumps({"task_slug": "toy", "counts": {"success": "abc"}}))
+    with caplog.at_level(logging.WARNING, logger="prefekf.datasets"):
+        assert load_soar(task).num_trajectories == 4
+    assert "counts success=abc" in caplog.text
+
+
 def test_soar_without_usable_failures_or_successes(tmp_path: Path) -> None:
     task = _soar(tmp_path / "nofail", n_f=0)
     with pytest.raises(
@@ -408,6 +416,7 @@ def test_minari_without_rewards_written_by_minari(tmp_path: Path, monkeypatch: p
             del f[k]["rewards"]
     ds = load_minari(root, require_rewards=False)
     assert ds.rewards is None and ds.num_trajectories == 2 and ds.obs_dim == 3
+    assert ds.metadata["reader"] == "h5py"  # minari's own reader needs rewards: not tried
     np.testing.assert_array_equal(ds.lengths, [6, 6])
 
 

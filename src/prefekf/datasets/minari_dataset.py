@@ -152,6 +152,8 @@ def _read_meta(meta_path: Path) -> dict[str, Any]:
 
 def _read_episodes(data_dir: Path, where: str, require_rewards: bool) -> tuple[list[dict[str, Any]], str]:
     """Episodes through the minari package if it can read them, else with h5py; and which reader."""
+    if not require_rewards and _hdf5_without_rewards(data_dir):  # minari itself cannot read these
+        return _episodes_via_hdf5(data_dir, require_rewards=False), "h5py"
     try:
         return _episodes_via_minari(data_dir), "minari"
     except ImportError as exc:
@@ -160,8 +162,21 @@ def _read_episodes(data_dir: Path, where: str, require_rewards: bool) -> tuple[l
     except DatasetError:
         raise
     except Exception as exc:  # noqa: BLE001 - minari raises assorted errors on bad data
-        log.warning("%s: minari could not open the dataset (%s); reading the HDF5 file directly", where, exc)
+        reason = " ".join(f"{type(exc).__name__}: {exc}".split())
+        log.warning("%s: minari could not open the dataset (%s); reading the HDF5 file directly", where, reason)
         return _episodes_via_hdf5(data_dir, require_rewards=require_rewards), "h5py"
+
+
+def _hdf5_without_rewards(data_dir: Path) -> bool:
+    """True if ``main_data.hdf5`` exists and its first episode has no ``rewards``."""
+    import h5py
+
+    try:
+        with h5py.File(data_dir / "main_data.hdf5", "r") as f:
+            first = next((f[k] for k in f.keys() if k.startswith("episode_")), None)
+            return first is not None and "rewards" not in first
+    except (OSError, TypeError):
+        return False
 
 
 def _numeric(value: Any, tag: str, field: str) -> np.ndarray:

@@ -170,7 +170,7 @@ def load_soar(task_dir: str | os.PathLike[str], *, name: str | None = None) -> T
     if counts is not None:
         for split in ("success", "failure"):
             n_file = splits[split][0].shape[0]
-            if split in counts and int(counts[split]) != n_file:
+            if split in counts and counts[split] != n_file:  # informative only: a mismatch is logged
                 log.warning("%s: meta.json counts %s=%s but %s has %d rollouts", p, split, counts[split], split, n_file)
 
     lengths_a = np.asarray(lengths, dtype=np.int64)
