@@ -84,7 +84,7 @@ def dataset_sha256(arr: np.ndarray) -> str:
         raise TypeError(f"cannot checksum an array of dtype {a.dtype}")
     a = np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<"))
     h = hashlib.sha256(f"{a.dtype.str}|{a.shape}|".encode())
-    h.update(memoryview(a).cast("B"))
+    h.update(a.reshape(-1).view(np.uint8))  # also for 0-d and empty arrays
     return h.hexdigest()
 
 

@@ -1,6 +1,6 @@
 """Read a SOAR task folder (real WidowX rollouts, processed proprioception).
 
-Layout (see ``shared/data/soar/README.md``)::
+Layout of a processed SOAR task folder::
 
     <task_dir>/
       meta.json                 scene id/name, canonical task, counts of success/failure
@@ -13,8 +13,9 @@ Only the valid (masked-in) timesteps of each rollout are stored, in time order; 
 need not be a contiguous prefix (masked-in steps are then concatenated in order). A
 rollout with no valid step is dropped (counted in ``metadata``); a task must keep at
 least one successful and one failed rollout (success-vs-failure labels need both).
-Successful rollouts come first, then failed ones. Rewards are all zeros: SOAR preferences come from the
-per-trajectory ``success`` flag. ``actions.npy`` and ``sources.json`` are not read.
+Successful rollouts come first, then failed ones. Rewards are all zeros: SOAR
+preferences come from the per-trajectory ``success`` flag. ``actions.npy`` and
+``sources.json`` are not read.
 """
 
 from __future__ import annotations
