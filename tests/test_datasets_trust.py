@@ -453,14 +453,14 @@ def test_data_layer_imports_no_optional_package(tmp_path: Path) -> None:
     imports and reads a Minari folder through its h5py fallback."""
     root = _minari_dir(tmp_path / "m", [_episode(4)])
     script = textwrap.dedent(
-        f"""
+        """
         import importlib.abc, sys
-        BLOCKED = {{"ray", "blackjax", "minari", "yaml", "dynamax", "jax", "jaxlib", "fastapi", "rliable"}}
+        BLOCKED = {"ray", "blackjax", "minari", "yaml", "dynamax", "jax", "jaxlib", "fastapi", "rliable"}
 
         class Block(importlib.abc.MetaPathFinder):
             def find_spec(self, name, path=None, target=None):
                 if name.split(".")[0] in BLOCKED:
-                    raise ModuleNotFoundError(f"No module named {{name!r}} (blocked)", name=name)
+                    raise ModuleNotFoundError(f"No module named {name!r} (blocked)", name=name)
                 return None
 
         sys.meta_path.insert(0, Block())
