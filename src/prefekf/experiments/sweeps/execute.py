@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+from ..._optional import require
 from ...config import ConfigError, RunConfig
 from ..runner import environment
 from ..rundir import RunDirError, is_complete, is_run_dir, read_json, write_json
@@ -255,7 +256,7 @@ def _run_ray(todo: list[PlannedRun], out: Path, tr: _Tracker, *, address: str | 
         # token would be written to ~/.ray) and no usage statistics. Ray reads these on import.
         os.environ.setdefault("RAY_AUTH_MODE", "disabled")
         os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    import ray
+    ray = require("ray", "sweeps", "prefekf sweep on Ray (or pass --backend serial)")
 
     temp_dir = None
     pending: dict[Any, PlannedRun] = {}

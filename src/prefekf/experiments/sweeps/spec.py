@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
+from ..._optional import require
 from ...config import ConfigError
 
 __all__ = ["SweepSpec", "load_spec_file", "parse_seeds", "merge_spec", "spec_summary", "fmt_value", "SPEC_KEYS"]
@@ -107,7 +108,7 @@ def load_spec_file(path: str | os.PathLike) -> dict[str, Any]:
 
             d = tomllib.loads(text)
         elif p.suffix.lower() in (".yaml", ".yml"):
-            import yaml
+            yaml = require("yaml", "sweeps", "reading a YAML sweep file")
 
             d = yaml.safe_load(text) or {}
         elif p.suffix.lower() == ".json":
