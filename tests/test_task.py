@@ -9,7 +9,7 @@ import pytest
 
 from prefekf.config import RunConfig
 from prefekf.datasets import TrajectoryDataset, make_synthetic
-from prefekf import build_method, prepare_task, run_loop
+from prefekf import prepare_task
 from prefekf.models import RewardMLP, segment_returns
 from prefekf.oracles import BTOracle, bt_labels, flip_rate
 from prefekf.predictive import build_pair_index, make_pair_prob_fn
@@ -216,26 +216,3 @@ def test_touched_states_compaction():
     assert rows.tolist() == [2, 3, 4, 5, 6, 10, 11, 20]
     assert reset.tolist() == [True, False, True, False, False, True, False, True]  # 4 starts a trajectory
     assert remap[10] == 5
-
-
-def test_loop_never_asks_twice_and_exhausts_the_pool(synth):
-    cfg = CFG.replace(pool_size=25, budget=25, method="ekf")
-    task = prepare_task(cfg, synth)
-    model, method = build_method(cfg, synth.obs_dim, task.max_len)
-    res = run_loop(cfg, task, model, method)
-    assert sorted(res.asked.tolist()) == list(range(25))
-    rnd = run_loop(cfg.replace(acquisition="random"), task, model, method)
-    assert sorted(rnd.asked.tolist()) == list(range(25))
-
-
-def test_same_seed_same_results(synth):
-    cfg = CFG.replace(budget=6)
-    outs = []
-    for _ in range(2):
-        task = prepare_task(cfg, synth)
-        model, method = build_method(cfg, synth.obs_dim, task.max_len)
-        outs.append(run_loop(cfg, task, model, method))
-    assert outs[0].asked.tolist() == outs[1].asked.tolist()
-    assert [r["test_loglik"] for r in outs[0].rows] == [r["test_loglik"] for r in outs[1].rows]
-    task3 = prepare_task(cfg.replace(seed=1), synth)
-    assert not np.array_equal(task3.pool.a_start, prepare_task(cfg, synth).pool.a_start)

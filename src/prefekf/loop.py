@@ -153,12 +153,11 @@ def step_keys(config: RunConfig) -> tuple[Any, Any]:
     return k_init, jax.random.split(k_loop, 3 * (config.budget + 1)).reshape(config.budget + 1, 3)
 
 
-def _pass_keys(keys: Any, t: int, scores_pool: bool) -> tuple[Any, Any]:
-    """(sampling, scoring) keys of the pass after step t."""
-    if scores_pool:
-        k_s, k_a = jax.random.split(keys[t, 1])
-        return k_s, k_a
-    return keys[t, 0], keys[min(t + 1, keys.shape[0] - 1), 1]
+def _pass_keys(keys: Any, t: int) -> tuple[Any, Any]:
+    """(sampling, scoring) keys of the pass after step t. The same for every acquisition,
+    so an active run and a random run with the same seed share the warm-up belief *and*
+    its M posterior draws: their step-0 metrics agree (paired by seed)."""
+    return keys[t, 0], keys[t, 1]
 
 
 @dataclass
@@ -226,7 +225,7 @@ def run_loop(
     def predict_and_next(t, belief, asked):
         """Test predictive after step t and, while labels remain, the next query."""
         if t < config.budget:
-            (idx, sc, p), pass_s = _timed(compiled.acquire_evaluate, *_pass_keys(keys, t, scores_pool), belief, asked)
+            (idx, sc, p), pass_s = _timed(compiled.acquire_evaluate, *_pass_keys(keys, t), belief, asked)
             if scores_pool:  # the pass is the acquisition; the test predictive came with it
                 return p, 0.0, (int(idx), float(sc), pass_s)
             # random: the pass is the test evaluation; the draw itself costs nothing measurable

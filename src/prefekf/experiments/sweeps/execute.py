@@ -15,6 +15,7 @@ the spec, machine, date, Ray address and counts.
 
 from __future__ import annotations
 
+import logging
 import os
 import shutil
 import socket
@@ -265,8 +266,11 @@ def _run_ray(todo: list[PlannedRun], out: Path, tr: _Tracker, *, address: str | 
         if started_here and address is None:
             # Short path: Ray's unix sockets live under it (length limit ~107 characters).
             temp_dir = tempfile.mkdtemp(prefix="prefekf-ray-", dir="/tmp" if os.path.isdir("/tmp") else None)
+            # Bound to loopback: nothing outside this machine can reach the private instance, so
+            # Ray's warning about disabled token authentication does not apply and is muted.
+            logging.getLogger("ray._private.node").setLevel(logging.ERROR)
             ray.init(num_cpus=num_cpus or os.cpu_count(), include_dashboard=False, _temp_dir=temp_dir,
-                     log_to_driver=False, configure_logging=False)
+                     log_to_driver=False, configure_logging=False, _node_ip_address="127.0.0.1")
         elif started_here:
             env = {k: v for k, v in os.environ.items() if k.startswith("PREFEKF_")}
             try:
