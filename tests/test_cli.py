@@ -174,3 +174,24 @@ def test_sweep_refusals(tmp_path):
     for args, needle in [(["--seeds", "-1"], "seed"), (["--budget", "2.5"], "budget"), (["--grid", "budget=2.5"], "budget")]:
         res = cli(["sweep", "--tasks", "synthetic", *args, "--out", tmp_path / "res", "--dry-run"])
         assert res.exit_code == 2 and needle in res.output and "Traceback" not in res.output, (args, res.output)
+
+
+def test_the_core_commands_import_no_optional_package():
+    """`pip install -e .` must be enough for `prefekf run`: importing the package and the CLI
+    pulls in none of the extras' packages."""
+    import subprocess
+    import sys
+
+    code = ("import sys, prefekf, prefekf.cli, prefekf.experiments.runner, prefekf.experiments.report; "
+            "bad = [m for m in ('ray', 'blackjax', 'minari', 'yaml', 'fastapi', 'uvicorn', 'rliable') if m in sys.modules]; "
+            "print(bad); sys.exit(1 if bad else 0)")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stdout + res.stderr
+
+
+def test_a_missing_extra_is_named_in_one_line(tmp_path, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "blackjax", None)  # as if `[mcmc]` were not installed
+    flags = [f for f in S if f not in ("--subspace-dim", "20")]  # an EKF option
+    one_line_error(cli(["run", *flags, "--method", "llmcmc", "--out", tmp_path / "r"]), "prefekf[mcmc]")

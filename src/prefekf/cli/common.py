@@ -38,7 +38,9 @@ def user_errors() -> tuple[type[BaseException], ...]:
 def fail(e: BaseException, debug: bool, code: int = 2) -> None:
     if debug:
         raise e
-    console.print(f"[bold red]error:[/] {e}", highlight=False, soft_wrap=True, markup=True)
+    from rich.markup import escape
+
+    console.print(f"[bold red]error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
     raise typer.Exit(code=code)
 
 

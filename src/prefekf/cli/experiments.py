@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any, Optional
 
 import typer
+from rich.markup import escape
 from rich.table import Table
 from typer.core import TyperCommand
 
@@ -155,7 +156,7 @@ def sweep(
     if result.failures:
         for f in result.failures[:5]:
             last = f["error"].strip().splitlines()[-1] if f["error"].strip() else "?"
-            console.print(f"[red]failed[/] {f['run_id']}: {last}", highlight=False, soft_wrap=True)
+            console.print(f"[red]failed[/] {escape(f['run_id'])}: {escape(last)}", highlight=False, soft_wrap=True)
         console.print(f"tracebacks in {result.out / 'failures.json'}", highlight=False)
         raise typer.Exit(code=1)
 
