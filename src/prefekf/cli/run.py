@@ -53,14 +53,14 @@ def run(
     A second identical command refuses to touch the finished run (pass --overwrite to
     replace it); a killed run continues with --resume DIR to the same final metrics.
     """
-    from ..experiments.rundir import RunWriter
+    from ..experiments.rundir import check_target
     from ..experiments.runner import NonFiniteMetricError, run as run_fn
 
     quiet_third_party()
     try:
         config = _config(settings, option, resume)
         target = resume if resume is not None else out_dir
-        status = RunWriter.check(target, overwrite=overwrite, resume=resume is not None)
+        status = check_target(target, overwrite=overwrite, resume=resume is not None)
         if resume is not None and status == "complete":
             console.print(f"{target}: the run is already complete; nothing to do", highlight=False)
             return

@@ -16,11 +16,12 @@ when asked (``require_rewards=False``); return statistics are then null.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-__all__ = ["TrajectoryDataset", "DatasetError"]
+__all__ = ["TrajectoryDataset", "DatasetError", "read_json_object"]
 
 
 class DatasetError(ValueError):
@@ -132,3 +133,16 @@ class TrajectoryDataset:
             out["num_success"] = int(self.success.sum())
             out["num_failure"] = int((~self.success).sum())
         return out
+
+
+def read_json_object(path: Path, what: str = "metadata") -> dict[str, Any]:
+    """A JSON file holding an object; DatasetError naming the file otherwise."""
+    import json
+
+    try:
+        obj = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise DatasetError(f"{path}: cannot be read as JSON ({exc})") from exc
+    if not isinstance(obj, dict):
+        raise DatasetError(f"{path}: expected a JSON object of {what}, got a JSON {type(obj).__name__}")
+    return obj

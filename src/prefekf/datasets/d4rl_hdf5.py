@@ -213,6 +213,52 @@ def _check_fields(where: str, fields: dict[str, np.ndarray]) -> None:
         _check_finite(where, k, arr)
 
 
+def _open_hdf5(p: Path) -> Any:
+    """An open h5py file, or DatasetError naming the file (missing, not HDF5, unreadable)."""
+    import h5py
+
+    where = str(p)
+    if not p.exists():
+        raise DatasetError(f"{where}: no such file")
+    if not p.is_file():
+        raise DatasetError(f"{where}: not a file (expected a D4RL HDF5 file)")
+    try:
+        ok = h5py.is_hdf5(p)
+    except OSError as exc:
+        raise DatasetError(f"{where}: cannot be opened ({exc})") from exc
+    if not ok:
+        raise DatasetError(f"{where}: not an HDF5 file")
+    try:
+        return h5py.File(p, "r")
+    except OSError as exc:
+        raise DatasetError(f"{where}: not a readable HDF5 file ({os_reason(exc)})") from exc
+
+
+def _file_metadata(where: str, attrs: dict[str, Any], fields: dict[str, np.ndarray], terminals: np.ndarray,
+                   timeouts: np.ndarray, has_timeouts: bool) -> dict[str, Any]:
+    """The file's own metadata (the JSON attribute) plus what the reader found."""
+    file_md: dict[str, Any] = {}
+    if METADATA_ATTR in attrs:
+        try:
+            loaded = json.loads(attrs[METADATA_ATTR])
+            if isinstance(loaded, dict):
+                file_md = loaded
+        except (TypeError, ValueError):
+            log.warning("%s: attribute '%s' is not valid JSON; ignored", where, METADATA_ATTR)
+    acts = fields["actions"]
+    md: dict[str, Any] = {
+        **file_md, "format": "d4rl_hdf5", "path": where, "has_timeouts": has_timeouts, "num_terminals": int(terminals.sum()),
+        "num_timeouts": int(timeouts.sum()), "trailing_unfinished": bool(not (terminals[-1] or timeouts[-1])),
+        "action_dim": int(acts.shape[1]) if acts.ndim == 2 else 1, "optional_fields": [k for k in _OPTIONAL if k in fields],
+        "attrs": {k: v for k, v in attrs.items() if k != METADATA_ATTR},
+    }
+    if not has_timeouts:
+        md["note"] = "no 'timeouts' field (older D4RL file): trajectories split at 'terminals' only"
+    if "rewards" not in fields:
+        md["has_rewards"] = False
+    return md
+
+
 def load_d4rl_hdf5(
     path: str | os.PathLike[str],
     *,
@@ -247,26 +293,9 @@ def load_d4rl_hdf5(
             ``verify_checksum``) a failing checksum; the message names the file and the
             field.
     """
-    import h5py
-
     p = Path(path)
     where = str(p)
-    if not p.exists():
-        raise DatasetError(f"{where}: no such file")
-    if not p.is_file():
-        raise DatasetError(f"{where}: not a file (expected a D4RL HDF5 file)")
-    try:
-        ok = h5py.is_hdf5(p)
-    except OSError as exc:
-        raise DatasetError(f"{where}: cannot be opened ({exc})") from exc
-    if not ok:
-        raise DatasetError(f"{where}: not an HDF5 file")
-    try:
-        f = h5py.File(p, "r")
-    except OSError as exc:
-        raise DatasetError(f"{where}: not a readable HDF5 file ({os_reason(exc)})") from exc
-
-    with f:
+    with _open_hdf5(p) as f:
         fields = _read_fields(f, where, require_rewards=require_rewards, verify_checksum=verify_checksum)
         attrs = {str(k): _jsonable(v) for k, v in f.attrs.items() if k != CHECKSUM_ATTR}
     _check_fields(where, fields)
@@ -282,34 +311,7 @@ def load_d4rl_hdf5(
         timeouts = np.zeros(T, dtype=bool)
     starts, lengths = split_episodes(terminals | timeouts)
 
-    file_md: dict[str, Any] = {}
-    if METADATA_ATTR in attrs:
-        try:
-            loaded = json.loads(attrs[METADATA_ATTR])
-            if isinstance(loaded, dict):
-                file_md = loaded
-        except (TypeError, ValueError):
-            log.warning("%s: attribute '%s' is not valid JSON; ignored", where, METADATA_ATTR)
-    raw_attrs = {k: v for k, v in attrs.items() if k != METADATA_ATTR}
-    acts = fields["actions"]
-    md: dict[str, Any] = dict(file_md)
-    md.update(
-        {
-            "format": "d4rl_hdf5",
-            "path": where,
-            "has_timeouts": has_timeouts,
-            "num_terminals": int(terminals.sum()),
-            "num_timeouts": int(timeouts.sum()),
-            "trailing_unfinished": bool(not (terminals[-1] or timeouts[-1])),
-            "action_dim": int(acts.shape[1]) if acts.ndim == 2 else 1,
-            "optional_fields": [k for k in _OPTIONAL if k in fields],
-            "attrs": raw_attrs,
-        }
-    )
-    if not has_timeouts:
-        md["note"] = "no 'timeouts' field (older D4RL file): trajectories split at 'terminals' only"
-    if "rewards" not in fields:
-        md["has_rewards"] = False
+    md = _file_metadata(where, attrs, fields, terminals, timeouts, has_timeouts)
     if verify_checksum:
         md["checksum_verified"] = True
     rewards = fields.get("rewards")

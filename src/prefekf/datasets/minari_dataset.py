@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from .._optional import require
-from .base import DatasetError, TrajectoryDataset
+from .base import DatasetError, TrajectoryDataset, read_json_object
 
 __all__ = ["load_minari", "is_minari_dir"]
 
@@ -140,16 +140,6 @@ def _episodes_via_hdf5(data_dir: Path, *, require_rewards: bool = True, no_minar
     return out
 
 
-def _read_meta(meta_path: Path) -> dict[str, Any]:
-    try:
-        meta = json.loads(meta_path.read_text())
-    except (OSError, ValueError) as exc:
-        raise DatasetError(f"{meta_path}: cannot be read as JSON ({exc})") from exc
-    if not isinstance(meta, dict):
-        raise DatasetError(f"{meta_path}: expected a JSON object of dataset metadata, got a JSON {type(meta).__name__}")
-    return meta
-
-
 def _read_episodes(data_dir: Path, where: str, require_rewards: bool) -> tuple[list[dict[str, Any]], str]:
     """Episodes through the minari package if it can read them, else with h5py; and which reader."""
     if not require_rewards and _hdf5_without_rewards(data_dir):  # minari itself cannot read these
@@ -255,7 +245,7 @@ def load_minari(
     data_dir = _data_dir(p) if p.is_dir() else None
     if data_dir is None:
         raise DatasetError(f"{where}: not a Minari dataset folder (expected data/metadata.json and data/main_data.hdf5)")
-    meta = _read_meta(data_dir / "metadata.json")
+    meta = read_json_object(data_dir / "metadata.json", "dataset metadata")
     episodes, reader = _read_episodes(data_dir, where, require_rewards)
 
     data_file = data_dir / "main_data.hdf5"

@@ -34,7 +34,7 @@ import numpy as np
 from .base import DatasetError, TrajectoryDataset
 from .cache import cache_root, check_cache_file
 from .d4rl_hdf5 import load_d4rl_hdf5, write_d4rl_hdf5
-from .mujoco_recipe import RECIPE_VERSION, GenRecipe, generate_arrays
+from .mujoco_recipe import RECIPE_VERSION, GenRecipe, generate_arrays, recipe_identity
 
 __all__ = [
     "GENERATED_TASKS",
@@ -168,18 +168,7 @@ def _ensure_cached(
 
 def _check_cached(ds: TrajectoryDataset, name: str, seed: int, num_states: int, recipe: GenRecipe) -> None:
     md = ds.metadata
-    expected = {
-        "name": name,
-        "env_id": recipe.env_id,
-        "recipe_version": RECIPE_VERSION,
-        "seed": int(seed),
-        "num_states": int(num_states),
-        "search_iters": recipe.search_iters,
-        "search_pop": recipe.search_pop,
-        "search_horizon": recipe.search_horizon,
-        "max_episode_steps": recipe.max_episode_steps,
-    }
-    for k, v in expected.items():
+    for k, v in recipe_identity(name, seed, num_states, recipe).items():
         if md.get(k) != v:
             raise DatasetError(f"{ds.source}: metadata '{k}' is {md.get(k)!r}, expected {v!r}")
     if ds.num_states != num_states:

@@ -58,7 +58,7 @@ import numpy as np
 
 from .d4rl_hdf5 import split_episodes
 
-__all__ = ["RECIPE_VERSION", "GenRecipe", "generate_arrays"]
+__all__ = ["RECIPE_VERSION", "GenRecipe", "generate_arrays", "recipe_identity"]
 
 log = logging.getLogger(__name__)
 
@@ -208,6 +208,14 @@ def _cem_search(
     best = evaluated[int(np.argmax(mean_scores))]
     return iterates, best, cand_scores, mean_scores
 
+def recipe_identity(name: str, seed: int, num_states: int, recipe: "GenRecipe") -> dict[str, Any]:
+    """The metadata that identifies a generated file: a cached file whose metadata differs
+    in any of these was made by another recipe or settings."""
+    return {"name": name, "env_id": recipe.env_id, "recipe_version": RECIPE_VERSION, "seed": int(seed),
+            "num_states": int(num_states), "search_iters": recipe.search_iters, "search_pop": recipe.search_pop,
+            "search_horizon": recipe.search_horizon, "max_episode_steps": recipe.max_episode_steps}
+
+
 def generate_arrays(name: str, seed: int, num_states: int, recipe: GenRecipe) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Run the whole recipe; returns the D4RL arrays and the metadata dict."""
     with _mujoco_warnings_to_log():
@@ -289,17 +297,9 @@ def _generate_arrays_impl(
     }
     random_rets = rets[groups == "random"] if len(rets) == len(groups) else np.array([])
     md: dict[str, Any] = {
-        "name": name,
-        "env_id": recipe.env_id,
+        **recipe_identity(name, seed, num_states, recipe),
         "description": recipe.description,
         "recipe": "cem-pd-sinusoid-gait + eps-mixture (see prefekf.datasets.mujoco_recipe)",
-        "recipe_version": RECIPE_VERSION,
-        "seed": int(seed),
-        "num_states": int(num_states),
-        "search_iters": recipe.search_iters,
-        "search_pop": recipe.search_pop,
-        "search_horizon": recipe.search_horizon,
-        "max_episode_steps": recipe.max_episode_steps,
         "search_best_scores": [round(s, 3) for s in search_scores],
         "search_mean_scores": [round(s, 3) for s in mean_scores],
         "best_params": [round(float(x), 6) for x in best],

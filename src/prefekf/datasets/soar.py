@@ -20,7 +20,6 @@ preferences come from the per-trajectory ``success`` flag. ``actions.npy`` and
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 from pathlib import Path
@@ -28,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from .base import DatasetError, TrajectoryDataset
+from .base import DatasetError, TrajectoryDataset, read_json_object
 
 __all__ = ["load_soar", "is_soar_dir"]
 
@@ -95,6 +94,29 @@ def _load_split(folder: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return proprio.astype(np.float32, copy=False), masks, returns.astype(np.float64)
 
 
+def _valid_steps(splits: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]) -> tuple[list, list, list, dict, int, bool]:
+    """Each rollout's masked-in steps in time order (rollouts with none dropped): parts,
+    lengths, success flags, rollouts kept per split, number dropped, whether every mask is
+    a contiguous prefix."""
+    obs_parts, lengths, success = [], [], []
+    n_dropped, all_prefix = 0, True
+    kept = {"success": 0, "failure": 0}
+    for split, (proprio, masks, _returns) in splits.items():
+        L = masks.sum(axis=1)
+        # a mask is a contiguous prefix iff its first L entries are all True
+        prefix = np.all(masks == (np.arange(masks.shape[1])[None, :] < L[:, None]), axis=1)
+        all_prefix &= bool(np.all(prefix))
+        for i in range(proprio.shape[0]):
+            if L[i] == 0:
+                n_dropped += 1
+                continue
+            obs_parts.append(proprio[i][masks[i]])
+            lengths.append(int(L[i]))
+            success.append(split == "success")
+            kept[split] += 1
+    return obs_parts, lengths, success, kept, n_dropped, all_prefix
+
+
 def load_soar(task_dir: str | os.PathLike[str], *, name: str | None = None) -> TrajectoryDataset:
     """Load one SOAR task folder.
 
@@ -121,12 +143,7 @@ def load_soar(task_dir: str | os.PathLike[str], *, name: str | None = None) -> T
     meta: dict[str, Any] = {}
     meta_path = p / "meta.json"
     if meta_path.is_file():
-        try:
-            meta = json.loads(meta_path.read_text())
-        except (OSError, ValueError) as exc:
-            raise DatasetError(f"{meta_path}: cannot be read as JSON ({exc})") from exc
-        if not isinstance(meta, dict):
-            raise DatasetError(f"{meta_path}: expected a JSON object, got {type(meta).__name__}")
+        meta = read_json_object(meta_path, "task metadata")
     else:
         log.warning("%s: no meta.json; metadata will only hold counts", p)
 
@@ -141,23 +158,7 @@ def load_soar(task_dir: str | os.PathLike[str], *, name: str | None = None) -> T
             f"but {p / 'success' / 'proprio.npy'} has {dims['success']}"
         )
 
-    obs_parts, lengths, success = [], [], []
-    n_dropped = 0
-    all_prefix = True
-    kept = {"success": 0, "failure": 0}
-    for split, (proprio, masks, _returns) in splits.items():
-        L = masks.sum(axis=1)
-        # a mask is a contiguous prefix iff its first L entries are all True
-        prefix = np.all(masks == (np.arange(masks.shape[1])[None, :] < L[:, None]), axis=1)
-        all_prefix &= bool(np.all(prefix))
-        for i in range(proprio.shape[0]):
-            if L[i] == 0:
-                n_dropped += 1
-                continue
-            obs_parts.append(proprio[i][masks[i]])
-            lengths.append(int(L[i]))
-            success.append(split == "success")
-            kept[split] += 1
+    obs_parts, lengths, success, kept, n_dropped, all_prefix = _valid_steps(splits)
     if not lengths:
         raise DatasetError(f"{p}: no rollout has a valid timestep (all masks empty)")
     if min(kept.values()) == 0:

@@ -40,7 +40,7 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 
 __all__ = [
-    "RunDirError", "RunWriter", "RunFiles", "RUN_FORMAT_VERSION", "MARKER", "run_status", "is_complete", "is_run_dir",
+    "RunDirError", "RunWriter", "RunFiles", "Checkpoints", "check_target", "RUN_FORMAT_VERSION", "MARKER", "run_status", "is_complete", "is_run_dir",
     "read_run", "iter_run_dirs", "json_safe", "os_error", "write_json", "read_json", "clean_leftovers", "save_arrays", "load_arrays",
 ]
 
@@ -225,42 +225,87 @@ def iter_run_dirs(root: str | os.PathLike) -> Iterable[Path]:
             yield cfg.parent
 
 
+def check_target(path: str | os.PathLike, *, overwrite: bool = False, resume: bool = False) -> str | None:
+    """Whether :meth:`RunWriter.open` would accept the target (RunDirError naming the path and the
+    flag that would help if not); returns its run status. Changes nothing."""
+    p = Path(path).expanduser().absolute()
+    if p.exists() and not p.is_dir():
+        raise RunDirError(f"{p}: exists and is not a directory; choose another --out")
+    parent = next((a for a in p.parents if a.exists()), None)
+    if parent is not None and not parent.is_dir():
+        raise RunDirError(f"{p}: {parent} is not a directory; choose another --out")
+    status = run_status(p)
+    if status is None and p.is_dir() and any(p.iterdir()):
+        raise RunDirError(f"{p}: not empty and not a prefekf run directory; nothing there is touched — choose another --out")
+    if resume and status is None:
+        raise RunDirError(f"{p}: no run to resume here")
+    if status == "complete" and not overwrite and not resume:
+        raise RunDirError(f"{p}: holds a complete run; pass --overwrite to replace it (or choose another --out)")
+    if status in ("running", "failed") and not (overwrite or resume):
+        raise RunDirError(f"{p}: holds an incomplete run (status {status}); continue it with --resume {p} "
+                          "or replace it with --overwrite")
+    return status
+
+
+class Checkpoints:
+    """The method state after the last step, one ``.npy`` per state leaf: a leaf that did
+    not change since the last checkpoint (by identity: the EKF's basis ``[P, d]`` never
+    does) is not written again; ``meta.json``, written last, names every leaf's file and
+    is the commit point, so a kill mid-way leaves the previous checkpoint intact."""
+
+    def __init__(self, folder: Path):
+        self.folder = folder
+        self._leaf_ids: dict[int, tuple[int, str]] = {}
+
+    def write(self, leaves: Sequence[Any], meta: dict[str, Any]) -> None:
+        d = self.folder
+        try:
+            d.mkdir(exist_ok=True)
+        except OSError as e:
+            raise os_error(d, e) from None
+        step = int(meta["step"])
+        names = []
+        for i, leaf in enumerate(leaves):
+            known = self._leaf_ids.get(i)
+            if known is not None and known[0] == id(leaf) and (d / known[1]).is_file():
+                names.append(known[1])
+                continue
+            name = f"leaf{i}.step{step}.npy"
+            _replace_into(d / name, lambda t, a=np.asarray(leaf): _save_npy(t, a))
+            self._leaf_ids[i] = (id(leaf), name)
+            names.append(name)
+        write_json(d / "meta.json", {**meta, "leaves": names})
+        for f in d.glob("leaf*.npy"):
+            if f.name not in names:
+                f.unlink(missing_ok=True)
+
+    def read(self) -> tuple[dict[str, Any], list[np.ndarray]] | None:
+        d = self.folder
+        if not (d / "meta.json").is_file():
+            return None
+        meta = read_json(d / "meta.json")
+        leaves = []
+        for name in meta.get("leaves", []):
+            try:
+                leaves.append(np.load(d / name, allow_pickle=False))
+            except (OSError, ValueError) as e:
+                raise RunDirError(f"{d / name}: damaged checkpoint ({e}); rerun with --overwrite") from None
+        return meta, leaves
+
+
 class RunWriter:
     """Writes one run directory (see the module docstring); holds its lock while open."""
 
     def __init__(self, path: Path, lock_fd: int, marker: dict[str, Any]):
         self.path, self._lock_fd, self.marker = path, lock_fd, marker
-        self._leaf_ids: dict[int, tuple[int, str]] = {}
-
-    # -- opening
-    @staticmethod
-    def check(path: str | os.PathLike, *, overwrite: bool = False, resume: bool = False) -> str | None:
-        """Whether :meth:`open` would accept the target (RunDirError naming the path and the
-        flag that would help if not); returns its run status. Changes nothing."""
-        p = Path(path).expanduser().absolute()
-        if p.exists() and not p.is_dir():
-            raise RunDirError(f"{p}: exists and is not a directory; choose another --out")
-        parent = next((a for a in p.parents if a.exists()), None)
-        if parent is not None and not parent.is_dir():
-            raise RunDirError(f"{p}: {parent} is not a directory; choose another --out")
-        status = run_status(p)
-        if status is None and p.is_dir() and any(p.iterdir()):
-            raise RunDirError(f"{p}: not empty and not a prefekf run directory; nothing there is touched — choose another --out")
-        if resume and status is None:
-            raise RunDirError(f"{p}: no run to resume here")
-        if status == "complete" and not overwrite and not resume:
-            raise RunDirError(f"{p}: holds a complete run; pass --overwrite to replace it (or choose another --out)")
-        if status in ("running", "failed") and not (overwrite or resume):
-            raise RunDirError(f"{p}: holds an incomplete run (status {status}); continue it with --resume {p} "
-                              "or replace it with --overwrite")
-        return status
+        self._checkpoints = Checkpoints(path / CHECKPOINT)
 
     @classmethod
     def open(cls, path: str | os.PathLike, *, overwrite: bool = False, resume: bool = False, budget: int | None = None) -> "RunWriter":
         """Check the target, create it if needed, take the lock; raise RunDirError (naming
         the path and the flag that would help) before any computation."""
         p = Path(path).expanduser().absolute()
-        status = cls.check(p, overwrite=overwrite, resume=resume)
+        status = check_target(p, overwrite=overwrite, resume=resume)
         try:
             p.mkdir(parents=True, exist_ok=True)
             fd = os.open(p / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
@@ -320,30 +365,9 @@ class RunWriter:
         write_json(self.path / "metrics.json", {"columns": cols, "rows": list(rows)})
 
     def checkpoint(self, leaves: Sequence[Any], meta: dict[str, Any]) -> None:
-        """Commit the state after a step: leaves that changed since the last checkpoint
-        (by identity) get new files; ``meta.json`` (the commit point) names every leaf's
-        file; stale files go after it."""
-        d = self.path / CHECKPOINT
-        try:
-            d.mkdir(exist_ok=True)
-        except OSError as e:
-            raise os_error(d, e) from None
-        step = int(meta["step"])
-        names = []
-        for i, leaf in enumerate(leaves):
-            known = self._leaf_ids.get(i)
-            if known is not None and known[0] == id(leaf) and (d / known[1]).is_file():
-                names.append(known[1])
-                continue
-            name = f"leaf{i}.step{step}.npy"
-            _replace_into(d / name, lambda t, a=np.asarray(leaf): _save_npy(t, a))
-            self._leaf_ids[i] = (id(leaf), name)
-            names.append(name)
-        write_json(d / "meta.json", {**meta, "leaves": names})
-        for f in d.glob("leaf*.npy"):
-            if f.name not in names:
-                f.unlink(missing_ok=True)
-        self._set_marker(step=step)
+        """Commit the state after step ``meta["step"]`` (see :class:`Checkpoints`)."""
+        self._checkpoints.write(leaves, meta)
+        self._set_marker(step=int(meta["step"]))
 
     def fail(self, error: str) -> None:
         self._set_marker(status="failed", error=error)
@@ -374,17 +398,7 @@ class RunWriter:
 
     def read_checkpoint(self) -> tuple[dict[str, Any], list[np.ndarray]] | None:
         """``(meta, leaves)`` of the last committed checkpoint, or None if there is none."""
-        d = self.path / CHECKPOINT
-        if not (d / "meta.json").is_file():
-            return None
-        meta = read_json(d / "meta.json")
-        leaves = []
-        for name in meta.get("leaves", []):
-            try:
-                leaves.append(np.load(d / name, allow_pickle=False))
-            except (OSError, ValueError) as e:
-                raise RunDirError(f"{d / name}: damaged checkpoint ({e}); rerun with --overwrite") from None
-        return meta, leaves
+        return self._checkpoints.read()
 
 
 def _save_npy(path: Path, a: np.ndarray) -> None:

@@ -29,7 +29,7 @@ from ..task import Task, prepare_task
 from .figures import plot_metrics
 from .rundir import RunDirError, RunWriter, load_arrays, read_run
 
-__all__ = ["Result", "run", "write_run", "load_run", "LoadedRun", "NonFiniteMetricError", "environment"]
+__all__ = ["RunState", "Result", "run", "write_run", "load_run", "LoadedRun", "NonFiniteMetricError", "environment"]
 
 _METRICS = ("test_loglik", "test_acc", "ece", "brier")
 
@@ -39,25 +39,46 @@ class NonFiniteMetricError(RuntimeError):
 
 
 @dataclass
-class Result:
-    """What :func:`run` returns."""
+class RunState:
+    """A run's config, metrics and summary with its live posterior (what :func:`run`
+    returns and :func:`load_run` loads)."""
 
     config: RunConfig
     rows: list[dict[str, Any]]
     summary: dict[str, Any]
-    state: Any
     model: RewardMLP
     method: PosteriorMethod
+    state: Any
     normalizer: Normalizer
-    task: Task
-    out_dir: Path | None = None
 
     @property
     def final(self) -> dict[str, Any]:
         return self.rows[-1]
 
     def metric(self, name: str) -> np.ndarray:
-        return np.asarray([r[name] for r in self.rows], np.float64)
+        return np.asarray([np.nan if r.get(name) is None else r[name] for r in self.rows], np.float64)
+
+    def sample_rewards(self, key: jax.Array, observations: np.ndarray, n: int | None = None) -> np.ndarray:
+        """Per-state rewards ``[n, T]`` of ``n`` posterior samples on raw observations."""
+        n = n or self.method.num_samples
+        thetas = self.method.sample(key, self.state, n)
+        x = jnp.asarray(self.normalizer(np.asarray(observations, np.float32)))
+        return np.asarray(jax.vmap(self.model.reward, in_axes=(0, None))(thetas, x))
+
+
+@dataclass
+class Result(RunState):
+    """What :func:`run` returns: the run and the task it ran on."""
+
+    task: Task | None = None
+    out_dir: Path | None = None
+
+
+@dataclass
+class LoadedRun(RunState):
+    """A run directory loaded back."""
+
+    path: Path | None = None
 
 
 def environment() -> dict[str, Any]:
@@ -217,7 +238,8 @@ def _run(config, writer, t0, phase, on_step, on_ready) -> Result:
     timing = {"load_data_s": t_data, "prepare_task_s": t_task, "total_s": time.perf_counter() - t0,
               "resumed_at_step": None if resume_from is None else len(resume_from.rows) - 1}
     summary = _summary(config, ds, task, model, method, loop, timing, same_compute)
-    result = Result(config, loop.rows, summary, loop.state, model, method, task.normalizer, task)
+    result = Result(config=config, rows=loop.rows, summary=summary, model=model, method=method, state=loop.state,
+                    normalizer=task.normalizer, task=task)
     if writer is not None:
         _complete(writer, result, capacity)
         result.out_dir = writer.path
@@ -236,27 +258,6 @@ def write_run(result: Result, out_dir: str | os.PathLike, *, overwrite: bool = F
     with RunWriter.open(out_dir, overwrite=overwrite, budget=result.config.budget) as writer:
         _complete(writer, result, result.summary["timing"]["capacity"])
         return writer.path
-
-
-@dataclass
-class LoadedRun:
-    """A run directory loaded back: config, metrics, summary, and the live posterior."""
-
-    path: Path
-    config: RunConfig
-    rows: list[dict[str, Any]]
-    summary: dict[str, Any]
-    model: RewardMLP
-    method: PosteriorMethod
-    state: Any
-    normalizer: Normalizer
-
-    def sample_rewards(self, key: jax.Array, observations: np.ndarray, n: int | None = None) -> np.ndarray:
-        """Per-state rewards ``[n, T]`` of ``n`` posterior samples on raw observations."""
-        n = n or self.method.num_samples
-        thetas = self.method.sample(key, self.state, n)
-        x = jnp.asarray(self.normalizer(np.asarray(observations, np.float32)))
-        return np.asarray(jax.vmap(self.model.reward, in_axes=(0, None))(thetas, x))
 
 
 def load_run(run_dir: str | os.PathLike) -> LoadedRun:
@@ -281,4 +282,5 @@ def load_run(run_dir: str | os.PathLike) -> LoadedRun:
         raise RunDirError(f"{p / 'posterior.npz'}: holds {len(leaves)} arrays, method {config.method.name!r} needs "
                           f"{treedef.num_leaves} (run directory format version {version}, written by an older prefekf)")
     state = jax.tree.unflatten(treedef, [jnp.asarray(x) for x in leaves])
-    return LoadedRun(p, config, files.rows, files.summary, model, method, state, normalizer)
+    return LoadedRun(config=config, rows=files.rows, summary=files.summary, model=model, method=method, state=state,
+                     normalizer=normalizer, path=p)
