@@ -37,8 +37,8 @@ def _child_run(args: dict) -> dict:
     tim = res.summary["timing"]
     return {
         "dataset": res.summary["dataset"]["name"],
-        "acquisition": cfg.acquisition,
-        "method": cfg.method,
+        "acquisition": cfg.acquisition.name,
+        "method": cfg.method.name,
         "wall_s": wall,
         "total_s": tim["total_s"],
         "compile_s": sum(tim["compile_s"].values()),
@@ -76,7 +76,7 @@ def _child_kernel(args: dict) -> dict:
     model, _ = prefekf.build_method(cfg, task.dataset.obs_dim, task.max_len)
     idx = build_pair_index(task.states, task.pool, task.dataset.starts)
     m = args["num_samples"]
-    thetas = jax.vmap(model.init)(jax.random.split(jax.random.PRNGKey(0), m))
+    thetas = jax.vmap(model.init)(jax.random.split(jax.random.key(0), m))
 
     def best_of(f, *a, n=5):
         jax.block_until_ready(f(*a))
@@ -123,7 +123,7 @@ def _child_update(args: dict) -> dict:
     task = prefekf.prepare_task(cfg)
     model, method = prefekf.build_method(cfg, task.dataset.obs_dim, task.max_len)
     warm = task.warmup_pairs()
-    k = jax.random.PRNGKey(0)
+    k = jax.random.key(0)
     state = jax.jit(lambda k, w: method.init(k, w, 0))(k, warm)
     n = args["n"]
     pairs = [task.pool_pair(i) for i in range(n)]
@@ -135,7 +135,7 @@ def _child_update(args: dict) -> dict:
         state, _ = up(k, state, p)
         jax.block_until_ready(state)
         ts.append(time.perf_counter() - t0)
-    return {"subspace_dim": cfg.subspace_dim, "n": n, "median_ms": 1e3 * float(np.median(ts)), "p90_ms": 1e3 * float(np.quantile(ts, 0.9))}
+    return {"subspace_dim": cfg.method.method_config().subspace_dim, "n": n, "median_ms": 1e3 * float(np.median(ts)), "p90_ms": 1e3 * float(np.quantile(ts, 0.9))}
 
 
 def _child_memory(args: dict) -> dict:
@@ -161,7 +161,7 @@ def _child_memory(args: dict) -> dict:
     idx = build_pair_index(task.states, task.pool, ds.starts)
     after_setup = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     f = jax.jit(make_pair_prob_fn(model, idx, beta=0.02, model_chunk=10, state_chunk=4096))
-    thetas = jax.vmap(model.init)(jax.random.split(jax.random.PRNGKey(0), 100))
+    thetas = jax.vmap(model.init)(jax.random.split(jax.random.key(0), 100))
     t0 = time.perf_counter()
     jax.block_until_ready(f(thetas))
     t1 = time.perf_counter()

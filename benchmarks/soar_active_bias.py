@@ -132,7 +132,7 @@ def one(name: str, split: str, seed: int, budget: int, with_ekf: bool) -> dict:
 
     logging.getLogger("prefekf").setLevel(logging.ERROR)  # "only N pairs available" warnings
     from prefekf import RunConfig
-    from prefekf.loop import prepare_task
+    from prefekf import prepare_task
 
     task_dir = str(SOAR_ROOT / TASKS[name])
     task = prepare_task(RunConfig(dataset=task_dir, seed=seed, test_split=split))
