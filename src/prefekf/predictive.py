@@ -14,6 +14,10 @@ segment returns with prefix sums, and reads every query's two returns from them:
 Memory stays bounded: models are processed in groups (``model_chunk``) with a
 sequential ``lax.map``, states in blocks (``state_chunk``), so the peak is
 O(model_chunk · (S + state_chunk · width) + Q · M), independent of M·S.
+
+:func:`make_pair_prob_fn` computes r with :func:`prefekf.kernels.state_rewards` (one
+model at a time, 2-D products on state blocks, optional bfloat16 products); the
+:func:`state_rewards` here is the plain ``vmap`` reference it is tested against.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from . import kernels
 from .models import RewardMLP
 from .queries import QuerySet, touched_states
 
@@ -84,22 +89,33 @@ def segmented_cumsum(r: Array, reset: Array) -> Array:
 
 
 def make_pair_prob_fn(
-    model: RewardMLP, index: PairIndex, *, beta: float = 1.0, model_chunk: int = 10, state_chunk: int = 8192
+    model: RewardMLP,
+    index: PairIndex,
+    *,
+    beta: float = 1.0,
+    model_chunk: int = 10,
+    state_chunk: int = 8192,
+    precision: str = "float32",
 ) -> Callable[[Array], Array]:
     """Return ``f(thetas [M, P]) -> probs [Q, M]`` for the indexed queries (pure, jittable).
 
     Models are processed in groups of G = the largest divisor of M that is <= ``model_chunk``
-    (M = 15, chunk 10 → G = 5), so every group has the same shape."""
+    (M = 15, chunk 10 → G = 5), so every group has the same shape. States are split into
+    the fewest blocks of about ``state_chunk`` (:func:`prefekf.kernels.plan_blocks`).
+    ``precision``: ``"float32"`` | ``"bfloat16"`` | ``"auto"`` (bfloat16 products with
+    float32 accumulation where the CPU has bf16 matrix units; :mod:`prefekf.kernels`),
+    resolved once here."""
+    precision = kernels.resolve_precision(precision)
     s = index.states.shape[0]
-    state_chunk = int(min(state_chunk, max(s, 1)))
-    pad = (-s) % state_chunk
+    state_chunk, padded = kernels.plan_blocks(max(s, 1), int(state_chunk))
+    pad = padded - s if s else 0
     states = jnp.asarray(np.pad(index.states, ((0, pad), (0, 0)), mode="edge"))
     reset = jnp.asarray(np.pad(index.reset, (0, pad), constant_values=True))
     a_first, a_last = jnp.asarray(index.a_first), jnp.asarray(index.a_last)
     b_first, b_last = jnp.asarray(index.b_first), jnp.asarray(index.b_last)
 
     def group_probs(thetas):  # [G, P] -> [G, Q]
-        r = state_rewards(model, thetas, states, state_chunk)
+        r = kernels.state_rewards(model, thetas, states, state_chunk, precision=precision)
         c = segmented_cumsum(r, reset)
         excl = c - r
         ra = c[:, a_last] - excl[:, a_first]
