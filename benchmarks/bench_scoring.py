@@ -280,9 +280,11 @@ def part_pass(args, task_bits) -> dict:
     for prec in ("float32", "bfloat16"):
         fns[f"kernels rows {prec}"] = make_pair_prob_fn(model, idx, beta=beta, model_chunk=cfg.model_chunk,
                                                          state_chunk=cfg.state_chunk, precision=prec)
-    timers, outs = {}, {}
+    timers, outs, compile_s = {}, {}, {}
     for name, f in fns.items():
-        full = jax.jit(lambda th, f=f: infogain(None, f(th)[:n_pool]))
+        t0 = time.perf_counter()
+        full = jax.jit(lambda th, f=f: infogain(None, f(th)[:n_pool])).lower(thetas).compile()
+        compile_s[name] = time.perf_counter() - t0
         timers[name + ": probs + InfoGain"] = _timer(full, thetas)
         probs_only = jax.jit(f)
         outs[name] = np.asarray(probs_only(thetas))
@@ -293,10 +295,11 @@ def part_pass(args, task_bits) -> dict:
     print(f"{'pass':58s} {'wall s':>7s} {'cpu s':>6s}")
     for k, (w, c) in best.items():
         print(f"{k:58s} {w:7.3f} {c:6.2f}")
+    print("compile s (probs + InfoGain): " + ", ".join(f"{k}: {v:.2f}" for k, v in compile_s.items()))
     ref = outs["before (vmap groups, f32)"]
     diffs = {k: float(np.max(np.abs(v - ref))) for k, v in outs.items()}
     print("max |Δp| against before: " + ", ".join(f"{k}: {v:.1e}" for k, v in diffs.items()))
-    return {"gemm_f32_gflops": g32, "gemm_bf16_gflops": g16, "best": best, "max_abs_dp": diffs}
+    return {"gemm_f32_gflops": g32, "gemm_bf16_gflops": g16, "best": best, "max_abs_dp": diffs, "compile_s": compile_s}
 
 
 def _beliefs_random(task_bits, budget: int, seed: int):

@@ -24,9 +24,21 @@ from prefekf.amortised import (
     weighted_disagreement,
     weighted_entropy,
     weighted_infogain,
+    weighted_infogain_from_entropies,
     weighted_mean,
 )
 from prefekf.linalg import sample_mvn
+
+
+@jax.jit
+def _weighted_all(p, w):
+    """(InfoGain, disagreement, entropy, mean) of the weighted estimators, one compile."""
+    return weighted_infogain(p, w), weighted_disagreement(p, w), weighted_entropy(p, w), weighted_mean(p, w)
+
+
+@jax.jit
+def _unweighted_all(p):
+    return infogain(None, p), disagreement(None, p), entropy(None, p), jnp.mean(p, axis=1)
 
 
 def _spd(rng, d, scale=1.0):
@@ -114,31 +126,39 @@ def test_weighted_probit_mean_matches_closed_form():
 
 def test_weighted_scores_equal_unweighted_for_uniform_weights():
     p = jax.random.uniform(jax.random.PRNGKey(8), (50, 20))
-    w = jnp.full((20,), 1 / 20)
-    np.testing.assert_allclose(np.asarray(weighted_infogain(p, w)), np.asarray(infogain(None, p)), atol=1e-6)
-    np.testing.assert_allclose(np.asarray(weighted_disagreement(p, w)), np.asarray(disagreement(None, p)), atol=1e-6)
-    np.testing.assert_allclose(np.asarray(weighted_entropy(p, w)), np.asarray(entropy(None, p)), atol=1e-6)
-    np.testing.assert_allclose(np.asarray(weighted_mean(p, w)), np.asarray(jnp.mean(p, 1)), atol=1e-6)
+    for got, want in zip(_weighted_all(p, jnp.full((20,), 1 / 20)), _unweighted_all(p)):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-6)
 
 
 def test_weighted_scores_hand_computed():
     # P = (0.9, 0.1), w̃ = (3/4, 1/4): P̄ = 0.7; I = H(0.7) − (¾H(0.9) + ¼H(0.1)) = H(0.7) − H(0.9)
     p = jnp.array([[0.9, 0.1], [1.0, 0.0], [0.3, 0.3]])
-    w = jnp.array([0.75, 0.25])
-    np.testing.assert_allclose(np.asarray(weighted_infogain(p, w)), [_hb(0.7) - _hb(0.9), _hb(0.75), 0.0], atol=1e-6)
-    # Var = ¾(0.2)² + ¼(0.6)² = 0.12
-    np.testing.assert_allclose(np.asarray(weighted_disagreement(p, w)), [0.12, 0.1875, 0.0], atol=1e-6)
-    np.testing.assert_allclose(np.asarray(weighted_entropy(p, w)), [_hb(0.7), _hb(0.75), _hb(0.3)], atol=1e-6)
+    ig, var, ent, mean = map(np.asarray, _weighted_all(p, jnp.array([0.75, 0.25])))
+    np.testing.assert_allclose(ig, [_hb(0.7) - _hb(0.9), _hb(0.75), 0.0], atol=1e-6)
+    np.testing.assert_allclose(var, [0.12, 0.1875, 0.0], atol=1e-6)  # ¾(0.2)² + ¼(0.6)² = 0.12
+    np.testing.assert_allclose(ent, [_hb(0.7), _hb(0.75), _hb(0.3)], atol=1e-6)
+    np.testing.assert_allclose(mean, [0.7, 0.75, 0.3], atol=1e-6)
+
+
+def test_infogain_from_cached_entropies():
+    from prefekf.acquisition import binary_entropy
+
+    p = jax.random.uniform(jax.random.PRNGKey(12), (40, 8))
+    w = jax.nn.softmax(jax.random.normal(jax.random.PRNGKey(13), (8,)))
+    got = jax.jit(weighted_infogain_from_entropies)(p, binary_entropy(p), w)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(_weighted_all(p, w)[0]), atol=1e-6)
 
 
 def test_integer_weights_equal_duplicated_models():
     """w̃ = (2, 1, 3)/6 is the unweighted estimator on the columns repeated 2, 1, 3 times."""
     p = jax.random.uniform(jax.random.PRNGKey(9), (30, 3))
-    w = jnp.array([2.0, 1.0, 3.0]) / 6
     dup = jnp.repeat(p, jnp.array([2, 1, 3]), axis=1, total_repeat_length=6)
-    for name, ref in (("infogain", infogain), ("disagreement", disagreement), ("entropy", entropy)):
-        got = WEIGHTED_ACQUISITIONS[name](None, p, w)
-        np.testing.assert_allclose(np.asarray(got), np.asarray(ref(None, dup)), atol=1e-6, err_msg=name)
+    for got, want in zip(_weighted_all(p, jnp.array([2.0, 1.0, 3.0]) / 6), _unweighted_all(dup)):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-6)
+    names = [n for n in WEIGHTED_ACQUISITIONS if n != "random"]
+    assert names == ["infogain", "disagreement", "entropy"]  # the registry maps to these estimators
+    np.testing.assert_allclose(np.asarray(WEIGHTED_ACQUISITIONS["infogain"](None, p, jnp.full((3,), 1 / 3))),
+                               np.asarray(infogain(None, p)), atol=1e-6)
 
 
 def test_mixture_log_density_matches_scipy():

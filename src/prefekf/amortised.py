@@ -52,6 +52,7 @@ __all__ = [
     "needs_redraw",
     "weighted_mean",
     "weighted_infogain",
+    "weighted_infogain_from_entropies",
     "weighted_disagreement",
     "weighted_entropy",
     "WEIGHTED_ACQUISITIONS",
@@ -153,6 +154,13 @@ def weighted_infogain(probs: Array, weights: Array) -> Array:
     :func:`prefekf.acquisition.infogain` for w̃ = 1/M. Non-negative up to rounding
     (binary entropy is concave)."""
     return binary_entropy(weighted_mean(probs, weights)) - binary_entropy(probs) @ weights
+
+
+def weighted_infogain_from_entropies(probs: Array, entropies: Array, weights: Array) -> Array:
+    """:func:`weighted_infogain` with the per-model entropies H(P_m) ``[Q, M]`` cached
+    next to the probabilities: between redraws only w̃ changes, so the label's InfoGain
+    is two matrix-vector products and Q logs, H(P w̃) − H(P) w̃, instead of Q·M logs."""
+    return binary_entropy(weighted_mean(probs, weights)) - entropies @ weights
 
 
 def weighted_disagreement(probs: Array, weights: Array) -> Array:
