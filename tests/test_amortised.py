@@ -21,6 +21,8 @@ from prefekf.amortised import (
     mixture_log_density,
     needs_redraw,
     reweight_or_redraw,
+    init_rolling,
+    rolling_step,
     weighted_disagreement,
     weighted_entropy,
     weighted_infogain,
@@ -199,3 +201,28 @@ def test_reweight_or_redraw_keeps_or_redraws():
     np.testing.assert_allclose(np.asarray(w2), 1 / m)
     np.testing.assert_allclose(np.asarray(far.probs), np.asarray(probs_of_z(far.draws.z)), atol=1e-6)
     assert float(jnp.mean(far.draws.z)) == pytest.approx(1.0, abs=0.01)  # drawn from the new belief
+
+
+def test_rolling_refresh_replaces_one_group_and_weights_by_the_mixture():
+    d, m, r = 3, 12, 3
+    rng = np.random.default_rng(14)
+    probs_of_z = lambda z: jax.nn.sigmoid(z @ jnp.ones((d, 2))).T  # [Q=2, n]
+    mean0, cov0 = jnp.zeros(d), jnp.asarray(_spd(rng, d))
+    cache = init_rolling(jax.random.PRNGKey(0), mean0, cov0, m, r, probs_of_z)
+    same, w_same = rolling_step(jax.random.PRNGKey(1), cache, mean0, cov0, probs_of_z)
+    np.testing.assert_allclose(np.asarray(w_same), 1 / m, rtol=1e-4)  # one belief throughout: uniform
+    mean1, cov1 = jnp.asarray([0.3, -0.2, 0.1], jnp.float32), 0.8 * cov0
+    new, w = jax.jit(rolling_step, static_argnums=4)(jax.random.PRNGKey(2), same, mean1, cov1, probs_of_z)
+    np.testing.assert_array_equal(np.asarray(new.z[:4]), np.asarray(same.z[:4]))  # group 0 kept
+    np.testing.assert_array_equal(np.asarray(new.z[8:]), np.asarray(cache.z[8:]))  # group 2 untouched
+    assert not np.allclose(np.asarray(new.z[4:8]), np.asarray(same.z[4:8]))  # group 1 redrawn
+    np.testing.assert_allclose(np.asarray(new.probs), np.asarray(probs_of_z(new.z)), atol=1e-6)
+    # balance heuristic by scipy: groups 0, 2 from belief 0, group 1 from belief 1
+    z = np.asarray(new.z, np.float64)
+    c0, c1 = np.asarray(cov0) + 1e-6 * np.eye(d), np.asarray(cov1) + 1e-6 * np.eye(d)
+    q = (2 / 3) * stats.multivariate_normal(np.zeros(d), c0).pdf(z) + (1 / 3) * stats.multivariate_normal(np.asarray(mean1), c1).pdf(z)
+    ref = stats.multivariate_normal(np.asarray(mean1), c1).pdf(z) / q
+    np.testing.assert_allclose(np.asarray(w), ref / ref.sum(), rtol=1e-4)
+    assert int(new.step) == 2
+    with pytest.raises(ValueError, match="groups"):
+        init_rolling(jax.random.PRNGKey(0), mean0, cov0, 10, 3, probs_of_z)
