@@ -144,7 +144,7 @@ def part_kernel(args, task_bits) -> dict:
 
     from prefekf import kernels, predictive
 
-    cfg, task, model, method, idx = task_bits
+    _, _, model, _, idx = task_bits
     m = args.num_samples
     s = idx.states.shape[0]
     sizes = model.layer_sizes
@@ -307,7 +307,7 @@ def _beliefs_random(task_bits, budget: int, seed: int):
     import jax
     import numpy as np
 
-    cfg, task, model, method, idx = task_bits
+    _, task, _, method, _ = task_bits
     state = jax.jit(lambda k, w: method.init(k, w, 0))(jax.random.PRNGKey(seed), task.warmup_pairs())
     update = jax.jit(method.update)
     order = np.random.default_rng(seed).choice(task.pool.size, budget, replace=False)
@@ -355,7 +355,7 @@ def part_bf16(args, task_bits) -> dict:
     keys = jax.random.split(jax.random.PRNGKey(123), budget + 1)
     for t in range(budget + 1):
         i32, ig32, p32 = scorers["float32"](keys[t], state, asked)
-        i16, ig16, p16 = scorers["bfloat16"](keys[t], state, asked)
+        i16, _, p16 = scorers["bfloat16"](keys[t], state, asked)
         ig32, p32, p16 = np.asarray(ig32), np.asarray(p32), np.asarray(p16)
         i32, i16 = int(i32), int(i16)
         avail = ~np.asarray(asked)

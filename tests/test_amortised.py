@@ -17,11 +17,11 @@ from prefekf.amortised import (
     gaussian_logpdf,
     importance_weights,
     init_cache,
+    init_rolling,
     log_importance_weights,
     mixture_log_density,
     needs_redraw,
     reweight_or_redraw,
-    init_rolling,
     rolling_step,
     weighted_disagreement,
     weighted_entropy,
@@ -193,7 +193,7 @@ def test_reweight_or_redraw_keeps_or_redraws():
     probs_of_z = lambda z: jax.nn.sigmoid(z @ jnp.ones((d, 4))).T  # [Q=4, M]
     cache = init_cache(jax.random.PRNGKey(0), mean, cov, m, probs_of_z)
     step = jax.jit(reweight_or_redraw, static_argnums=(4, 5))
-    kept, w, redrawn = step(jax.random.PRNGKey(1), cache, mean, cov, probs_of_z, 0.5)
+    kept, _, redrawn = step(jax.random.PRNGKey(1), cache, mean, cov, probs_of_z, 0.5)
     assert not bool(redrawn) and int(kept.age) == 1
     np.testing.assert_array_equal(np.asarray(kept.draws.z), np.asarray(cache.draws.z))
     far, w2, redrawn2 = step(jax.random.PRNGKey(1), cache, mean + 1.0, 0.001 * jnp.eye(d), probs_of_z, 0.5)

@@ -8,7 +8,13 @@ import numpy as np
 import pytest
 
 from prefekf import kernels
-from prefekf.kernels import KernelError, cpu_has_bf16_matmul, plan_blocks, resolve_precision, state_rewards
+from prefekf.kernels import (
+    KernelError,
+    cpu_has_bf16_matmul,
+    plan_blocks,
+    resolve_precision,
+    state_rewards,
+)
 from prefekf.models import RewardMLP, segment_returns
 from prefekf.predictive import PairIndex, make_pair_prob_fn
 from prefekf.predictive import state_rewards as reference_rewards

@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import functools
 import os
+
 import jax
 import jax.numpy as jnp
 from jax import Array
@@ -69,7 +70,7 @@ class KernelError(ValueError):
     """An invalid kernel setting; the message names the argument and the value."""
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def cpu_has_bf16_matmul(cpuinfo: str = "/proc/cpuinfo") -> bool:
     """True if the CPU lists ``amx_bf16`` or ``avx512_bf16`` among its flags.
 
