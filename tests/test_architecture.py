@@ -13,10 +13,10 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "prefekf"
 
 #: Bottom to top; a module may import from its own layer and the ones below.
 LAYERS = [
-    ("maths", {"_fields", "_optional", "linalg", "models", "metrics", "acquisition", "stats"}),
-    ("data", {"datasets", "queries", "oracles", "predictive", "kernels", "amortised"}),
+    ("maths", {"_fields", "_optional", "linalg", "models", "metrics", "acquisition", "stats", "kernels", "amortised"}),
+    ("data", {"datasets", "queries", "oracles", "predictive"}),
     ("methods", {"posteriors"}),
-    ("run", {"config", "task", "loop"}),
+    ("run", {"config", "task", "scoring", "loop"}),
     ("experiments", {"experiments"}),
     ("tools", {"app", "offline_rl"}),
     ("cli", {"cli", "__init__", "__main__"}),

@@ -142,6 +142,10 @@ class AcquisitionConfig:
     name: str = setting("infogain", choices=_acquisitions, help="Acquisition score: infogain, disagreement, entropy or random.")
     selection: str = setting("argmax", choices=_selections, help="Pick the next query: argmax (the paper) or power (a draw ∝ score^power).")
     selection_power: float = setting(1.0, gt=0.0, help="Exponent of --selection power.")
+    scoring: str = setting("exact", choices=("exact", "amortised"),
+                           help="Pool scoring: exact (fresh posterior draws every label) or amortised (draws kept, "
+                                "one group redrawn per label, importance-weighted; PreferenceEKF only).")
+    refresh_groups: int = setting(4, ge=1, help="Amortised scoring: draws are refreshed in this many groups (one per label).")
 
     def __post_init__(self) -> None:
         check(self, "acquisition")
@@ -149,10 +153,16 @@ class AcquisitionConfig:
 
 @dataclass(frozen=True)
 class RuntimeConfig:
-    """Memory/speed trade-offs of the pool scorer; they do not change results."""
+    """How the computation runs: memory/speed trade-offs of the pool scorer (chunks do not
+    change results; ``precision`` changes probabilities by bfloat16 rounding) and the
+    persistent compilation cache."""
 
     model_chunk: int = setting(10, ge=1, help="Models per group in the pool scorer.")
     state_chunk: int = setting(4096, ge=1, help="States per block in the pool scorer.")
+    precision: str = setting("float32", choices=("float32", "bfloat16", "auto"),
+                             help="Pool scorer's hidden-layer products: float32, bfloat16 inputs with float32 "
+                                  "accumulation, or auto (bfloat16 where the CPU has AMX/AVX512-BF16).")
+    compile_cache: bool = setting(True, help="Keep compiled programs in the user cache folder, so a second run does not recompile.")
 
     def __post_init__(self) -> None:
         check(self, "runtime")

@@ -45,7 +45,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from .models import _ACTIVATIONS, RewardMLP
+from .models import ACTIVATIONS, RewardMLP
 
 __all__ = [
     "PRECISIONS",
@@ -138,7 +138,7 @@ def _mlp_rows(model: RewardMLP, theta: Array, xa: Array, dtype) -> Array:
         h_1 = act([x, 1] [W_1; b_1])                  float32 (K = D + 1 is small)
         h_l = act(h_{l−1} W_l + b_l),  l = 2 … L−1    inputs in dtype, accumulated in f32
         r   = Σ_j h_{L−1, j} w_{L, j} + b_L           float32 multiply-reduce"""
-    act = _ACTIVATIONS[model.activation]
+    act = ACTIVATIONS[model.activation]
     (w1, b1), *hidden, (w_out, b_out) = _layers(model, theta)
     h = act(jnp.dot(xa, jnp.concatenate([w1, b1[None]]), preferred_element_type=jnp.float32))
     for w, b in hidden:
@@ -149,7 +149,7 @@ def _mlp_rows(model: RewardMLP, theta: Array, xa: Array, dtype) -> Array:
 def _mlp_cols(model: RewardMLP, theta: Array, xat: Array, dtype) -> Array:
     """r(x) for one model, states on columns: ``[x, 1]ᵀ [D + 1, C] → [C]`` float32 (the
     transpose of :func:`_mlp_rows`: h_lᵀ = act(W_lᵀ h_{l−1}ᵀ + b_l))."""
-    act = _ACTIVATIONS[model.activation]
+    act = ACTIVATIONS[model.activation]
     (w1, b1), *hidden, (w_out, b_out) = _layers(model, theta)
     h = act(jnp.dot(jnp.concatenate([w1, b1[None]]).T, xat, preferred_element_type=jnp.float32))
     for w, b in hidden:

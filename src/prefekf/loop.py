@@ -33,13 +33,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .acquisition import ACQUISITIONS, make_selector, select
 from .config import ConfigError, RunConfig
 from .metrics import evaluate, reliability
 from .models import RewardMLP
 from .posteriors import METHODS, PosteriorMethod
-from .predictive import build_pair_index, make_pair_prob_fn
-from .queries import QueryError, QuerySet
+from .queries import QueryError
+from .scoring import make_passes, resolved_scoring
 from .task import Task
 
 __all__ = [
@@ -49,7 +48,7 @@ __all__ = [
 
 #: Columns every metrics row has (plus ``info_*`` diagnostics of the method's update).
 METRIC_COLUMNS = ("step", "num_labels", "test_loglik", "test_acc", "ece", "brier", "update_s", "acquire_s", "eval_s",
-                  "query_index", "query_label", "query_score")
+                  "query_index", "query_label", "query_score", "scoring_ess")
 
 
 def resolve_beta(config: RunConfig, max_len: int) -> float:
@@ -71,52 +70,36 @@ def build_method(config: RunConfig, obs_dim: int, max_len: int) -> tuple[RewardM
 
 
 class Steps(NamedTuple):
-    """The loop's pure step functions (see the module docstring)."""
+    """The loop's pure step functions (see the module docstring and :mod:`prefekf.scoring`).
+
+    init(key, warmup_pairs) -> belief
+    update(key, belief, pair) -> (belief, info)
+    acquire_evaluate(k_sample, k_score, belief, asked) -> (index, score, test_p)   exact, stateless
+    evaluate(key, belief) -> test_p
+    scoring_start(k_sample, k_score, belief, asked) -> (index, score, test_p, cache, ess)
+    scoring_step(k_sample, k_score, belief, asked, cache) -> (index, score, test_p, cache, ess)
+    scoring_rebuild(saved, belief) -> cache
+    """
 
     init: Callable[..., Any]
     update: Callable[..., tuple[Any, Any]]
     acquire_evaluate: Callable[..., tuple[Any, Any, Any]]
     evaluate: Callable[..., Any]
+    scoring_start: Callable[..., Any]
+    scoring_step: Callable[..., Any]
+    scoring_rebuild: Callable[..., Any]
 
 
 def make_steps(config: RunConfig, task: Task, model: RewardMLP, method: PosteriorMethod) -> Steps:
     """The step functions of a run (pure and jittable; nothing is compiled here)."""
-    acq, rt = config.acquisition, config.runtime
-    m = method.num_samples
     capacity = task.warmup.size + config.budget
-    beta = resolve_beta(config, task.max_len)
-    scores_pool = acq.name != "random"
-    score = ACQUISITIONS[acq.name]
-    choose = make_selector(acq.selection, acq.selection_power) if scores_pool else (lambda key, s, asked: select(s, asked))
-    starts = task.dataset.starts
-    n_pool = task.pool.size
-
-    def prob_fn(queries: QuerySet):
-        return make_pair_prob_fn(model, build_pair_index(task.states, queries, starts), beta=beta,
-                                 model_chunk=rt.model_chunk, state_chunk=rt.state_chunk)
-
-    test_fn = prob_fn(task.test)
-    # Pool and test pairs share one index: one pass of the M sampled models scores the pool
-    # for the next query and gives the current belief's test predictive.
-    joint_fn = prob_fn(QuerySet.concatenate([task.pool, task.test])) if scores_pool else None
+    passes = make_passes(config, task, model, method, resolve_beta(config, task.max_len))
 
     def init(key, warmup):
         return method.init(key, warmup, capacity)
 
-    def evaluate_fn(key, belief):
-        return jnp.mean(test_fn(method.sample(key, belief, m)), axis=-1)
-
-    def acquire_evaluate(k_sample, k_score, belief, asked):
-        if scores_pool:
-            probs = joint_fn(method.sample(k_sample, belief, m))  # [P + T, M]
-            pool_probs, test_p = probs[:n_pool], jnp.mean(probs[n_pool:], axis=-1)
-        else:
-            pool_probs, test_p = jnp.zeros((n_pool, 1)), evaluate_fn(k_sample, belief)
-        # fold_in: the arg-max rule's key stream is unchanged by the selection key
-        idx, sc = choose(jax.random.fold_in(k_score, 1), score(k_score, pool_probs), asked)
-        return idx, sc, test_p
-
-    return Steps(init=init, update=method.update, acquire_evaluate=acquire_evaluate, evaluate=evaluate_fn)
+    return Steps(init=init, update=method.update, acquire_evaluate=passes.exact, evaluate=passes.evaluate,
+                 scoring_start=passes.start, scoring_step=passes.step, scoring_rebuild=passes.rebuild)
 
 
 class CompiledSteps(NamedTuple):
@@ -124,17 +107,20 @@ class CompiledSteps(NamedTuple):
     update: Any
     acquire_evaluate: Any
     evaluate: Any
+    scoring_start: Any
+    scoring_step: Any
 
 
 def compile_steps(steps: Steps, key: Any, warmup: Any, pair: Any, num_pool: int) -> tuple[CompiledSteps, Any, dict[str, float]]:
     """Compile every step ahead of time for the run's fixed shapes; returns the compiled
-    steps, the belief's abstract shape and the compile time per step (seconds)."""
+    steps, the belief's abstract shape and the compile time per step (seconds). The
+    scoring cache is donated to ``scoring_step``, which updates it in place."""
     compile_s: dict[str, float] = {}
 
-    def aot(name, fn, *args):
+    def aot(name, fn, *args, donate=()):
         t0 = time.perf_counter()
-        c = jax.jit(fn).lower(*args).compile()
-        compile_s[name] = time.perf_counter() - t0
+        c = jax.jit(fn, donate_argnums=donate).lower(*args).compile()
+        compile_s[name] = compile_s.get(name, 0.0) + time.perf_counter() - t0
         return c
 
     init_c = aot("init", steps.init, key, warmup)
@@ -142,8 +128,14 @@ def compile_steps(steps: Steps, key: Any, warmup: Any, pair: Any, num_pool: int)
     asked = jax.ShapeDtypeStruct((num_pool,), jnp.bool_)
     update_c = aot("update", steps.update, key, belief, pair)
     eval_c = aot("evaluate", steps.evaluate, key, belief)
-    acq_c = aot("acquire", steps.acquire_evaluate, key, key, belief, asked)
-    return CompiledSteps(init_c, update_c, acq_c, eval_c), belief, compile_s
+    start_c = aot("acquire", steps.scoring_start, key, key, belief, asked)
+    cache = jax.eval_shape(steps.scoring_start, key, key, belief, asked)[3]
+    if jax.tree.leaves(cache):  # amortised: the pass keeps a cache between labels
+        step_c = aot("acquire", steps.scoring_step, key, key, belief, asked, cache, donate=(4,))
+    else:  # exact: every pass starts afresh
+        step_c = lambda k_sample, k_score, belief, asked, cache: start_c(k_sample, k_score, belief, asked)  # noqa: E731
+    # the stateless exact pass, for drivers that want it (compiled on first use)
+    return CompiledSteps(init_c, update_c, jax.jit(steps.acquire_evaluate), eval_c, start_c, step_c), belief, compile_s
 
 
 def step_keys(config: RunConfig) -> tuple[Any, Any]:
@@ -162,12 +154,17 @@ def _pass_keys(keys: Any, t: int) -> tuple[Any, Any]:
 
 @dataclass
 class LoopCheckpoint:
-    """Where a run stands after step ``len(rows) − 1``: enough to continue it exactly."""
+    """Where a run stands after step ``len(rows) − 1``: enough to continue it exactly.
+
+    ``scoring``: with amortised scoring, the saved part of the scoring cache *before* the
+    last pass (draws, their beliefs and the refresh counter, not the probabilities), so
+    resuming reruns that pass and gets the same next query; None otherwise."""
 
     belief: Any
     rows: list[dict[str, Any]]
     asked: list[int]
     init_s: float = 0.0
+    scoring: Any = None
 
 
 @dataclass
@@ -184,6 +181,12 @@ def _timed(fn: Callable, *args):
     t0 = time.perf_counter()
     out = jax.block_until_ready(fn(*args))
     return out, time.perf_counter() - t0
+
+
+def _saved_part(cache: Any) -> Any:
+    """The part of an amortised scoring cache a checkpoint keeps (host copies, taken before
+    the cache is donated to the next pass): draws, their beliefs, the refresh counter."""
+    return tuple(np.asarray(a) for a in (cache.z, cache.means, cache.covs, cache.step))
 
 
 def _info_row(info: Any, keys: list[str]) -> dict[str, float]:
@@ -209,6 +212,7 @@ def run_loop(
     phase("compiling")
     compiled, belief_shape, compile_s = compile_steps(steps, k_init, warm, one, task.pool.size)
     scores_pool = config.acquisition.name != "random"
+    amortised = resolved_scoring(config, method) == "amortised"
     out_shape = jax.eval_shape(steps.update, k_init, belief_shape, one)[1]
     info_keys = [k for k in getattr(out_shape, "_fields", ()) if np.ndim(getattr(out_shape, k)) == 0]
 
@@ -217,39 +221,52 @@ def run_loop(
         belief, init_s = _timed(compiled.init, k_init, warm)
         rows: list[dict[str, Any]] = []
         asked_list: list[int] = []
+        saved = None
     else:
-        belief, rows, asked_list, init_s = resume.belief, list(resume.rows), list(resume.asked), resume.init_s
+        belief, rows, asked_list, init_s, saved = resume.belief, list(resume.rows), list(resume.asked), resume.init_s, resume.scoring
     asked = jnp.zeros((task.pool.size,), bool).at[jnp.asarray(asked_list, jnp.int32)].set(True) if asked_list else \
         jnp.zeros((task.pool.size,), bool)
+    cache = None if saved is None else jax.jit(steps.scoring_rebuild)(saved, belief)
+    passes = 0.0
 
     def predict_and_next(t, belief, asked):
-        """Test predictive after step t and, while labels remain, the next query."""
-        if t < config.budget:
-            (idx, sc, p), pass_s = _timed(compiled.acquire_evaluate, *_pass_keys(keys, t), belief, asked)
-            if scores_pool:  # the pass is the acquisition; the test predictive came with it
-                return p, 0.0, (int(idx), float(sc), pass_s)
-            # random: the pass is the test evaluation; the draw itself costs nothing measurable
-            return p, pass_s, (int(idx), float(sc), 0.0)
+        """Test predictive after step t and, while labels remain, the next query (with
+        amortised scoring the final predictive comes from the weighted draws too)."""
+        nonlocal cache, saved, passes
+        if t < config.budget or amortised:
+            saved = _saved_part(cache) if amortised and cache is not None else None
+            if cache is None:
+                (idx, sc, p, cache, ess), pass_s = _timed(compiled.scoring_start, *_pass_keys(keys, t), belief, asked)
+                passes += 1.0
+            else:
+                (idx, sc, p, cache, ess), pass_s = _timed(compiled.scoring_step, *_pass_keys(keys, t), belief, asked, cache)
+                passes += 1.0 / config.acquisition.refresh_groups if amortised else 1.0
+            last = t == config.budget
+            if scores_pool and not last:  # the pass is the acquisition; the test predictive came with it
+                return p, 0.0, (int(idx), float(sc), pass_s), float(ess)
+            # random querying or the last step: the pass is the test evaluation
+            return p, pass_s, None if last else (int(idx), float(sc), 0.0), float(ess)
         p, eval_s = _timed(compiled.evaluate, keys[t, 0], belief)
-        return p, eval_s, None
+        passes += 1.0
+        return p, eval_s, None, float(method.num_samples)
 
-    def record(step, update_s, acquire_s, query, info, p, eval_s):
+    def record(step, update_s, acquire_s, query, info, p, eval_s, ess):
         t0 = time.perf_counter()
         p = np.asarray(p, np.float64)
         idx, label, sc = query
         row = {"step": step, "num_labels": task.warmup.size + step, **evaluate(p, task.test_y), "update_s": update_s,
                "acquire_s": acquire_s, "eval_s": eval_s + time.perf_counter() - t0, "query_index": idx,
-               "query_label": label, "query_score": sc, **_info_row(info, info_keys)}
+               "query_label": label, "query_score": sc, "scoring_ess": ess, **_info_row(info, info_keys)}
         rows.append(row)
         if on_step is not None:
-            on_step(row, LoopCheckpoint(belief=belief, rows=rows, asked=asked_list, init_s=init_s))
+            on_step(row, LoopCheckpoint(belief=belief, rows=rows, asked=asked_list, init_s=init_s, scoring=saved))
         return p
 
     phase("querying")
     t0 = len(rows) - 1 if rows else 0
-    p, eval_s, nxt = predict_and_next(t0, belief, asked)
+    p, eval_s, nxt, ess = predict_and_next(t0, belief, asked)
     if not rows:
-        p = record(0, 0.0, 0.0, (-1, float("nan"), float("nan")), None, p, eval_s)
+        p = record(0, 0.0, 0.0, (-1, float("nan"), float("nan")), None, p, eval_s, ess)
     for t in range(t0 + 1, config.budget + 1):
         idx, sc, acquire_s = nxt
         if idx < 0:
@@ -258,8 +275,8 @@ def run_loop(
         asked_list.append(idx)
         y = float(task.pool_y[idx])
         (belief, info), update_s = _timed(compiled.update, keys[t, 2], belief, task.pool_pair(idx))
-        p, eval_s, nxt = predict_and_next(t, belief, asked)
-        p = record(t, update_s, acquire_s, (idx, y, sc), info, p, eval_s)
+        p, eval_s, nxt, ess = predict_and_next(t, belief, asked)
+        p = record(t, update_s, acquire_s, (idx, y, sc), info, p, eval_s, ess)
 
     summary = {
         "init_s": init_s,
@@ -269,5 +286,7 @@ def run_loop(
         "total_eval_s": float(sum(r["eval_s"] for r in rows)),
         "num_samples": method.num_samples,
         "capacity": task.warmup.size + config.budget,
+        "scoring": resolved_scoring(config, method),
+        "scoring_passes": passes,
     }
     return LoopResult(rows, belief, summary, np.asarray(asked_list, np.int64), p, reliability(p, task.test_y))

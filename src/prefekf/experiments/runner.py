@@ -29,7 +29,7 @@ from ..task import Task, prepare_task
 from .figures import plot_metrics
 from .rundir import RunDirError, RunWriter, load_arrays, read_run
 
-__all__ = ["RunState", "Result", "run", "write_run", "load_run", "LoadedRun", "NonFiniteMetricError", "environment"]
+__all__ = ["RunState", "Result", "enable_compile_cache", "run", "write_run", "load_run", "LoadedRun", "NonFiniteMetricError", "environment"]
 
 _METRICS = ("test_loglik", "test_acc", "ece", "brier")
 
@@ -99,9 +99,13 @@ def environment() -> dict[str, Any]:
 def _resolved(config: RunConfig, task: Task, method: PosteriorMethod) -> dict[str, Any]:
     from .._fields import to_dict
 
+    from ..kernels import resolve_precision
+    from ..scoring import resolved_scoring
+
     return {"pool_size": task.pool.size, "test_size": task.test.size, "num_samples": method.num_samples,
             "segment_length": task.max_len, "mode": task.mode, "model_beta": resolve_beta(config, task.max_len),
-            "method": to_dict(config.method.method_config())}
+            "method": to_dict(config.method.method_config()), "scoring": resolved_scoring(config, method),
+            "precision": resolve_precision(config.runtime.precision)}
 
 
 def _config_record(config: RunConfig, task: Task, method: PosteriorMethod) -> dict[str, Any]:
@@ -156,12 +160,16 @@ def _resume_point(writer: RunWriter, config: RunConfig, method: PosteriorMethod,
     if saved is None:
         return None
     meta, leaves = saved
+    n_scoring = int(meta.get("scoring_leaves", 0))
+    scoring = tuple(jnp.asarray(x) for x in leaves[len(leaves) - n_scoring:]) if n_scoring else None
+    leaves = leaves[: len(leaves) - n_scoring]
     treedef = _state_treedef(method, model.obs_dim, task.warmup.size, task.max_len, task.warmup.size + config.budget)
     if treedef.num_leaves != len(leaves):
         raise RunDirError(f"{writer.path}: checkpoint holds {len(leaves)} arrays, method {config.method.name!r} needs "
                           f"{treedef.num_leaves}; rerun with --overwrite")
     belief = jax.tree.unflatten(treedef, [jnp.asarray(x) for x in leaves])
-    return LoopCheckpoint(belief=belief, rows=meta["rows"], asked=[int(i) for i in meta["asked"]], init_s=float(meta.get("init_s", 0.0)))
+    return LoopCheckpoint(belief=belief, rows=meta["rows"], asked=[int(i) for i in meta["asked"]], init_s=float(meta.get("init_s", 0.0)),
+                          scoring=scoring)
 
 
 def run(
@@ -203,7 +211,28 @@ def run(
     return result
 
 
+def enable_compile_cache(folder: str | os.PathLike | None = None) -> Path | None:
+    """Turn on JAX's persistent compilation cache in ``folder`` (default: the prefekf cache
+    folder's ``jax/``) unless a cache folder is already configured; returns the folder in
+    use. A second run with the same shapes then loads its programs instead of compiling."""
+    from ..datasets import cache_root
+
+    current = jax.config.jax_compilation_cache_dir
+    if current:
+        return Path(current)
+    path = Path(folder) if folder is not None else cache_root() / "jax"
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None  # an unwritable cache only costs compile time
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    return path
+
+
 def _run(config, writer, t0, phase, on_step, on_ready) -> Result:
+    if config.runtime.compile_cache:
+        enable_compile_cache()
     phase("loading dataset")
     ds = load_dataset(config.task.dataset, seed=config.task.dataset_seed)
     t_data = time.perf_counter() - t0
@@ -229,8 +258,9 @@ def _run(config, writer, t0, phase, on_step, on_ready) -> Result:
         _check_finite(row)
         if writer is not None:
             writer.write_metrics(point.rows, METRIC_COLUMNS)
-            writer.checkpoint(jax.tree.leaves(point.belief), {"step": row["step"], "rows": point.rows, "asked": point.asked,
-                                                              "init_s": point.init_s})
+            scoring = list(point.scoring) if point.scoring is not None else []
+            writer.checkpoint(jax.tree.leaves(point.belief) + scoring, {"step": row["step"], "rows": point.rows, "asked": point.asked,
+                                                                        "init_s": point.init_s, "scoring_leaves": len(scoring)})
         if on_step is not None:
             on_step(row)
 

@@ -19,7 +19,7 @@ None of these is jitted inside the library: the loop jits each once per run.
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple, Protocol
+from typing import Any, Callable, NamedTuple, Protocol
 
 from jax import Array
 
@@ -44,7 +44,10 @@ class PosteriorMethod(NamedTuple):
     """init / update / sample for one posterior approximation (see module docstring).
 
     ``num_samples`` is the method's M (models per acquisition/prediction); ``name`` is
-    the registry name.
+    the registry name. ``subspace_gaussian(state) -> (mean [d], cov [d, d], basis [P, d],
+    offset [P])`` is set by methods whose posterior is a Gaussian over subspace coordinates
+    (θ = basis z + offset; PreferenceEKF), which lets the loop reuse draws between labels
+    (:mod:`prefekf.scoring`); None for the others.
     """
 
     name: str
@@ -52,3 +55,4 @@ class PosteriorMethod(NamedTuple):
     update: UpdateFn
     sample: SampleFn
     num_samples: int
+    subspace_gaussian: Callable[[Any], tuple[Any, Any, Any, Any]] | None = None

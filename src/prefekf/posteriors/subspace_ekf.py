@@ -137,4 +137,5 @@ def make_ekf(model: RewardMLP, config: EKFConfig = EKFConfig(), *, beta: float =
         z = sample_mvn(key, state.mean, state.cov, n)  # [n, d]
         return z @ state.basis.T + state.offset
 
-    return PosteriorMethod(name="ekf", init=init, update=update, sample=sample, num_samples=config.num_samples)
+    return PosteriorMethod(name="ekf", init=init, update=update, sample=sample, num_samples=config.num_samples,
+                           subspace_gaussian=lambda state: (state.mean, state.cov, state.basis, state.offset))

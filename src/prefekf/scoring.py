@@ -1,0 +1,133 @@
+"""Scoring passes: the M posterior models' probabilities on the pool and test pairs, and
+the next query from them — exact (fresh draws every label) or amortised.
+
+One pass evaluates M sampled reward networks on every state the pool and test pairs
+touch (:mod:`prefekf.predictive`). With held-out test pairs the pool and test share one
+state index, so one pass scores the pool for the next query *and* gives the current
+belief's test predictive. Random querying needs no pool probabilities: its pass covers
+the test pairs only.
+
+**Exact** (``acquisition.scoring = "exact"``, the paper): M fresh draws from the current
+belief every label, one full pass per label.
+
+**Amortised** (``"amortised"``, for a Gaussian belief over subspace coordinates z, i.e.
+PreferenceEKF): the M draws z_m and their per-model probabilities are kept between labels.
+Each label redraws one group of M/R draws from the current belief N(μ_t, Σ_t) (rolling
+refresh, ``refresh_groups`` = R) and rescoring costs 1/R of a pass; all M draws are then
+weighted to the current belief by self-normalised importance sampling with the
+balance-heuristic proposal of the groups' beliefs (:func:`prefekf.amortised.rolling_step`),
+and the scores and the test predictive are the weighted estimators (weighted InfoGain,
+disagreement, entropy; weighted predictive mean). The first pass draws all M (uniform
+weights), so step 0 equals exact scoring. Draws never lag more than R − 1 labels; the
+effective sample size of each label's weights is recorded (``scoring_ess``).
+Methods without a subspace Gaussian (the baselines) always score exactly.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import amortised
+from .acquisition import ACQUISITIONS, make_selector, select
+from .config import ConfigError, RunConfig
+from .models import RewardMLP
+from .posteriors import PosteriorMethod
+from .predictive import build_pair_index, make_pair_prob_fn
+from .queries import QuerySet
+from .task import Task
+
+__all__ = ["Passes", "make_passes", "resolved_scoring"]
+
+
+class Passes(NamedTuple):
+    """Pure scoring passes (see the module docstring).
+
+    exact(k_sample, k_score, belief, asked) -> (index, score, test_p)      stateless
+    evaluate(key, belief) -> test_p                                         test pairs only
+    start(k_sample, k_score, belief, asked) -> (index, score, test_p, cache, ess)
+    step(k_sample, k_score, belief, asked, cache) -> (index, score, test_p, cache, ess)
+    rebuild(saved, belief) -> cache           the cache from its saved part (resume)
+    """
+
+    exact: Callable[..., Any]
+    evaluate: Callable[..., Any]
+    start: Callable[..., Any]
+    step: Callable[..., Any]
+    rebuild: Callable[..., Any]
+    amortised: bool
+
+
+def resolved_scoring(config: RunConfig, method: PosteriorMethod) -> str:
+    """``"amortised"`` if asked for and the method has a subspace Gaussian, else ``"exact"``."""
+    wants = config.acquisition.scoring == "amortised"
+    return "amortised" if wants and method.subspace_gaussian is not None else "exact"
+
+
+def make_passes(config: RunConfig, task: Task, model: RewardMLP, method: PosteriorMethod, beta: float) -> Passes:
+    """The scoring passes of a run (pure and jittable; nothing is compiled here)."""
+    acq, rt = config.acquisition, config.runtime
+    m, n_pool = method.num_samples, task.pool.size
+    scores_pool = acq.name != "random"
+    score, weighted_score = ACQUISITIONS[acq.name], amortised.WEIGHTED_ACQUISITIONS[acq.name]
+    choose = make_selector(acq.selection, acq.selection_power) if scores_pool else (lambda key, s, asked: select(s, asked))
+
+    def prob_fn(queries: QuerySet) -> Callable[[Any], Any]:
+        return make_pair_prob_fn(model, build_pair_index(task.states, queries, task.dataset.starts), beta=beta,
+                                 model_chunk=rt.model_chunk, state_chunk=rt.state_chunk, precision=rt.precision)
+
+    test_fn = prob_fn(task.test)
+    # pool and test pairs share one index (one pass for both); random querying scores no pool
+    pass_fn = prob_fn(QuerySet.concatenate([task.pool, task.test])) if scores_pool else test_fn
+    offset = n_pool if scores_pool else 0
+
+    def evaluate(key, belief):
+        return jnp.mean(test_fn(method.sample(key, belief, m)), axis=-1)
+
+    def select_from(k_score, pool_scores, asked):
+        # fold_in: the arg-max rule's key stream is unchanged by the selection key
+        return choose(jax.random.fold_in(k_score, 1), pool_scores, asked)
+
+    def exact(k_sample, k_score, belief, asked):
+        probs = pass_fn(method.sample(k_sample, belief, m))  # [P + T, M], or [T, M] for random querying
+        pool_probs = probs[:n_pool] if scores_pool else jnp.zeros((n_pool, 1))
+        idx, sc = select_from(k_score, score(k_score, pool_probs), asked)
+        return idx, sc, jnp.mean(probs[offset:], axis=-1)
+
+    if resolved_scoring(config, method) == "exact":
+        full = jnp.asarray(float(m))
+        return Passes(exact=exact, evaluate=evaluate, start=lambda ks, kc, b, a: (*exact(ks, kc, b, a), (), full),
+                      step=lambda ks, kc, b, a, cache: (*exact(ks, kc, b, a), cache, full),
+                      rebuild=lambda saved, b: (), amortised=False)
+
+    groups = acq.refresh_groups
+    if groups < 1 or m % groups:
+        raise ConfigError(f"acquisition.refresh_groups={groups}: must divide the number of samples M={m}")
+
+    def probs_of_z(belief):
+        _, _, basis, shift = method.subspace_gaussian(belief)
+        return lambda z: pass_fn(z @ basis.T + shift)
+
+    def weighted(k_score, probs, weights, asked):
+        pool_probs = probs[:n_pool] if scores_pool else jnp.zeros((n_pool, 1))
+        idx, sc = select_from(k_score, weighted_score(k_score, pool_probs, weights), asked)
+        return idx, sc, amortised.weighted_mean(probs[offset:], weights)
+
+    def start(k_sample, k_score, belief, asked):
+        mean, cov, _, _ = method.subspace_gaussian(belief)
+        cache = amortised.init_rolling(k_sample, mean, cov, m, groups, probs_of_z(belief))
+        weights = jnp.full((m,), 1.0 / m, cache.probs.dtype)
+        return (*weighted(k_score, cache.probs, weights, asked), cache, amortised.effective_sample_size(weights))
+
+    def step(k_sample, k_score, belief, asked, cache):
+        mean, cov, _, _ = method.subspace_gaussian(belief)
+        cache, weights = amortised.rolling_step(k_sample, cache, mean, cov, probs_of_z(belief))
+        return (*weighted(k_score, cache.probs, weights, asked), cache, amortised.effective_sample_size(weights))
+
+    def rebuild(saved, belief):
+        z, means, covs, count = saved
+        return amortised.RollingCache(z, probs_of_z(belief)(z), means, covs, count)
+
+    return Passes(exact=exact, evaluate=evaluate, start=start, step=step, rebuild=rebuild, amortised=True)

@@ -1,0 +1,45 @@
+"""Scoring passes: amortised scoring with one refresh group is exact scoring (every label
+redraws all M from the current belief, so the weights are uniform); with more groups its
+first pass equals exact scoring and later passes cost 1/R of a pass; baselines fall back
+to exact scoring."""
+
+import numpy as np
+import pytest
+
+import prefekf
+from prefekf.config import RunConfig
+
+BASE = dict(dataset="synthetic", segment_length=10, pool_size=600, test_size=200, num_samples=8, subspace_dim=20, budget=6)
+
+
+def _run(**kw):
+    return prefekf.run(RunConfig(**{**BASE, **kw}))
+
+
+@pytest.mark.parametrize("acquisition", ["infogain", "random"])
+def test_one_refresh_group_equals_exact_scoring(acquisition):
+    exact = _run(acquisition=acquisition)
+    one = _run(acquisition=acquisition, scoring="amortised", refresh_groups=1)
+    assert one.summary["timing"]["scoring"] == "amortised"
+    assert [r["query_index"] for r in one.rows] == [r["query_index"] for r in exact.rows]
+    np.testing.assert_allclose(one.metric("test_loglik"), exact.metric("test_loglik"), rtol=0, atol=1e-6)
+    assert all(r["scoring_ess"] == pytest.approx(8.0) for r in one.rows)
+
+
+def test_rolling_refresh_starts_exact_then_costs_a_fraction_of_a_pass():
+    exact = _run()
+    rolled = _run(scoring="amortised", refresh_groups=4)
+    assert rolled.rows[0]["test_loglik"] == pytest.approx(exact.rows[0]["test_loglik"], abs=1e-6)
+    assert rolled.rows[1]["query_index"] == exact.rows[1]["query_index"]  # chosen from the same first pass
+    assert rolled.summary["timing"]["scoring_passes"] == pytest.approx(1 + 6 / 4)
+    assert exact.summary["timing"]["scoring_passes"] == pytest.approx(7)
+    ess = [r["scoring_ess"] for r in rolled.rows]
+    assert ess[0] == pytest.approx(8.0) and all(1.0 <= e <= 8.0 + 1e-6 for e in ess)
+    with pytest.raises(prefekf.ConfigError, match="refresh_groups"):
+        _run(scoring="amortised", refresh_groups=3)  # must divide M = 8
+
+
+def test_methods_without_a_subspace_gaussian_score_exactly():
+    res = prefekf.run(RunConfig(**{**{k: v for k, v in BASE.items() if k != "subspace_dim"}, "method": "dropout", "scoring": "amortised",
+                                   "budget": 2, "method_options": {"update_steps": 5}}))
+    assert res.summary["timing"]["scoring"] == "exact"
