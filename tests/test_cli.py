@@ -195,3 +195,34 @@ def test_a_missing_extra_is_named_in_one_line(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "blackjax", None)  # as if `[mcmc]` were not installed
     flags = [f for f in S if f not in ("--subspace-dim", "20")]  # an EKF option
     one_line_error(cli(["run", *flags, "--method", "llmcmc", "--out", tmp_path / "r"]), "prefekf[mcmc]")
+
+
+def test_a_run_whose_metrics_turn_non_finite_stops_failed(tmp_path, monkeypatch):
+    import prefekf.loop as loop
+
+    real = loop.evaluate
+
+    def diverged(p, y):
+        out = real(p, y)
+        return {**out, "test_loglik": float("nan")} if len(loop_calls) > 1 else out
+
+    loop_calls: list = []
+    monkeypatch.setattr(loop, "evaluate", lambda p, y: (loop_calls.append(1), diverged(p, y))[1])
+    res = cli(["run", *S, "--out", tmp_path / "r"])
+    one_line_error(res, "step 1: metric test_loglik is nan", code=1)
+    marker = json.loads((tmp_path / "r" / "prefekf-run.json").read_text())
+    assert marker["status"] == "failed" and "test_loglik" in marker["error"]
+
+
+def test_progress_names_its_phases_and_no_third_party_warning_reaches_the_user(tmp_path):
+    import subprocess
+    import sys
+
+    phases = []
+    prefekf.run(prefekf.RunConfig(dataset="synthetic", segment_length=10, budget=1, pool_size=300, test_size=100, num_samples=8,
+                                  subspace_dim=10), on_phase=phases.append)
+    assert phases[:2] == ["loading dataset", "preparing queries"] and phases[-3:] == ["compiling", "warm-up", "querying"]
+    res = subprocess.run([sys.executable, "-m", "prefekf.cli", "run", *S, "--out", str(tmp_path / "r")], capture_output=True,
+                         text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert "warning" not in res.stderr.lower() and "Traceback" not in res.stderr, res.stderr

@@ -111,3 +111,17 @@ def test_legacy_flat_run_directories_are_read(tmp_path):
     make_report(tmp_path, n_resamples=100)
     (row,) = read_csv(tmp_path / "tables" / "final_metrics.csv")
     assert math.isclose(float(row["final_test_loglik_mean"]), -0.4, abs_tol=1e-6)
+
+
+def test_an_unwritable_results_folder_is_one_line(tmp_path, monkeypatch):
+    import errno
+    import pathlib
+
+    fake_run(tmp_path / "a")
+
+    def denied(self, *a, **k):
+        raise PermissionError(errno.EACCES, "Permission denied", str(self))
+
+    monkeypatch.setattr(pathlib.Path, "mkdir", denied)
+    with pytest.raises(RunDirError, match="permission denied"):
+        make_report(tmp_path)
