@@ -1,0 +1,74 @@
+"""Offline RL on preference-learned rewards: transitions, the reward transform, IQL,
+evaluation rollouts with normalised scores, and reward-quality measures (EPIC and
+correlations).
+
+Typical use (the caller jits once)::
+
+    tr = load_transitions(path)
+    rewards, _ = transform_rewards(tr.rewards)           # GT; or learned / zeros
+    data, mu, sd = iql.data_from_transitions(tr, rewards)
+    cfg = iql.IQLConfig(num_steps=200_000)
+    state = iql.init(key, tr.obs_dim, tr.act_dim, cfg, obs_mean=mu, obs_std=sd)
+    run = jax.jit(iql.train, static_argnames=("num_steps", "config"))
+    state, info = run(key, state, data, 50_000, cfg)
+    act = jax.jit(iql.act)
+    res = evaluate_policy(env_id, lambda o: act(iql.policy_of(state), o), 5, seed=0)
+"""
+
+from . import iql
+from .epic import (
+    canonicalize,
+    epic_distance,
+    pearson,
+    pearson_distance,
+    reward_quality,
+    sample_marginals,
+    segment_returns,
+    spearman,
+)
+from .iql import IQLConfig, IQLData, IQLInfo, IQLState, Policy
+from .reference_scores import ReferenceScores, compute_reference_returns, env_id_of, reference_scores, sidecar_path
+from .reward_transform import REWARD_CLIP, RewardTransform, apply_reward_transform, fit_reward_transform, transform_rewards
+from .rollouts import EvalResult, episode_seeds, evaluate_policy, normalized_score
+from .transitions import Transitions, TransitionsError, load_transitions, read_file_attrs, transitions_from_arrays
+from .true_rewards import MUJOCO_SPECS, obs_from_state, sim_state, true_reward_fn
+
+__all__ = [
+    "EvalResult",
+    "IQLConfig",
+    "IQLData",
+    "IQLInfo",
+    "IQLState",
+    "MUJOCO_SPECS",
+    "Policy",
+    "REWARD_CLIP",
+    "ReferenceScores",
+    "RewardTransform",
+    "Transitions",
+    "TransitionsError",
+    "apply_reward_transform",
+    "canonicalize",
+    "compute_reference_returns",
+    "env_id_of",
+    "episode_seeds",
+    "epic_distance",
+    "evaluate_policy",
+    "fit_reward_transform",
+    "iql",
+    "load_transitions",
+    "normalized_score",
+    "obs_from_state",
+    "pearson",
+    "pearson_distance",
+    "read_file_attrs",
+    "reference_scores",
+    "reward_quality",
+    "sample_marginals",
+    "segment_returns",
+    "sidecar_path",
+    "sim_state",
+    "spearman",
+    "transform_rewards",
+    "transitions_from_arrays",
+    "true_reward_fn",
+]
