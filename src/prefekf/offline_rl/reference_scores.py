@@ -86,7 +86,8 @@ def compute_reference_returns(
     Returns:
         ``{"random_returns": [E floats], "best_returns": [E floats]}``.
     """
-    env = _make_env(env_id, int(max_episode_steps))
+    with _mujoco_warnings_to_log():
+        env = _make_env(env_id, int(max_episode_steps))
     try:
         nj = env.action_space.shape[0]
         theta = np.asarray(best_params, dtype=np.float64)

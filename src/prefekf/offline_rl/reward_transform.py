@@ -30,8 +30,9 @@ step) is absorbed into ``μ``. The z-scored GT reference therefore measures "gro
 truth up to the preference equivalence", which is what the learned rewards are
 compared with; it may differ from IQL on the raw GT reward on tasks with terminals.
 Without terminals (``halfcheetah-mixed``: only timeouts, which keep bootstrapping) the
-affine map is exactly harmless: ``Q' = (Q − μ / (1 − γ)) / σ`` for every policy, so the
-advantages — and IQL's policy for a temperature scaled by ``σ`` — are unchanged.
+affine map is harmless: ``Q' = (Q − μ / (1 − γ)) / σ`` for every policy, expectiles
+are affine-equivariant, and the advantages are divided by ``σ`` — IQL on ``r'`` is IQL
+on ``r`` with temperature ``β / σ`` (the usual reason to normalise before fixing β).
 
 **Clip.** ±10 standard deviations only touches outliers (a learned reward extrapolating
 on rare states); it bounds the TD targets at ``10 / (1 − γ)``.

@@ -78,10 +78,11 @@ def evaluate_policy(
 
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
-    try:
-        envs = [gym.make(env_id, max_episode_steps=int(max_episode_steps), disable_env_checker=True) for _ in range(num_episodes)]
-    except gym.error.Error as exc:
-        raise ValueError(f"env_id {env_id!r}: cannot make the environment ({exc})") from exc
+    with _mujoco_warnings_to_log():
+        try:
+            envs = [gym.make(env_id, max_episode_steps=int(max_episode_steps), disable_env_checker=True) for _ in range(num_episodes)]
+        except gym.error.Error as exc:
+            raise ValueError(f"env_id {env_id!r}: cannot make the environment ({exc})") from exc
     returns = np.zeros(num_episodes, dtype=np.float64)
     lengths = np.zeros(num_episodes, dtype=np.int64)
     try:
