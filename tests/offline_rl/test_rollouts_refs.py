@@ -24,12 +24,18 @@ from prefekf.offline_rl import (
     sim_state,
     true_reward_fn,
 )
+from prefekf.offline_rl.rollouts import _mujoco_warnings_to_log
 
 refmod = importlib.import_module("prefekf.offline_rl.reference_scores")  # the package re-exports a function of that name
 
 
+def _make(env_id, steps):
+    with _mujoco_warnings_to_log():  # no MUJOCO_LOG.TXT in the working folder
+        return gym.make(env_id, max_episode_steps=steps, disable_env_checker=True)
+
+
 def _manual_return(env_id, seed, actions_fn, steps):
-    env = gym.make(env_id, max_episode_steps=steps, disable_env_checker=True)
+    env = _make(env_id, steps)
     env.reset(seed=int(seed))
     total = 0.0
     for t in range(steps):
@@ -103,7 +109,7 @@ def test_reference_scores_generated_cached_attrs_and_none(tmp_path, monkeypatch)
 @pytest.mark.parametrize("env_id", ["Hopper-v5", "Walker2d-v5", "HalfCheetah-v5"])
 def test_true_reward_and_observation_match_the_simulator(env_id):
     """Random actions until the episode ends (the fall's terminal step has no healthy bonus)."""
-    env = gym.make(env_id, max_episode_steps=60, disable_env_checker=True)
+    env = _make(env_id, 60)
     obs, _ = env.reset(seed=0)
     rng = np.random.default_rng(0)
     data = env.unwrapped.data
