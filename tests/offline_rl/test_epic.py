@@ -16,6 +16,7 @@ from prefekf.offline_rl import (
     sample_marginals,
     segment_returns,
     spearman,
+    state_reward,
 )
 
 GAMMA = 0.95
@@ -107,3 +108,12 @@ def test_segment_returns_and_reward_quality_by_hand():
     assert q == pytest.approx({"reward_pearson": 1.0, "segment_return_pearson": 1.0, "segment_return_spearman": 1.0})
     q = reward_quality(-r, r, np.array([0, 2, 4, 6]), 4)
     assert q["segment_return_spearman"] == pytest.approx(-1.0)
+
+
+def test_state_reward_shortcut_equals_the_sampled_canonical_form(data):
+    obs, acts, nxt, S, A = data
+    f = lambda x: np.tanh(x @ _W1).sum(-1)  # noqa: E731
+    general = canonicalize(lambda s, a, s2: f(s), obs, acts, nxt, S, A, gamma=GAMMA)
+    fast = canonicalize(state_reward(f), obs, acts, nxt, S, A, gamma=GAMMA)
+    np.testing.assert_allclose(fast, general, atol=1e-12)
+    np.testing.assert_allclose(fast, GAMMA * (f(nxt) - f(S).mean()), atol=1e-12)  # C(f(s)) = γ (f(s') − E f(S))

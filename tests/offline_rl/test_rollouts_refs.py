@@ -9,6 +9,7 @@ import json
 
 import gymnasium as gym
 import h5py
+import jax
 import numpy as np
 import pytest
 
@@ -16,7 +17,9 @@ from prefekf.datasets import write_d4rl_hdf5
 from prefekf.datasets.mujoco_generated import generate_mujoco
 from prefekf.offline_rl import (
     episode_seeds,
+    epic_to_true_reward,
     evaluate_policy,
+    load_sim_transitions,
     normalized_score,
     obs_from_state,
     reference_scores,
@@ -77,9 +80,15 @@ def _sha(path):
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def test_reference_scores_generated_cached_attrs_and_none(tmp_path, monkeypatch):
+@pytest.fixture(scope="module")
+def tiny_generated(tmp_path_factory):
+    """A tiny halfcheetah-mixed file (1 CEM iteration, 40-step episodes, 120 steps)."""
     opts = dict(search_iters=1, search_pop=2, search_horizon=10, max_episode_steps=40)
-    path = generate_mujoco("halfcheetah-mixed", num_states=120, cache_dir=tmp_path, **opts)
+    return generate_mujoco("halfcheetah-mixed", num_states=120, cache_dir=tmp_path_factory.mktemp("cache"), **opts)
+
+
+def test_reference_scores_generated_cached_attrs_and_none(tiny_generated, tmp_path, monkeypatch):
+    path = tiny_generated
     before = _sha(path)
     refs = reference_scores(path, num_episodes=2, seed=3)
     assert refs is not None and refs.source == str(sidecar_path(path))
@@ -128,3 +137,22 @@ def test_true_reward_and_observation_match_the_simulator(env_id):
     np.testing.assert_allclose(obs_from_state(env_id, np.array(s)), np.array(o), atol=1e-6)
     if env_id != "HalfCheetah-v5":
         assert term, "random actions should make it fall within 60 steps"
+
+
+def test_sim_transitions_and_epic_to_true_reward(tiny_generated, tmp_path):
+    sim = load_sim_transitions(tiny_generated)
+    assert sim.rows.size == 120 - 3  # three 40-step episodes; each last step has no stored successor
+    # the closed-form reward on stored successive states reproduces the stored rewards
+    with h5py.File(tiny_generated) as f:
+        stored = f["rewards"][()][sim.rows]
+    np.testing.assert_allclose(true_reward_fn("HalfCheetah-v5")(sim.states, sim.actions, sim.next_states), stored, atol=1e-5)
+    key = jax.random.key(0)
+    # obs[8] is the x velocity, positively related to the true reward (forward velocity − control
+    # cost); with the same samples, negation maps ρ to −ρ, so D(R, f)² + D(R, −f)² = 1 exactly
+    near = epic_to_true_reward(key, lambda o: o[:, 8], tiny_generated, num_samples=64)
+    far = epic_to_true_reward(key, lambda o: -o[:, 8], tiny_generated, num_samples=64)
+    assert 0.0 < near < far < 1.0
+    assert near**2 + far**2 == pytest.approx(1.0, abs=1e-9)
+    obs = np.zeros((4, 2), np.float32)
+    user = write_d4rl_hdf5(tmp_path / "u.hdf5", obs, np.zeros((4, 1)), np.zeros(4), np.zeros(4), np.ones(4))
+    assert epic_to_true_reward(key, lambda o: o[:, 0], user) is None

@@ -25,13 +25,22 @@ from .epic import (
     sample_marginals,
     segment_returns,
     spearman,
+    state_reward,
 )
 from .iql import IQLConfig, IQLData, IQLInfo, IQLState, Policy
 from .reference_scores import ReferenceScores, compute_reference_returns, env_id_of, reference_scores, sidecar_path
 from .reward_transform import REWARD_CLIP, RewardTransform, apply_reward_transform, fit_reward_transform, transform_rewards
 from .rollouts import EvalResult, episode_seeds, evaluate_policy, normalized_score
-from .transitions import Transitions, TransitionsError, load_transitions, read_file_attrs, transitions_from_arrays
-from .true_rewards import MUJOCO_SPECS, obs_from_state, sim_state, true_reward_fn
+from .transitions import (
+    SimTransitions,
+    Transitions,
+    TransitionsError,
+    load_sim_transitions,
+    load_transitions,
+    read_file_attrs,
+    transitions_from_arrays,
+)
+from .true_rewards import MUJOCO_SPECS, epic_to_true_reward, obs_from_state, sim_state, true_reward_fn
 
 __all__ = [
     "EvalResult",
@@ -44,6 +53,7 @@ __all__ = [
     "REWARD_CLIP",
     "ReferenceScores",
     "RewardTransform",
+    "SimTransitions",
     "Transitions",
     "TransitionsError",
     "apply_reward_transform",
@@ -52,9 +62,11 @@ __all__ = [
     "env_id_of",
     "episode_seeds",
     "epic_distance",
+    "epic_to_true_reward",
     "evaluate_policy",
     "fit_reward_transform",
     "iql",
+    "load_sim_transitions",
     "load_transitions",
     "normalized_score",
     "obs_from_state",
@@ -68,6 +80,7 @@ __all__ = [
     "sidecar_path",
     "sim_state",
     "spearman",
+    "state_reward",
     "transform_rewards",
     "transitions_from_arrays",
     "true_reward_fn",

@@ -49,9 +49,32 @@ __all__ = [
     "sample_marginals",
     "segment_returns",
     "spearman",
+    "state_reward",
 ]
 
 RewardFn = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+
+
+class _StateReward:
+    """A reward of the state alone, ``R(s, a, s') = f(s)``, marked so that
+    :func:`canonicalize` evaluates ``m(x) = f(x)`` directly instead of over ``M`` samples."""
+
+    state_only = True
+
+    def __init__(self, fn: Callable[[np.ndarray], np.ndarray]) -> None:
+        self.fn = fn
+
+    def __call__(self, s: np.ndarray, a: np.ndarray, s2: np.ndarray) -> np.ndarray:
+        return self.fn(s)
+
+
+def state_reward(fn: Callable[[np.ndarray], np.ndarray]) -> RewardFn:
+    """Wrap ``f(s [n, Ds]) → [n]`` (e.g. a learned per-state reward) as ``R(s, a, s') = f(s)``.
+
+    Its canonical form is ``γ (f(s') − mean_k f(S_k))``; :func:`canonicalize` computes it
+    with ``2N + M`` evaluations of ``f`` instead of ``(2N + M) M``.
+    """
+    return _StateReward(fn)
 
 
 def sample_marginals(key: Array, states: np.ndarray, actions: np.ndarray, num_samples: int) -> tuple[np.ndarray, np.ndarray]:
@@ -112,7 +135,10 @@ def canonicalize(
         raise ValueError(f"state_samples and action_samples need the same M > 0 rows, got {S.shape[0]} and {A.shape[0]}")
     N = obs.shape[0]
     pool = np.concatenate([obs, next_obs, S], axis=0)
-    m = _mean_reward_over_samples(reward_fn, pool, A, S, max_rows)
+    if getattr(reward_fn, "state_only", False):
+        m = np.asarray(reward_fn.fn(pool), dtype=np.float64).reshape(-1)  # type: ignore[attr-defined]
+    else:
+        m = _mean_reward_over_samples(reward_fn, pool, A, S, max_rows)
     m_s, m_next, c = m[:N], m[N : 2 * N], m[2 * N :].mean()
     r = np.asarray(reward_fn(obs, actions, next_obs), dtype=np.float64).reshape(N)
     return r + gamma * m_next - m_s - gamma * c

@@ -19,13 +19,17 @@ reward of observations can be evaluated on the same states (:func:`obs_from_stat
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import os
+from typing import Callable, NamedTuple
 
+import jax
 import numpy as np
+from jax import Array
 
-from .epic import RewardFn
+from .epic import RewardFn, epic_distance, sample_marginals, state_reward
+from .transitions import load_sim_transitions, read_file_attrs
 
-__all__ = ["MUJOCO_SPECS", "MujocoRewardSpec", "obs_from_state", "sim_state", "true_reward_fn"]
+__all__ = ["MUJOCO_SPECS", "MujocoRewardSpec", "epic_to_true_reward", "obs_from_state", "sim_state", "true_reward_fn"]
 
 
 class MujocoRewardSpec(NamedTuple):
@@ -96,3 +100,38 @@ def obs_from_state(env_id: str, state: np.ndarray) -> np.ndarray:
     if spec.obs_vel_clip is not None:
         vel = np.clip(vel, -spec.obs_vel_clip, spec.obs_vel_clip)
     return np.concatenate([state[:, 1 : spec.nq], vel], axis=1).astype(np.float32)
+
+
+def epic_to_true_reward(
+    key: Array,
+    learned_reward: Callable[[np.ndarray], np.ndarray],
+    path: str | os.PathLike[str],
+    *,
+    gamma: float = 0.99,
+    num_coverage: int = 10_000,
+    num_samples: int = 256,
+) -> float | None:
+    """EPIC distance between a learned per-observation reward and the true reward of a
+    D4RL-schema file that stores simulator states, or None where the true reward cannot
+    be evaluated (no ``env_id`` with a closed form, no ``infos/qpos`` / ``infos/qvel``).
+
+    Coverage: ``num_coverage`` stored transitions ``(s_t, a_t, s_{t+1})`` drawn without
+    replacement; ``D_S`` / ``D_A``: ``num_samples`` draws from the stored states and
+    actions. ``learned_reward`` maps observations ``[n, obs_dim]`` to ``[n]`` (e.g. the
+    posterior-mean reward); it is applied to :func:`obs_from_state` of each state.
+    """
+    env_id = read_file_attrs(path).get("env_id")
+    if env_id not in MUJOCO_SPECS:
+        return None
+    try:
+        sim = load_sim_transitions(path)
+    except ValueError:
+        return None
+    k_cov, k_marg = jax.random.split(key)
+    n = min(int(num_coverage), sim.rows.size)
+    idx = np.sort(np.asarray(jax.random.choice(k_cov, sim.rows.size, (n,), replace=False)))
+    S, A = sample_marginals(k_marg, sim.states, sim.actions, int(num_samples))
+    learned = state_reward(lambda x: learned_reward(obs_from_state(env_id, x)))
+    return epic_distance(
+        true_reward_fn(env_id), learned, sim.states[idx], sim.actions[idx], sim.next_states[idx], S, A, gamma=gamma
+    )
