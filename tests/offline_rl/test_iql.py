@@ -150,3 +150,25 @@ def test_policy_save_load_roundtrip(tmp_path):
     obs = np.random.default_rng(0).normal(size=(5, 4)).astype(np.float32)
     np.testing.assert_array_equal(np.asarray(iql.act(pol, obs)), np.asarray(iql.act(back, obs)))
     assert np.asarray(iql.act(pol, obs)).shape == (5, 2)
+
+
+def test_train_vmaps_over_seeds_and_reward_sources_without_cross_talk():
+    """The device version batches seeds × reward sources with vmap: swapping two batch
+    members must swap their results exactly (one compiled program, called twice)."""
+    cfg = IQLConfig(hidden=(8,), batch_size=16, num_steps=10)
+    base = _bandit_data(64)
+
+    @jax.jit
+    @jax.vmap
+    def run(k, r):
+        state = iql.init(k, 1, 1, cfg)
+        return iql.train(k, state, base._replace(rewards=r), 10, cfg)
+
+    keys = jax.random.split(jax.random.key(0), 2)
+    rewards = jnp.stack([base.rewards, jnp.zeros_like(base.rewards)])  # GT-like and Zero
+    states, info = run(keys, rewards)
+    swapped, _ = run(keys[::-1], rewards[::-1])
+    assert info.critic_loss.shape == (2, 10)
+    for a, b in zip(jax.tree_util.tree_leaves(states), jax.tree_util.tree_leaves(swapped)):
+        np.testing.assert_allclose(np.asarray(a)[::-1], np.asarray(b), rtol=1e-5, atol=1e-6)
+    assert not np.allclose(np.asarray(states.critic[0][0][0]), np.asarray(states.critic[0][0][1]))
