@@ -50,11 +50,12 @@ def _machine() -> dict:
     }
 
 
-def _setup(task: str, reward: str, seed: int, cfg: iql.IQLConfig):
+def _setup(task: str, reward: str, seed: int, cfg: iql.IQLConfig, floor: bool = True):
     path = generate_builtin(task)
     tr = load_transitions(path)
     if reward == "gt":
-        r = transform_rewards(tr.rewards)[0]
+        # floor=False reproduces the plain z-score (no shift on datasets with terminals)
+        r = transform_rewards(tr.rewards, has_terminals=floor and bool(tr.dones.any()))[0]
     elif reward == "zero":
         r = np.zeros(tr.size, dtype=np.float32)
     else:
@@ -98,7 +99,7 @@ def bench_speed(args: argparse.Namespace) -> list[dict]:
 
 def run_gt_vs_zero_one(task: str, reward: str, seed: int, args: argparse.Namespace) -> dict:
     cfg = iql.IQLConfig(num_steps=args.steps)
-    path, tr, data, state = _setup(task, reward, seed, cfg)
+    path, tr, data, state = _setup(task, reward, seed, cfg, floor=not args.no_floor)
     env_id = env_id_of(path)
     refs = reference_scores(path)
     train = jax.jit(functools.partial(iql.train, num_steps=args.eval_every, config=cfg))
@@ -133,6 +134,7 @@ def run_gt_vs_zero_one(task: str, reward: str, seed: int, args: argparse.Namespa
         "reward": reward,
         "seed": seed,
         "steps": args.steps,
+        "reward_transform": "zscore" if args.no_floor else "zscore+floor-if-terminals",
         "train_s": round(t_train, 1),
         "steps_per_s": round(args.steps / t_train, 1),
         "r_random": refs.r_random if refs else None,
@@ -145,7 +147,7 @@ def bench_gt_vs_zero(args: argparse.Namespace, save) -> list[dict]:
     rows: list[dict] = []
     for task in args.tasks:
         for seed in args.seeds:
-            for reward in ("gt", "zero"):
+            for reward in args.rewards:
                 rows.append(run_gt_vs_zero_one(task, reward, seed, args))
                 save(rows)  # partial results survive an interrupted run
     return rows
@@ -171,6 +173,8 @@ def main() -> None:
     ap.add_argument("--k", type=int, default=2000, help="steps per jitted scan (speed mode)")
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--hidden", nargs="+", type=int, default=[256])
+    ap.add_argument("--no-floor", action="store_true", help="plain z-score for GT even with terminals")
+    ap.add_argument("--rewards", nargs="+", default=["gt", "zero"], choices=["gt", "zero"])
     ap.add_argument("--quick", action="store_true", help="tiny sizes, to check the script")
     args = ap.parse_args()
     if args.quick:

@@ -132,7 +132,7 @@ def test_iql_near_optimal_on_point_mass_and_zero_reward_is_not():
     r_stay = _point_mass_return(lambda o: np.zeros_like(o))
     cfg = IQLConfig(hidden=(64, 64), discount=0.9, num_steps=2000, learning_rate=1e-3)
     scores = {}
-    for name, rewards in (("gt", transform_rewards(tr.rewards)[0]), ("zero", np.zeros(tr.size))):
+    for name, rewards in (("gt", transform_rewards(tr.rewards, has_terminals=False)[0]), ("zero", np.zeros(tr.size))):
         data, mu, sd = iql.data_from_transitions(tr, rewards)
         state = iql.init(jax.random.key(0), 1, 1, cfg, obs_mean=mu, obs_std=sd)
         state, _ = _train(jax.random.key(1), state, data, 2000, cfg)

@@ -5,7 +5,7 @@ correlations).
 Typical use (the caller jits once)::
 
     tr = load_transitions(path)
-    rewards, _ = transform_rewards(tr.rewards)           # GT; or learned / zeros
+    rewards, _ = transform_rewards(tr.rewards, has_terminals=bool(tr.dones.any()))  # GT, learned or zeros
     data, mu, sd = iql.data_from_transitions(tr, rewards)
     cfg = iql.IQLConfig(num_steps=200_000)
     state = iql.init(key, tr.obs_dim, tr.act_dim, cfg, obs_mean=mu, obs_std=sd)
