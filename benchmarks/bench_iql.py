@@ -15,6 +15,7 @@ and writes benchmarks/results/iql-<mode>-<date>.json.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import os
@@ -51,11 +52,14 @@ def _machine() -> dict:
 
 
 def _setup(task: str, reward: str, seed: int, cfg: iql.IQLConfig, floor: bool = True):
+    """Data and a fresh state; GT gets the z-score and, with ``floor``, its floor as the
+    absorbing-state reward after terminals (``floor=False``: the usual terminal target r)."""
     path = generate_builtin(task)
     tr = load_transitions(path)
     if reward == "gt":
-        # floor=False reproduces the plain z-score (no shift on datasets with terminals)
-        r = transform_rewards(tr.rewards, has_terminals=floor and bool(tr.dones.any()))[0]
+        r, t = transform_rewards(tr.rewards)
+        if floor:
+            cfg = dataclasses.replace(cfg, terminal_reward=t.floor)
     elif reward == "zero":
         r = np.zeros(tr.size, dtype=np.float32)
     else:
@@ -63,7 +67,7 @@ def _setup(task: str, reward: str, seed: int, cfg: iql.IQLConfig, floor: bool = 
     data, mu, sd = iql.data_from_transitions(tr, r)
     init = jax.jit(iql.init, static_argnums=(1, 2, 3))
     state = init(jax.random.key(seed), tr.obs_dim, tr.act_dim, cfg, obs_mean=mu, obs_std=sd)
-    return path, tr, data, state
+    return path, tr, data, state, cfg
 
 
 def bench_speed(args: argparse.Namespace) -> list[dict]:
@@ -72,7 +76,7 @@ def bench_speed(args: argparse.Namespace) -> list[dict]:
     for task in args.tasks:
         for hidden in args.hidden:
             cfg = iql.IQLConfig(num_steps=1_000_000, hidden=(hidden, hidden))
-            _, tr, data, state = _setup(task, "gt", 0, cfg)
+            _, tr, data, state, cfg = _setup(task, "gt", 0, cfg)
             t0 = time.perf_counter()
             compiled = train.lower(jax.random.key(0), state, data, num_steps=args.k, config=cfg).compile()
             compile_s = time.perf_counter() - t0
@@ -99,7 +103,7 @@ def bench_speed(args: argparse.Namespace) -> list[dict]:
 
 def run_gt_vs_zero_one(task: str, reward: str, seed: int, args: argparse.Namespace) -> dict:
     cfg = iql.IQLConfig(num_steps=args.steps)
-    path, tr, data, state = _setup(task, reward, seed, cfg, floor=not args.no_floor)
+    path, tr, data, state, cfg = _setup(task, reward, seed, cfg, floor=not args.no_floor)
     env_id = env_id_of(path)
     refs = reference_scores(path)
     train = jax.jit(functools.partial(iql.train, num_steps=args.eval_every, config=cfg))
@@ -134,7 +138,8 @@ def run_gt_vs_zero_one(task: str, reward: str, seed: int, args: argparse.Namespa
         "reward": reward,
         "seed": seed,
         "steps": args.steps,
-        "reward_transform": "zscore" if args.no_floor else "zscore+floor-if-terminals",
+        "reward_transform": "zscore+clip10",
+        "terminal_reward": cfg.terminal_reward,
         "train_s": round(t_train, 1),
         "steps_per_s": round(args.steps / t_train, 1),
         "r_random": refs.r_random if refs else None,
@@ -173,7 +178,7 @@ def main() -> None:
     ap.add_argument("--k", type=int, default=2000, help="steps per jitted scan (speed mode)")
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--hidden", nargs="+", type=int, default=[256])
-    ap.add_argument("--no-floor", action="store_true", help="plain z-score for GT even with terminals")
+    ap.add_argument("--no-floor", action="store_true", help="GT terminals bootstrap from 0 (usual) instead of the floor")
     ap.add_argument("--rewards", nargs="+", default=["gt", "zero"], choices=["gt", "zero"])
     ap.add_argument("--quick", action="store_true", help="tiny sizes, to check the script")
     args = ap.parse_args()

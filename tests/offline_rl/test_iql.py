@@ -40,6 +40,13 @@ def test_soft_update_hand_computed():
     assert float(out["b"][0]) == pytest.approx(1.0)
 
 
+def test_td_target_hand_computed_with_absorbing_state():
+    r, d, v_next = jnp.array([1.0, 2.0]), jnp.array([0.0, 1.0]), jnp.array([10.0, 10.0])
+    np.testing.assert_allclose(np.asarray(iql._td_target(r, d, v_next, 0.9, 0.0)), [10.0, 2.0])
+    # absorbing reward −1 forever after the terminal: 2 + 0.9 · (−1 / 0.1)
+    np.testing.assert_allclose(np.asarray(iql._td_target(r, d, v_next, 0.9, -1.0)), [10.0, -7.0], rtol=1e-6)
+
+
 def test_gaussian_log_prob_matches_scipy():
     mean, log_std, x = np.array([[0.2, -0.5]]), np.array([-1.0, 0.3]), np.array([[0.1, 0.4]])
     ref = stats.norm.logpdf(x, mean, np.exp(log_std)).sum()
@@ -132,7 +139,7 @@ def test_iql_near_optimal_on_point_mass_and_zero_reward_is_not():
     r_stay = _point_mass_return(lambda o: np.zeros_like(o))
     cfg = IQLConfig(hidden=(64, 64), discount=0.9, num_steps=2000, learning_rate=1e-3)
     scores = {}
-    for name, rewards in (("gt", transform_rewards(tr.rewards, has_terminals=False)[0]), ("zero", np.zeros(tr.size))):
+    for name, rewards in (("gt", transform_rewards(tr.rewards)[0]), ("zero", np.zeros(tr.size))):
         data, mu, sd = iql.data_from_transitions(tr, rewards)
         state = iql.init(jax.random.key(0), 1, 1, cfg, obs_mean=mu, obs_std=sd)
         state, _ = _train(jax.random.key(1), state, data, 2000, cfg)

@@ -67,47 +67,38 @@ def test_missing_actions_names_file_and_field(tmp_path):
 
 
 def test_zscore_hand_computed_and_clipped():
-    z, t = transform_rewards(np.array([1.0, 2.0, 3.0, 4.0]), has_terminals=False)
+    z, t = transform_rewards(np.array([1.0, 2.0, 3.0, 4.0]))
     assert (t.mean, t.std) == pytest.approx((2.5, np.sqrt(1.25)))
     np.testing.assert_allclose(z, np.array([-1.5, -0.5, 0.5, 1.5]) / np.sqrt(1.25), rtol=1e-6)
     r = np.zeros(200)
     r[0] = 1000.0  # z of a single outlier among n is sqrt(n - 1) = 14.1
-    z, _ = transform_rewards(r, has_terminals=False)
+    z, _ = transform_rewards(r)
     assert z[0] == pytest.approx(10.0) and z.dtype == np.float32
     assert z[1] == pytest.approx(-1000.0 / 200 / (np.std(r)), rel=1e-5)
 
 
 def test_transform_is_a_canonical_form_of_positive_affine_rewards():
     r = np.random.default_rng(0).normal(size=500)
-    for term in (False, True):
-        np.testing.assert_allclose(
-            transform_rewards(3.7 * r - 12.0, has_terminals=term)[0], transform_rewards(r, has_terminals=term)[0], atol=1e-5
-        )
-    np.testing.assert_allclose(transform_rewards(-r, has_terminals=False)[0], -transform_rewards(r, has_terminals=False)[0], atol=1e-6)
+    np.testing.assert_allclose(transform_rewards(3.7 * r - 12.0)[0], transform_rewards(r)[0], atol=1e-5)
+    np.testing.assert_allclose(transform_rewards(-r)[0], -transform_rewards(r)[0], atol=1e-6)
     # fitted on one set, applied to another (e.g. dataset statistics for new states)
-    t = fit_reward_transform(r, has_terminals=False)
+    t = fit_reward_transform(r)
     np.testing.assert_allclose(apply_reward_transform(t, np.array([t.mean])), [0.0], atol=1e-7)
 
 
 def test_zero_and_constant_rewards_stay_zero():
-    for term in (False, True):
-        assert not np.any(transform_rewards(np.zeros(10), has_terminals=term)[0])
-        z, t = transform_rewards(np.full(10, 5.0), has_terminals=term)
-        assert not np.any(z) and t.std == 0.0
+    assert not np.any(transform_rewards(np.zeros(10))[0])
+    z, t = transform_rewards(np.full(10, 5.0))
+    assert not np.any(z) and t.std == 0.0
     with pytest.raises(ValueError, match="non-finite"):
-        transform_rewards(np.array([0.0, np.nan]), has_terminals=False)
+        transform_rewards(np.array([0.0, np.nan]))
 
 
-def test_floor_with_terminals_hand_computed():
-    """With terminals the z-scores are shifted so the smallest is 0 (after the clip)."""
-    z, t = transform_rewards(np.array([1.0, 2.0, 3.0, 4.0]), has_terminals=True)
-    np.testing.assert_allclose(z, np.array([0.0, 1.0, 2.0, 3.0]) / np.sqrt(1.25), rtol=1e-6)
-    assert t.offset == pytest.approx(1.5 / np.sqrt(1.25))
+def test_floor_hand_computed():
+    """The floor (absorbing-state reward after terminals) is the smallest transformed reward."""
+    _, t = transform_rewards(np.array([1.0, 2.0, 3.0, 4.0]))
+    assert t.floor == pytest.approx(-1.5 / np.sqrt(1.25))
     r = np.zeros(200)
-    r[0] = -1000.0  # clipped at −10 first, so the shift is at most 10
-    z, t = transform_rewards(r, has_terminals=True)
-    assert z.min() == 0.0 and t.offset == pytest.approx(10.0)
-    assert z[1] == pytest.approx(10.0 + 5.0 / np.std(r), rel=1e-5)
-    # idempotent when nothing is clipped
-    z1, _ = transform_rewards(np.arange(5.0), has_terminals=True)
-    np.testing.assert_allclose(transform_rewards(z1, has_terminals=True)[0], z1, atol=1e-6)
+    r[0] = -1000.0  # clipped at −10 first
+    assert transform_rewards(r)[1].floor == pytest.approx(-10.0)
+    assert transform_rewards(np.zeros(5))[1].floor == 0.0

@@ -5,9 +5,9 @@ correlations).
 Typical use (the caller jits once)::
 
     tr = load_transitions(path)
-    rewards, _ = transform_rewards(tr.rewards, has_terminals=bool(tr.dones.any()))  # GT, learned or zeros
+    rewards, t = transform_rewards(tr.rewards)            # GT; or learned / zeros
     data, mu, sd = iql.data_from_transitions(tr, rewards)
-    cfg = iql.IQLConfig(num_steps=200_000)
+    cfg = iql.IQLConfig(num_steps=200_000, terminal_reward=t.floor)
     state = iql.init(key, tr.obs_dim, tr.act_dim, cfg, obs_mean=mu, obs_std=sd)
     run = jax.jit(iql.train, static_argnames=("num_steps", "config"))
     state, info = run(key, state, data, 50_000, cfg)

@@ -10,6 +10,11 @@ state-independent ``log σ`` (the original IQL actor). One step (the original or
 3. ``Q``: regression onto ``r + γ (1 − done) V(s')`` (eq. 6), both critics;
 4. targets: ``Q̄ ← τ Q + (1 − τ) Q̄``.
 
+A terminal transition bootstraps from an absorbing state of per-step reward
+:attr:`IQLConfig.terminal_reward` (default 0, the usual convention); see
+:mod:`.reward_transform` for why the offline-RL pipeline sets it to the transformed
+rewards' floor on datasets with terminals.
+
 Library functions are pure and never jitted here; the caller jits ``train`` once (with
 ``num_steps`` and ``config`` static) and calls it for each evaluation interval.
 
@@ -78,6 +83,9 @@ class IQLConfig:
         lr_decay: ``"all" | "actor" | "none"`` -- which optimisers decay (module docstring).
         adam_eps: Adam ε (1e-5, Unifloral).
         log_std_min, log_std_max: clip of the policy's log σ (original IQL: −5, 2).
+        terminal_reward: per-step reward ``ρ`` of the absorbing state after a terminal,
+            so a terminal step's target is ``r + γ ρ / (1 − γ)`` (0: the usual ``r``).
+            Use the reward transform's ``floor`` (:mod:`.reward_transform`).
     """
 
     learning_rate: float = 3e-4
@@ -93,6 +101,7 @@ class IQLConfig:
     adam_eps: float = 1e-5
     log_std_min: float = -5.0
     log_std_max: float = 2.0
+    terminal_reward: float = 0.0
 
     def __post_init__(self) -> None:
         if self.lr_decay not in _LR_DECAYS:
@@ -188,6 +197,20 @@ def _soft_update(target: Any, online: Any, tau: float) -> Any:
     return jax.tree_util.tree_map(lambda t, o: tau * o + (1.0 - tau) * t, target, online)
 
 
+def _td_target(rewards: Array, dones: Array, v_next: Array, discount: float, terminal_reward: float) -> Array:
+    """Critic target (eq. 6) with an absorbing state after terminals, all ``[B]``::
+
+        y = r + γ [(1 − d) V(s') + d ρ / (1 − γ)],
+
+    ``ρ`` the absorbing state's per-step reward (``ρ = 0``: the usual ``y = r`` at a
+    terminal). Equivalent to adding ``−ρ`` to every reward with ``ρ = 0`` — the shift
+    that makes a constant offset harmless with terminations — while the targets stay
+    centred where the rewards are.
+    """
+    absorbing = terminal_reward / (1.0 - discount)
+    return rewards + discount * ((1.0 - dones) * v_next + dones * absorbing)
+
+
 def _gaussian_log_prob(mean: Array, log_std: Array, x: Array) -> Array:
     """``log N(x; mean, diag σ²)`` summed over the last axis: ``[B, A] → [B]``."""
     z = (x - mean) * jnp.exp(-log_std)
@@ -255,6 +278,8 @@ def init(
 
     ``obs_mean`` / ``obs_std`` ``[obs_dim]`` are the dataset's observation statistics
     (default 0 / 1: no normalisation); :func:`data_from_transitions` returns them.
+    Pure JAX, so it can be jitted (``static_argnums=(1, 2, 3)``; eagerly it dispatches
+    ~100 small ops, ~2 s on a busy 2-core CPU) or vmapped over keys.
     """
     h = tuple(config.hidden)
     sizes = {"actor": (obs_dim, *h, act_dim), "critic": (obs_dim + act_dim, *h, 1), "value": (obs_dim, *h, 1)}
@@ -317,7 +342,7 @@ def update(key: Array, state: IQLState, batch: IQLData, config: IQLConfig) -> tu
     a_upd, actor_opt = tx_actor.update(a_grad, state.actor_opt, state.actor)
     actor = optax.apply_updates(state.actor, a_upd)
 
-    y = batch.rewards + config.discount * (1.0 - batch.dones) * _mlp(value, x_next)[..., 0]
+    y = _td_target(batch.rewards, batch.dones, _mlp(value, x_next)[..., 0], config.discount, config.terminal_reward)
 
     def critic_loss(critic: Any) -> tuple[Array, Array]:
         q = _twin_q(critic, x, batch.actions)  # [2, B]
