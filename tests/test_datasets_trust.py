@@ -271,7 +271,7 @@ def _minari_dir(root: Path, episodes: list[dict[str, np.ndarray]], meta: object 
     return root
 
 
-def _episode(T: int = 3, D: int = 2, rewards: bool = True) -> dict[str, np.ndarray]:
+def run_episode(T: int = 3, D: int = 2, rewards: bool = True) -> dict[str, np.ndarray]:
     ep = {
         "observations": np.arange((T + 1) * D, dtype=np.float32).reshape(T + 1, D),
         "actions": np.zeros((T, 1)),
@@ -285,7 +285,7 @@ def _episode(T: int = 3, D: int = 2, rewards: bool = True) -> dict[str, np.ndarr
 
 @pytest.mark.parametrize("meta", [[], "text", 3, None])
 def test_minari_metadata_not_an_object(tmp_path: Path, meta: object) -> None:
-    root = _minari_dir(tmp_path / "m", [_episode()], meta={"_": 0})
+    root = _minari_dir(tmp_path / "m", [run_episode()], meta={"_": 0})
     (root / "data" / "metadata.json").write_text(json.dumps(meta))
     kind = {list: "list", str: "str", int: "int", type(None): "NoneType"}[type(meta)]
     with pytest.raises(DatasetError, match=rf"m/data/metadata\.json: expected a JSON object .*got a JSON {kind}") as e:
@@ -295,17 +295,17 @@ def test_minari_metadata_not_an_object(tmp_path: Path, meta: object) -> None:
 
 def test_minari_field_errors_name_episode_and_field(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(minari_dataset, "_episodes_via_minari", _no_minari)
-    bad = _episode()
+    bad = run_episode()
     bad["rewards"] = np.array([b"a", b"b", b"c"])
     with pytest.raises(DatasetError, match=r"main_data\.hdf5: episode 0: field 'rewards' has non-numeric dtype") as e:
         load_minari(_minari_dir(tmp_path / "a", [bad]))
     _one_line(e)
-    flat = _episode()
+    flat = run_episode()
     flat["observations"] = np.zeros((4, 0), dtype=np.float32)
     with pytest.raises(DatasetError, match=r"episode 0: field 'observations' has shape \(4, 0\): no state features"):
         load_minari(_minari_dir(tmp_path / "b", [flat]))
     with pytest.raises(DatasetError, match=r"episode 1: field 'rewards' is present in some episodes but not in others"):
-        load_minari(_minari_dir(tmp_path / "c", [_episode(), _episode(rewards=False)]), require_rewards=False)
+        load_minari(_minari_dir(tmp_path / "c", [run_episode(), run_episode(rewards=False)]), require_rewards=False)
 
 
 def _no_minari(*_a, **_k):
@@ -384,7 +384,7 @@ def test_d4rl_without_rewards_only_when_asked(tmp_path: Path) -> None:
 
 def test_minari_without_rewards_only_when_asked(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(minari_dataset, "_episodes_via_minari", _no_minari)
-    root = _minari_dir(tmp_path / "own", [_episode(3, rewards=False), _episode(5, rewards=False)])
+    root = _minari_dir(tmp_path / "own", [run_episode(3, rewards=False), run_episode(5, rewards=False)])
     with pytest.raises(DatasetError, match=r"episode 'episode_0' is missing field 'rewards' \(.*require_rewards=False\)"):
         load_dataset(root)
     ds = load_dataset(root, require_rewards=False)
@@ -451,7 +451,7 @@ def test_require_reports_a_broken_dependency(tmp_path: Path, monkeypatch: pytest
 def test_data_layer_imports_no_optional_package(tmp_path: Path) -> None:
     """With Ray, BlackJAX, Minari, PyYAML and JAX made unimportable, the data layer still
     imports and reads a Minari folder through its h5py fallback."""
-    root = _minari_dir(tmp_path / "m", [_episode(4)])
+    root = _minari_dir(tmp_path / "m", [run_episode(4)])
     script = textwrap.dedent(
         """
         import importlib.abc, sys

@@ -27,13 +27,13 @@ from prefekf.offline_rl import (
     sim_state,
     true_reward_fn,
 )
-from prefekf.offline_rl.rollouts import _mujoco_warnings_to_log
+from prefekf.offline_rl.rollouts import mujoco_warnings_to_log
 
 refmod = importlib.import_module("prefekf.offline_rl.reference_scores")  # the package re-exports a function of that name
 
 
 def _make(env_id, steps):
-    with _mujoco_warnings_to_log():  # no MUJOCO_LOG.TXT in the working folder
+    with mujoco_warnings_to_log():  # no MUJOCO_LOG.TXT in the working folder
         return gym.make(env_id, max_episode_steps=steps, disable_env_checker=True)
 
 

@@ -58,7 +58,7 @@ import numpy as np
 
 from .d4rl_hdf5 import split_episodes
 
-__all__ = ["RECIPE_VERSION", "GenRecipe", "generate_arrays", "recipe_identity"]
+__all__ = ["RECIPE_VERSION", "GenRecipe", "GaitController", "generate_arrays", "make_env", "mujoco_warnings_to_log", "recipe_identity", "run_episode"]
 
 log = logging.getLogger(__name__)
 
@@ -82,7 +82,7 @@ class GenRecipe:
 # --------------------------------------------------------------------------- controller
 
 
-class _Controller:
+class GaitController:
     """The PD + sinusoid gait controller of the module docstring, for one ``theta``."""
 
     def __init__(self, theta: np.ndarray, nj: int, dt: float) -> None:
@@ -111,7 +111,7 @@ def _num_params(nj: int) -> int:
 
 
 @contextlib.contextmanager
-def _mujoco_warnings_to_log() -> Iterator[None]:
+def mujoco_warnings_to_log() -> Iterator[None]:
     """Route MuJoCo's warnings (e.g. HalfCheetah's deprecated 'settotalmass', or
     simulation-instability warnings) to logging instead of stderr / MUJOCO_LOG.TXT."""
     import mujoco
@@ -124,13 +124,13 @@ def _mujoco_warnings_to_log() -> Iterator[None]:
         mujoco.set_mju_user_warning(prev)
 
 
-def _make_env(env_id: str, max_episode_steps: int) -> Any:
+def make_env(env_id: str, max_episode_steps: int) -> Any:
     import gymnasium as gym
 
     return gym.make(env_id, max_episode_steps=max_episode_steps, disable_env_checker=True)
 
 
-def _episode(
+def run_episode(
     env: Any,
     policy: Callable[[np.ndarray, int], np.ndarray] | None,
     eps: float,
@@ -193,7 +193,7 @@ def _cem_search(
 
     def evaluate(theta: np.ndarray) -> float:
         s = int(rng.integers(0, 2**31 - 1))
-        return _episode(env, _Controller(theta, nj, dt), 0.0, s, None, recipe.search_horizon, record=False)[0]
+        return run_episode(env, GaitController(theta, nj, dt), 0.0, s, None, recipe.search_horizon, record=False)[0]
 
     for _ in range(recipe.search_iters):
         iterates.append(mu.copy())
@@ -218,7 +218,7 @@ def recipe_identity(name: str, seed: int, num_states: int, recipe: "GenRecipe") 
 
 def generate_arrays(name: str, seed: int, num_states: int, recipe: GenRecipe) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Run the whole recipe; returns the D4RL arrays and the metadata dict."""
-    with _mujoco_warnings_to_log():
+    with mujoco_warnings_to_log():
         return _generate_arrays_impl(name, seed, num_states, recipe)
 
 
@@ -226,7 +226,7 @@ def _generate_arrays_impl(
     name: str, seed: int, num_states: int, recipe: GenRecipe
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     t0 = time.perf_counter()
-    env = _make_env(recipe.env_id, recipe.max_episode_steps)
+    env = make_env(recipe.env_id, recipe.max_episode_steps)
     try:
         nj = env.action_space.shape[0]
         dt = float(env.unwrapped.dt)
@@ -234,7 +234,7 @@ def _generate_arrays_impl(
         rng_search, rng = np.random.default_rng(ss_search), np.random.default_rng(ss_data)
         iterates, best, search_scores, mean_scores = _cem_search(env, recipe, rng_search)
         t_search = time.perf_counter() - t0
-        pi_best = _Controller(best, nj, dt)
+        pi_best = GaitController(best, nj, dt)
         K = len(iterates)
 
         chunks: list[dict[str, np.ndarray]] = []
@@ -250,14 +250,14 @@ def _generate_arrays_impl(
                     policy, pid, eps = None, -1, 1.0
                 elif group == "iterate":
                     k = counters["iterate"] % K
-                    policy, pid, eps = _Controller(iterates[k], nj, dt), k, float(rng.uniform(0.0, 0.2))
+                    policy, pid, eps = GaitController(iterates[k], nj, dt), k, float(rng.uniform(0.0, 0.2))
                 else:
                     k = counters["mixture"]
                     policy, pid, eps = pi_best, K, float((k * _GOLDEN) % 1.0)
                 if group in counters:
                     counters[group] += 1
                 reset_seed = int(rng.integers(0, 2**31 - 1))
-                _, ep = _episode(env, policy, eps, reset_seed, rng, recipe.max_episode_steps, record=True)
+                _, ep = run_episode(env, policy, eps, reset_seed, rng, recipe.max_episode_steps, record=True)
                 assert ep is not None
                 n = int(ep["rew"].shape[0])
                 if total + n > num_states:  # cut the last episode to hit num_states exactly

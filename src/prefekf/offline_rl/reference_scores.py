@@ -27,7 +27,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from ..datasets.mujoco_generated import GENERATED_TASKS, _Controller, _episode, _make_env, _mujoco_warnings_to_log
+from ..datasets.mujoco_generated import GENERATED_TASKS
+from ..datasets.mujoco_recipe import GaitController, make_env, mujoco_warnings_to_log, run_episode
 from .rollouts import episode_seeds
 from .transitions import read_file_attrs
 
@@ -86,19 +87,19 @@ def compute_reference_returns(
     Returns:
         ``{"random_returns": [E floats], "best_returns": [E floats]}``.
     """
-    with _mujoco_warnings_to_log():
-        env = _make_env(env_id, int(max_episode_steps))
+    with mujoco_warnings_to_log():
+        env = make_env(env_id, int(max_episode_steps))
     try:
         nj = env.action_space.shape[0]
         theta = np.asarray(best_params, dtype=np.float64)
         if theta.shape != (5 * nj + 4,):
             raise ValueError(f"best_params has {theta.size} entries, {env_id} needs {5 * nj + 4}")
-        pi_best = _Controller(theta, nj, float(env.unwrapped.dt))
+        pi_best = GaitController(theta, nj, float(env.unwrapped.dt))
         rng = np.random.default_rng(int(seed))
         seeds = episode_seeds(seed, num_episodes)
-        with _mujoco_warnings_to_log():
-            rand = [_episode(env, None, 1.0, int(s), rng, int(max_episode_steps), record=False)[0] for s in seeds]
-            best = [_episode(env, pi_best, 0.0, int(s), None, int(max_episode_steps), record=False)[0] for s in seeds]
+        with mujoco_warnings_to_log():
+            rand = [run_episode(env, None, 1.0, int(s), rng, int(max_episode_steps), record=False)[0] for s in seeds]
+            best = [run_episode(env, pi_best, 0.0, int(s), None, int(max_episode_steps), record=False)[0] for s in seeds]
     finally:
         env.close()
     return {"random_returns": [float(x) for x in rand], "best_returns": [float(x) for x in best]}

@@ -38,7 +38,7 @@ def episode_seeds(seed: int, num_episodes: int) -> np.ndarray:
 
 
 @contextlib.contextmanager
-def _mujoco_warnings_to_log() -> Iterator[None]:
+def mujoco_warnings_to_log() -> Iterator[None]:
     """Route MuJoCo's warnings to logging instead of stderr / MUJOCO_LOG.TXT."""
     try:
         import mujoco
@@ -78,7 +78,7 @@ def evaluate_policy(
 
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
-    with _mujoco_warnings_to_log():
+    with mujoco_warnings_to_log():
         try:
             envs = [gym.make(env_id, max_episode_steps=int(max_episode_steps), disable_env_checker=True) for _ in range(num_episodes)]
         except gym.error.Error as exc:
@@ -86,7 +86,7 @@ def evaluate_policy(
     returns = np.zeros(num_episodes, dtype=np.float64)
     lengths = np.zeros(num_episodes, dtype=np.int64)
     try:
-        with _mujoco_warnings_to_log():
+        with mujoco_warnings_to_log():
             low, high = envs[0].action_space.low, envs[0].action_space.high
             obs = np.stack([env.reset(seed=int(s))[0] for env, s in zip(envs, episode_seeds(seed, num_episodes))])
             obs = obs.astype(np.float32)
