@@ -149,8 +149,8 @@ def part_kernel(args, task_bits) -> dict:
     s = idx.states.shape[0]
     sizes = model.layer_sizes
     flops = 2 * sum(i * o for i, o in zip(sizes[:-1], sizes[1:])) * s * m
-    thetas = jax.vmap(model.init)(jax.random.split(jax.random.PRNGKey(0), m))
-    thetas = thetas + 0.05 * jax.random.normal(jax.random.PRNGKey(1), thetas.shape)  # nonzero biases
+    thetas = jax.vmap(model.init)(jax.random.split(jax.random.key(0), m))
+    thetas = thetas + 0.05 * jax.random.normal(jax.random.key(1), thetas.shape)  # nonzero biases
 
     def padded(chunk):
         c, n = kernels.plan_blocks(s, chunk)
@@ -274,8 +274,8 @@ def part_pass(args, task_bits) -> dict:
     m = args.num_samples
     beta = resolve_beta(cfg, task.max_len)
     n_pool = task.pool.size
-    state = jax.jit(lambda k, w: method.init(k, w, 0))(jax.random.PRNGKey(0), task.warmup_pairs())
-    thetas = jax.jit(lambda k, st: method.sample(k, st, m), static_argnums=())(jax.random.PRNGKey(1), state)
+    state = jax.jit(lambda k, w: method.init(k, w, 0))(jax.random.key(0), task.warmup_pairs())
+    thetas = jax.jit(lambda k, st: method.sample(k, st, m), static_argnums=())(jax.random.key(1), state)
     fns = {"before (vmap groups, f32)": _old_pair_prob_fn(model, idx, beta, cfg.model_chunk, cfg.state_chunk)}
     for prec in ("float32", "bfloat16"):
         fns[f"kernels rows {prec}"] = make_pair_prob_fn(model, idx, beta=beta, model_chunk=cfg.model_chunk,
@@ -308,12 +308,12 @@ def _beliefs_random(task_bits, budget: int, seed: int):
     import numpy as np
 
     _, task, _, method, _ = task_bits
-    state = jax.jit(lambda k, w: method.init(k, w, 0))(jax.random.PRNGKey(seed), task.warmup_pairs())
+    state = jax.jit(lambda k, w: method.init(k, w, 0))(jax.random.key(seed), task.warmup_pairs())
     update = jax.jit(method.update)
     order = np.random.default_rng(seed).choice(task.pool.size, budget, replace=False)
     out = [(np.asarray(state.mean), np.asarray(state.cov))]
     for i in order:
-        state, _ = update(jax.random.PRNGKey(0), state, task.pool_pair(int(i)))
+        state, _ = update(jax.random.key(0), state, task.pool_pair(int(i)))
         out.append((np.asarray(state.mean), np.asarray(state.cov)))
     return out
 
@@ -347,12 +347,12 @@ def part_bf16(args, task_bits) -> dict:
         return jax.jit(g)
 
     scorers = {p: score(f) for p, f in fns.items()}
-    state = jax.jit(lambda k, w: method.init(k, w, 0))(jax.random.PRNGKey(cfg.seed), task.warmup_pairs())
+    state = jax.jit(lambda k, w: method.init(k, w, 0))(jax.random.key(cfg.seed), task.warmup_pairs())
     update = jax.jit(method.update)
     asked = jnp.zeros((n_pool,), bool)
     beliefs = [(np.asarray(state.mean), np.asarray(state.cov))]
     rec = []
-    keys = jax.random.split(jax.random.PRNGKey(123), budget + 1)
+    keys = jax.random.split(jax.random.key(123), budget + 1)
     for t in range(budget + 1):
         i32, ig32, p32 = scorers["float32"](keys[t], state, asked)
         i16, _, p16 = scorers["bfloat16"](keys[t], state, asked)
@@ -400,7 +400,7 @@ def _ess_table(beliefs, m: int, lags=(1, 2, 5, 10), thresholds=(0.5, 0.3), rolli
     covs = jnp.asarray(np.stack([b[1] for b in beliefs]))
     draw = jax.jit(am.draw, static_argnums=3)
     ess_of = jax.jit(lambda d, mu, cov: am.effective_sample_size(am.importance_weights(d, mu, cov)))
-    keys = jax.random.split(jax.random.PRNGKey(7), steps)
+    keys = jax.random.split(jax.random.key(7), steps)
     draws = [draw(keys[s], means[s], covs[s], m) for s in range(steps)]
     lag_rows = {}
     for k in lags:

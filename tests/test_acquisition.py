@@ -47,7 +47,7 @@ def test_infogain_converges_to_exact_mutual_information():
     pbar = integrate.quad(lambda t: dens(t) * sig(t), -30, 30)[0]
     hb = lambda q: -(q * np.log2(q) + (1 - q) * np.log2(1 - q))
     exact = hb(pbar) - integrate.quad(lambda t: dens(t) * hb(sig(t)), -30, 30)[0]
-    theta = m + s * jax.random.normal(jax.random.PRNGKey(0), (200_000,))
+    theta = m + s * jax.random.normal(jax.random.key(0), (200_000,))
     est = float(infogain(None, jax.nn.sigmoid(theta)[None, :])[0])
     assert abs(est - exact) < 3e-3
     small = float(infogain(None, jax.nn.sigmoid(theta[:20])[None, :])[0])
@@ -70,7 +70,7 @@ def test_select_never_reasks_and_random_is_without_replacement():
     # random querying over a pool of 50: 50 draws hit every query exactly once
     asked = jnp.zeros(50, bool)
     seen = []
-    for k in jax.random.split(jax.random.PRNGKey(0), 50):
+    for k in jax.random.split(jax.random.key(0), 50):
         i, _ = select(ACQUISITIONS["random"](k, jnp.zeros((50, 1))), asked)
         seen.append(int(i))
         asked = asked.at[int(i)].set(True)
@@ -85,7 +85,7 @@ def test_power_selection_draws_in_proportion_to_score_power(power):
     scores = jnp.array([1.0, 2.0, 3.0, 0.0, jnp.nan, 4.0])
     asked = jnp.array([False, False, False, False, False, True])
     n = 20_000
-    idx, sc = jax.vmap(lambda k: select_power(k, scores, asked, power))(jax.random.split(jax.random.PRNGKey(1), n))
+    idx, sc = jax.vmap(lambda k: select_power(k, scores, asked, power))(jax.random.split(jax.random.key(1), n))
     idx = np.asarray(idx)
     counts = np.bincount(idx, minlength=6) / n
     want = np.array([1.0, 2.0, 3.0]) ** power
@@ -96,7 +96,7 @@ def test_power_selection_draws_in_proportion_to_score_power(power):
 
 
 def test_power_selection_edge_cases():
-    key = jax.random.PRNGKey(0)
+    key = jax.random.key(0)
     # no positive score left: uniform over the unasked
     scores, asked = jnp.zeros(4), jnp.array([True, False, False, True])
     idx = np.asarray(jax.vmap(lambda k: select_power(k, scores, asked)[0])(jax.random.split(key, 4000)))

@@ -66,7 +66,7 @@ def test_draw_matches_sample_mvn_and_its_density():
     rng = np.random.default_rng(1)
     d = 5
     mean, cov = jnp.asarray(rng.standard_normal(d), jnp.float32), jnp.asarray(_spd(rng, d))
-    key = jax.random.PRNGKey(3)
+    key = jax.random.key(3)
     dr = draw(key, mean, cov, 9)
     np.testing.assert_allclose(np.asarray(dr.z), np.asarray(sample_mvn(key, mean, cov, 9)), rtol=1e-6, atol=1e-6)
     ref = stats.multivariate_normal(np.asarray(mean), np.asarray(cov) + 1e-6 * np.eye(d)).logpdf(np.asarray(dr.z))
@@ -77,7 +77,7 @@ def test_equal_beliefs_give_uniform_weights():
     rng = np.random.default_rng(2)
     d, m = 200, 100
     mean, cov = jnp.asarray(0.1 * rng.standard_normal(d), jnp.float32), jnp.asarray(_spd(rng, d, 0.07))
-    dr = draw(jax.random.PRNGKey(0), mean, cov, m)
+    dr = draw(jax.random.key(0), mean, cov, m)
     w = importance_weights(dr, mean, cov)
     np.testing.assert_allclose(np.asarray(w), 1.0 / m, rtol=2e-3)
     assert float(effective_sample_size(w)) == pytest.approx(m, rel=1e-4)
@@ -98,7 +98,7 @@ def test_weighted_moments_converge_to_target_gaussian():
     mu_s, cov_s = jnp.zeros(d), jnp.asarray(_spd(rng, d))
     mu_t = jnp.asarray([0.4, -0.3, 0.2], jnp.float32)
     cov_t = 0.6 * cov_s  # posterior contracts, as after a label
-    dr = draw(jax.random.PRNGKey(5), mu_s, cov_s, 400_000)
+    dr = draw(jax.random.key(5), mu_s, cov_s, 400_000)
     w = importance_weights(dr, mu_t, cov_t)
     z = np.asarray(dr.z, np.float64)
     wn = np.asarray(w, np.float64)
@@ -116,7 +116,7 @@ def test_weighted_probit_mean_matches_closed_form():
     mu_s, cov_s = jnp.zeros(d), jnp.asarray(_spd(rng, d, 0.5))
     mu_t, cov_t = jnp.asarray(0.3 * rng.standard_normal(d), jnp.float32), 0.7 * cov_s
     a, b = rng.standard_normal((3, d)).astype(np.float32), np.array([0.1, -0.5, 0.8], np.float32)
-    dr = draw(jax.random.PRNGKey(7), mu_s, cov_s, 200_000)
+    dr = draw(jax.random.key(7), mu_s, cov_s, 200_000)
     probs = jax.scipy.stats.norm.cdf(dr.z @ a.T + b).T  # [Q=3, M]
     est = np.asarray(weighted_mean(probs, importance_weights(dr, mu_t, cov_t)))
     mt, ct = np.asarray(mu_t), np.asarray(cov_t)
@@ -127,7 +127,7 @@ def test_weighted_probit_mean_matches_closed_form():
 
 
 def test_weighted_scores_equal_unweighted_for_uniform_weights():
-    p = jax.random.uniform(jax.random.PRNGKey(8), (50, 20))
+    p = jax.random.uniform(jax.random.key(8), (50, 20))
     for got, want in zip(_weighted_all(p, jnp.full((20,), 1 / 20)), _unweighted_all(p)):
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-6)
 
@@ -145,15 +145,15 @@ def test_weighted_scores_hand_computed():
 def test_infogain_from_cached_entropies():
     from prefekf.acquisition import binary_entropy
 
-    p = jax.random.uniform(jax.random.PRNGKey(12), (40, 8))
-    w = jax.nn.softmax(jax.random.normal(jax.random.PRNGKey(13), (8,)))
+    p = jax.random.uniform(jax.random.key(12), (40, 8))
+    w = jax.nn.softmax(jax.random.normal(jax.random.key(13), (8,)))
     got = jax.jit(weighted_infogain_from_entropies)(p, binary_entropy(p), w)
     np.testing.assert_allclose(np.asarray(got), np.asarray(_weighted_all(p, w)[0]), atol=1e-6)
 
 
 def test_integer_weights_equal_duplicated_models():
     """w̃ = (2, 1, 3)/6 is the unweighted estimator on the columns repeated 2, 1, 3 times."""
-    p = jax.random.uniform(jax.random.PRNGKey(9), (30, 3))
+    p = jax.random.uniform(jax.random.key(9), (30, 3))
     dup = jnp.repeat(p, jnp.array([2, 1, 3]), axis=1, total_repeat_length=6)
     for got, want in zip(_weighted_all(p, jnp.array([2.0, 1.0, 3.0]) / 6), _unweighted_all(dup)):
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-6)
@@ -181,7 +181,7 @@ def test_mixture_log_density_matches_scipy():
 def test_log_weights_normalised_and_extreme_ratios_finite():
     d = 200
     mean, cov = jnp.zeros(d), 0.07 * jnp.eye(d)
-    dr = draw(jax.random.PRNGKey(11), mean, cov, 100)
+    dr = draw(jax.random.key(11), mean, cov, 100)
     lw = log_importance_weights(dr, mean + 0.05, 0.01 * jnp.eye(d))  # far-off target: log ratios ~ 10²
     assert np.all(np.isfinite(np.asarray(lw)))
     assert float(jax.nn.logsumexp(lw)) == pytest.approx(0.0, abs=1e-5)
@@ -191,12 +191,12 @@ def test_reweight_or_redraw_keeps_or_redraws():
     d, m = 10, 50
     mean, cov = jnp.zeros(d), 0.07 * jnp.eye(d)
     probs_of_z = lambda z: jax.nn.sigmoid(z @ jnp.ones((d, 4))).T  # [Q=4, M]
-    cache = init_cache(jax.random.PRNGKey(0), mean, cov, m, probs_of_z)
+    cache = init_cache(jax.random.key(0), mean, cov, m, probs_of_z)
     step = jax.jit(reweight_or_redraw, static_argnums=(4, 5))
-    kept, _, redrawn = step(jax.random.PRNGKey(1), cache, mean, cov, probs_of_z, 0.5)
+    kept, _, redrawn = step(jax.random.key(1), cache, mean, cov, probs_of_z, 0.5)
     assert not bool(redrawn) and int(kept.age) == 1
     np.testing.assert_array_equal(np.asarray(kept.draws.z), np.asarray(cache.draws.z))
-    far, w2, redrawn2 = step(jax.random.PRNGKey(1), cache, mean + 1.0, 0.001 * jnp.eye(d), probs_of_z, 0.5)
+    far, w2, redrawn2 = step(jax.random.key(1), cache, mean + 1.0, 0.001 * jnp.eye(d), probs_of_z, 0.5)
     assert bool(redrawn2) and int(far.age) == 0
     np.testing.assert_allclose(np.asarray(w2), 1 / m)
     np.testing.assert_allclose(np.asarray(far.probs), np.asarray(probs_of_z(far.draws.z)), atol=1e-6)
@@ -208,11 +208,11 @@ def test_rolling_refresh_replaces_one_group_and_weights_by_the_mixture():
     rng = np.random.default_rng(14)
     probs_of_z = lambda z: jax.nn.sigmoid(z @ jnp.ones((d, 2))).T  # [Q=2, n]
     mean0, cov0 = jnp.zeros(d), jnp.asarray(_spd(rng, d))
-    cache = init_rolling(jax.random.PRNGKey(0), mean0, cov0, m, r, probs_of_z)
-    same, w_same = rolling_step(jax.random.PRNGKey(1), cache, mean0, cov0, probs_of_z)
+    cache = init_rolling(jax.random.key(0), mean0, cov0, m, r, probs_of_z)
+    same, w_same = rolling_step(jax.random.key(1), cache, mean0, cov0, probs_of_z)
     np.testing.assert_allclose(np.asarray(w_same), 1 / m, rtol=1e-4)  # one belief throughout: uniform
     mean1, cov1 = jnp.asarray([0.3, -0.2, 0.1], jnp.float32), 0.8 * cov0
-    new, w = jax.jit(rolling_step, static_argnums=4)(jax.random.PRNGKey(2), same, mean1, cov1, probs_of_z)
+    new, w = jax.jit(rolling_step, static_argnums=4)(jax.random.key(2), same, mean1, cov1, probs_of_z)
     np.testing.assert_array_equal(np.asarray(new.z[:4]), np.asarray(same.z[:4]))  # group 0 kept
     np.testing.assert_array_equal(np.asarray(new.z[8:]), np.asarray(cache.z[8:]))  # group 2 untouched
     assert not np.allclose(np.asarray(new.z[4:8]), np.asarray(same.z[4:8]))  # group 1 redrawn
@@ -225,4 +225,4 @@ def test_rolling_refresh_replaces_one_group_and_weights_by_the_mixture():
     np.testing.assert_allclose(np.asarray(w), ref / ref.sum(), rtol=1e-4)
     assert int(new.step) == 2
     with pytest.raises(ValueError, match="groups"):
-        init_rolling(jax.random.PRNGKey(0), mean0, cov0, 10, 3, probs_of_z)
+        init_rolling(jax.random.key(0), mean0, cov0, 10, 3, probs_of_z)

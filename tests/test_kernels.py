@@ -25,9 +25,9 @@ G, S = 6, 768
 
 @pytest.fixture(scope="module")
 def data():
-    th = jax.vmap(MODEL.init)(jax.random.split(jax.random.PRNGKey(0), G))
-    th = th + 0.1 * jax.random.normal(jax.random.PRNGKey(1), th.shape)  # nonzero biases
-    x = jax.random.normal(jax.random.PRNGKey(2), (S, 17))
+    th = jax.vmap(MODEL.init)(jax.random.split(jax.random.key(0), G))
+    th = th + 0.1 * jax.random.normal(jax.random.key(1), th.shape)  # nonzero biases
+    x = jax.random.normal(jax.random.key(2), (S, 17))
     return th, x, np.asarray(reference_rewards(MODEL, th, x, 256))
 
 
@@ -41,8 +41,8 @@ def test_float32_kernel_equals_reference(data, layout, chunk, group):
 @pytest.mark.parametrize("hidden,act", [((32,), "tanh"), ((16, 24, 8), "relu")])
 def test_float32_kernel_other_architectures(hidden, act):
     model = RewardMLP(obs_dim=5, hidden=hidden, activation=act)
-    th = jax.vmap(model.init)(jax.random.split(jax.random.PRNGKey(3), 4)) + 0.05
-    x = jax.random.normal(jax.random.PRNGKey(4), (96, 5))
+    th = jax.vmap(model.init)(jax.random.split(jax.random.key(3), 4)) + 0.05
+    x = jax.random.normal(jax.random.key(4), (96, 5))
     ref = np.asarray(reference_rewards(model, th, x, 32))
     for layout in kernels.LAYOUTS:
         got = np.asarray(state_rewards(model, th, x, 32, layout=layout))
@@ -91,7 +91,7 @@ def test_pair_probs_float32_and_bfloat16_against_direct_returns():
     n, length = 50, 10
     a0, b0 = rng.integers(0, 400 - length, n), rng.integers(0, 400 - length, n)
     index = PairIndex(states, np.arange(400) == 0, a0, a0 + length - 1, b0, b0 + length - 1)
-    th = jax.vmap(model.init)(jax.random.split(jax.random.PRNGKey(6), 4))
+    th = jax.vmap(model.init)(jax.random.split(jax.random.key(6), 4))
     seg = lambda s0: jnp.asarray(states[s0[:, None] + np.arange(length)])
     ones = jnp.ones((n, length))
     want = np.stack([np.asarray(jax.nn.sigmoid(0.2 * (segment_returns(model, t, seg(a0), ones) - segment_returns(model, t, seg(b0), ones))))

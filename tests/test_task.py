@@ -187,7 +187,7 @@ def test_pool_probabilities_match_brute_force():
     sb = ds.starts[tb] + rng.integers(0, ds.lengths[tb] - lb + 1)
     qs = QuerySet(sa, la, sb, lb, ta, tb)
     model = RewardMLP(obs_dim=7, hidden=(16, 16))
-    thetas = jax.vmap(model.init)(jax.random.split(jax.random.PRNGKey(0), 6))
+    thetas = jax.vmap(model.init)(jax.random.split(jax.random.key(0), 6))
     f = jax.jit(make_pair_prob_fn(model, build_pair_index(x, qs, ds.starts), beta=0.7, model_chunk=3, state_chunk=64))
     got = np.asarray(f(thetas))
     xa, ma = gather_segments(x, sa, la, 19)
@@ -202,7 +202,7 @@ def test_joint_pool_and_test_index_equals_separate_indexes(synth):
     part must equal its own index's probabilities (held-out pairs overlap in states)."""
     task = prepare_task(CFG.replace(pool_size=400, test_size=150), synth)
     model = RewardMLP(obs_dim=synth.obs_dim, hidden=(8, 8))
-    thetas = jax.vmap(model.init)(jax.random.split(jax.random.PRNGKey(2), 5))
+    thetas = jax.vmap(model.init)(jax.random.split(jax.random.key(2), 5))
     fn = lambda qs: np.asarray(jax.jit(make_pair_prob_fn(model, build_pair_index(task.states, qs, synth.starts), beta=0.1,
                                                          model_chunk=5, state_chunk=128))(thetas))
     joint = fn(QuerySet.concatenate([task.pool, task.test]))

@@ -112,12 +112,12 @@ def test_process_noise_is_applied():
     _, cov_pred = predict(mean, cov, 1e-4)
     np.testing.assert_allclose(np.asarray(cov_pred), (1 + 1e-4) * np.eye(3), rtol=1e-6)
     model = RewardMLP(obs_dim=3, hidden=(8,))
-    warm = _pairs(jax.random.PRNGKey(0), 4)
-    pair = jax.tree.map(lambda a: a[0], _pairs(jax.random.PRNGKey(1), 1))
+    warm = _pairs(jax.random.key(0), 4)
+    pair = jax.tree.map(lambda a: a[0], _pairs(jax.random.key(1), 1))
     outs = []
     for u in (1e-4, 0.0):
         ekf = make_ekf(model, EKFConfig(subspace_dim=6, process_var=u, sgd=SGDConfig(num_steps=40, burnin=0)))
-        s = ekf.init(jax.random.PRNGKey(2), warm, 0)
+        s = ekf.init(jax.random.key(2), warm, 0)
         s, _ = ekf.update(None, s, pair)
         outs.append(np.asarray(s.cov))
     assert np.max(np.abs(outs[0] - outs[1])) > 1e-5
@@ -126,9 +126,9 @@ def test_process_noise_is_applied():
 def test_covariance_stays_symmetric_positive_definite():
     model = RewardMLP(obs_dim=3, hidden=(16, 16))
     ekf = make_ekf(model, EKFConfig(subspace_dim=20, sgd=SGDConfig(num_steps=60, burnin=0)))
-    s = ekf.init(jax.random.PRNGKey(0), _pairs(jax.random.PRNGKey(0), 8), 0)
+    s = ekf.init(jax.random.key(0), _pairs(jax.random.key(0), 8), 0)
     upd = jax.jit(ekf.update)
-    data = _pairs(jax.random.PRNGKey(3), 60)
+    data = _pairs(jax.random.key(3), 60)
     for i in range(60):
         s, info = upd(None, s, jax.tree.map(lambda a: a[i], data))
     cov = np.asarray(s.cov, np.float64)
@@ -139,12 +139,12 @@ def test_covariance_stays_symmetric_positive_definite():
 
 def test_svd_subspace_construction():
     model = RewardMLP(obs_dim=3, hidden=(16, 16))
-    warm = _pairs(jax.random.PRNGKey(0), 8)
-    theta0 = model.init(jax.random.PRNGKey(1))
+    warm = _pairs(jax.random.key(0), 8)
+    theta0 = model.init(jax.random.key(1))
     cfg = SGDConfig()  # paper numbers: 420 steps, drop 20, keep every other → 200 iterates
-    it = sgd_iterates(jax.random.split(jax.random.PRNGKey(2))[0], model, theta0, warm, cfg)  # svd_subspace splits its key
+    it = sgd_iterates(jax.random.split(jax.random.key(2))[0], model, theta0, warm, cfg)  # svd_subspace splits its key
     assert it.shape == (420, model.num_params)
-    sub = svd_subspace(jax.random.PRNGKey(2), model, theta0, warm, 200, cfg)
+    sub = svd_subspace(jax.random.key(2), model, theta0, warm, 200, cfg)
     np.testing.assert_allclose(np.asarray(sub.offset), np.asarray(it[-1]))
     gram = np.asarray(sub.basis.T @ sub.basis)
     np.testing.assert_allclose(gram, np.eye(200), atol=2e-4)
@@ -153,31 +153,31 @@ def test_svd_subspace_construction():
     resid = kept - kept @ np.asarray(sub.basis) @ np.asarray(sub.basis).T
     assert np.linalg.norm(resid) / np.linalg.norm(kept) < 1e-3
     # d beyond the number of iterates: completed with orthogonal random directions
-    big = svd_subspace(jax.random.PRNGKey(2), model, theta0, warm, 230, cfg)
+    big = svd_subspace(jax.random.key(2), model, theta0, warm, 230, cfg)
     np.testing.assert_allclose(np.asarray(big.basis.T @ big.basis), np.eye(230), atol=2e-4)
 
 
 def test_random_subspace_and_no_warmup_mode():
     model = RewardMLP(obs_dim=3, hidden=(16,))
-    theta0 = model.init(jax.random.PRNGKey(1))
-    empty = jax.tree.map(lambda a: a[:0], _pairs(jax.random.PRNGKey(0), 1))
-    sub = random_subspace(jax.random.PRNGKey(3), model, theta0, empty, 12)
+    theta0 = model.init(jax.random.key(1))
+    empty = jax.tree.map(lambda a: a[:0], _pairs(jax.random.key(0), 1))
+    sub = random_subspace(jax.random.key(3), model, theta0, empty, 12)
     np.testing.assert_allclose(np.linalg.norm(np.asarray(sub.basis), axis=0), 1.0, rtol=1e-5)
     np.testing.assert_array_equal(np.asarray(sub.offset), np.asarray(theta0))
     ekf = make_ekf(model, EKFConfig(subspace_dim=12, subspace="svd"))  # svd impossible without data → random
-    s = ekf.init(jax.random.PRNGKey(4), empty, 0)
+    s = ekf.init(jax.random.key(4), empty, 0)
     np.testing.assert_allclose(np.linalg.norm(np.asarray(s.basis), axis=0), 1.0, rtol=1e-5)
 
 
 def test_sampling_moments_and_update_determinism():
     model = RewardMLP(obs_dim=3, hidden=(8,))
     ekf = make_ekf(model, EKFConfig(subspace_dim=5, sgd=SGDConfig(num_steps=40, burnin=0)))
-    s = ekf.init(jax.random.PRNGKey(0), _pairs(jax.random.PRNGKey(0), 4), 0)
-    pair = jax.tree.map(lambda a: a[1], _pairs(jax.random.PRNGKey(1), 2))
-    s1, _ = ekf.update(jax.random.PRNGKey(7), s, pair)
-    s2, _ = ekf.update(jax.random.PRNGKey(8), s, pair)  # deterministic: key unused
+    s = ekf.init(jax.random.key(0), _pairs(jax.random.key(0), 4), 0)
+    pair = jax.tree.map(lambda a: a[1], _pairs(jax.random.key(1), 2))
+    s1, _ = ekf.update(jax.random.key(7), s, pair)
+    s2, _ = ekf.update(jax.random.key(8), s, pair)  # deterministic: key unused
     np.testing.assert_array_equal(np.asarray(s1.mean), np.asarray(s2.mean))
-    th = ekf.sample(jax.random.PRNGKey(3), s1, 20000)
+    th = ekf.sample(jax.random.key(3), s1, 20000)
     z = np.linalg.lstsq(np.asarray(s1.basis), (np.asarray(th) - np.asarray(s1.offset)).T, rcond=None)[0].T
     np.testing.assert_allclose(z.mean(0), np.asarray(s1.mean), atol=0.02)
     np.testing.assert_allclose(np.cov(z.T), np.asarray(s1.cov), atol=0.01)
