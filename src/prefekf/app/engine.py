@@ -1,0 +1,200 @@
+"""One posterior driven by the loop's step functions, one answer at a time.
+
+:class:`Engine` compiles :func:`prefekf.loop.make_steps` once (:func:`prefekf.loop.compile_steps`)
+and moves a :class:`Position` — where a posterior stands — by one answer
+(:meth:`Engine.advance`). It follows ``prefekf run``'s key schedule
+(:func:`prefekf.loop.step_keys`): the warm-up answers initialise the belief with
+``k_init``; the update that makes step t uses ``keys[t, 2]``; the pass after step t
+(next query and test predictive) uses the pass keys of step t; after the last label the
+test predictive comes from ``evaluate(keys[B, 0])``. So the same answers give the same
+posterior as ``prefekf run``, bit for bit, and a replay of the recorded answers gives the
+live posterior.
+
+Answers (see docs/annotate.md):
+
+- a or b preferred: y = 1 or 0, one update.
+- equal: y = 0.5, one update. The Gaussian measurement model of PreferenceEKF takes a
+  soft label as it is (innovation y − h); the retraining baselines' Bradley–Terry loss is
+  a cross-entropy, which also accepts y = 0.5.
+- skip: no update and no key consumed; the pair is marked asked, so it is never asked
+  again, and the next pass (same keys, same belief) picks the next-best pair.
+
+In the warm-up the person answers the task's random warm-up pairs; the belief is built
+from the answered ones (skipped pairs are left out) once all have been answered.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import time
+from dataclasses import dataclass
+from typing import Any, NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..config import RunConfig
+from ..loop import _pass_keys, build_method, compile_steps, make_steps, resolve_beta, step_keys
+from ..metrics import evaluate
+from ..models import pair_probs
+from ..task import Task
+
+__all__ = ["Engine", "Position", "Candidate", "posterior_digest", "PHASES"]
+
+PHASES = ("warmup", "pool")
+
+
+class Candidate(NamedTuple):
+    """The pool query a pass chose: its index, acquisition score and the model's p(a ≻ b)."""
+
+    index: int
+    score: float
+    prob: float
+
+
+@dataclass(frozen=True)
+class Position:
+    """Where one posterior stands (immutable; :meth:`Engine.advance` returns a new one)."""
+
+    n: int = 0                                           # answers applied (warm-up and skips included)
+    u: int = 0                                           # updates after the warm-up (the key schedule's step)
+    warm: tuple[tuple[int, float | None], ...] = ()      # (warm-up pair, label or None for skip)
+    belief: Any = None                                   # None until the warm-up is complete
+    asked: np.ndarray | None = None                      # bool [P]: pool pairs answered, skips included
+    nxt: Candidate | None = None                         # the next pool query (None: warm-up, done or not computed)
+    test_p: np.ndarray | None = None                     # [T] test predictive of the belief
+    test_loglik: float | None = None
+
+    @property
+    def ready(self) -> bool:
+        return self.belief is not None
+
+
+def posterior_digest(belief: Any) -> str | None:
+    """SHA-256 of the posterior's bytes: mean and covariance for a Gaussian belief (the
+    EKF), else every state leaf; None before the warm-up is complete."""
+    if belief is None:
+        return None
+    if hasattr(belief, "mean") and hasattr(belief, "cov"):
+        leaves = [belief.mean, belief.cov]
+    else:
+        leaves = jax.tree.leaves(belief)
+    h = hashlib.sha256()
+    for x in leaves:
+        a = np.ascontiguousarray(np.asarray(x))
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+class Engine:
+    """The compiled step functions of one config and task, shared by every posterior."""
+
+    def __init__(self, config: RunConfig, task: Task):
+        self.config, self.task = config, task
+        self.model, self.method = build_method(config, task.dataset.obs_dim, task.max_len)
+        self.steps = make_steps(config, task, self.model, self.method)
+        self.k_init, self.keys = step_keys(config)
+        self.scores_pool = config.acquisition.name != "random"
+        self.budget, self.num_warmup = config.budget, task.warmup.size
+        self.total = self.num_warmup + self.budget
+        self.has_labels = bool(task.test_y.size) and bool(np.all(np.isfinite(task.test_y)))
+        one = task.pool_pair(0)
+        t0 = time.perf_counter()
+        self.compiled, belief_shape, self.compile_s = compile_steps(self.steps, self.k_init, task.warmup_pairs(), one, task.pool.size)
+        m, beta = self.method.num_samples, resolve_beta(config, task.max_len)
+
+        def predict(key, belief, pair):
+            """Posterior predictive p(a ≻ b) of one pair: mean over the M sampled models."""
+            thetas = self.method.sample(key, belief, m)
+            batched = jax.tree.map(lambda a: a[None], pair)
+            return jnp.mean(jax.vmap(lambda th: pair_probs(self.model, th, batched, beta)[0])(thetas))
+
+        self._predict = jax.jit(predict).lower(self.k_init, belief_shape, one).compile()
+        self._init_any = jax.jit(self.steps.init)  # warm-up sets with skipped pairs (other shapes)
+        self.compile_s["predict"] = time.perf_counter() - t0 - sum(self.compile_s.values())
+
+    # -- the pieces of a step
+    def pool_pair(self, index: int, label: float):
+        return self.task.pool_pair(index, label=label)
+
+    def _init(self, warm: Sequence[tuple[int, float | None]]):
+        kept = sorted((i, y) for i, y in warm if y is not None)
+        if len(kept) == self.num_warmup:
+            y = np.asarray([y for _, y in kept], np.float32)
+            pairs = jax.tree.map(jnp.asarray, self.task.pairs(self.task.warmup, y))
+            return self.compiled.init(self.k_init, pairs)
+        idx = np.asarray([i for i, _ in kept], np.int64)
+        y = np.asarray([y for _, y in kept], np.float32)
+        pairs = jax.tree.map(jnp.asarray, self.task.pairs(self.task.warmup.take(idx), y))
+        return self._init_any(self.k_init, pairs)
+
+    def _test_loglik(self, p: np.ndarray) -> float | None:
+        return float(evaluate(p, self.task.test_y)["test_loglik"]) if self.has_labels else None
+
+    def predict_and_next(self, u: int, belief: Any, asked: np.ndarray) -> tuple[np.ndarray, Candidate | None]:
+        """Test predictive after step u and, while labels remain, the next query (the
+        host loop's ``predict_and_next``)."""
+        if u < self.budget:
+            k_s, k_a = _pass_keys(self.keys, u, self.scores_pool)
+            idx, sc, p = self.compiled.acquire_evaluate(k_s, k_a, belief, jnp.asarray(asked))
+            idx = int(idx)
+            if idx < 0:
+                return np.asarray(p, np.float64), None
+            prob = self._predict(k_s, belief, self.task.pool_pair(idx))
+            return np.asarray(p, np.float64), Candidate(idx, float(sc), float(prob))
+        return np.asarray(self.compiled.evaluate(self.keys[u, 0], belief), np.float64), None
+
+    def evaluated(self, pos: Position, exclude: np.ndarray | None = None) -> Position:
+        """``pos`` with its pass run: next query (avoiding ``exclude``, bool [P]) and test
+        predictive."""
+        asked = pos.asked if exclude is None else (pos.asked | exclude)
+        p, nxt = self.predict_and_next(pos.u, pos.belief, asked)
+        return dataclasses.replace(pos, nxt=nxt, test_p=p, test_loglik=self._test_loglik(p))
+
+    # -- positions
+    def start(self, *, evaluate: bool = True) -> Position:
+        """Before any answer; without warm-up pairs the belief starts at once."""
+        pos = Position(asked=np.zeros(self.task.pool.size, bool))
+        if self.num_warmup == 0:
+            pos = dataclasses.replace(pos, belief=self._init(()))
+            if evaluate:
+                pos = self.evaluated(pos)
+        return pos
+
+    def advance(self, pos: Position, phase: str, index: int, label: float | None, *, evaluate: bool = True):
+        """The position after one answer (``label`` None = skip); returns (position, info)
+        where info is the method's update diagnostics (None without an update)."""
+        if phase == "warmup":
+            warm = pos.warm + ((int(index), label),)
+            new = dataclasses.replace(pos, n=pos.n + 1, warm=warm)
+            if len(warm) < self.num_warmup:
+                return new, None
+            new = dataclasses.replace(new, belief=self._init(warm))
+            return (self.evaluated(new) if evaluate else new), None
+        if not pos.ready:
+            raise ValueError(f"pool answer {index} before the warm-up is complete")
+        asked = pos.asked.copy()
+        asked[index] = True
+        info = None
+        if label is None:
+            new = dataclasses.replace(pos, n=pos.n + 1, asked=asked)
+        else:
+            belief, info = self.compiled.update(self.keys[pos.u + 1, 2], pos.belief, self.pool_pair(index, label))
+            new = dataclasses.replace(pos, n=pos.n + 1, u=pos.u + 1, belief=belief, asked=asked)
+        return (self.evaluated(new) if evaluate else new), info
+
+    def replay(self, answers: Sequence[tuple[str, int, float | None]]) -> Position:
+        """The position after ``answers`` ((phase, index, label) in order): updates only,
+        then one pass for the last position."""
+        pos = self.start(evaluate=False)
+        for phase, index, label in answers:
+            pos, _ = self.advance(pos, phase, index, label, evaluate=False)
+        return self.evaluated(pos) if pos.ready else pos
+
+    def oracle_label(self, phase: str, index: int) -> float | None:
+        """The synthetic annotator's label of a pair (None when the dataset has none)."""
+        y = (self.task.warmup_y if phase == "warmup" else self.task.pool_y)[index]
+        return float(y) if np.isfinite(y) else None

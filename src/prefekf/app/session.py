@@ -1,0 +1,405 @@
+"""The annotation loop as a library object: :class:`AnnotationSession`.
+
+    session = AnnotationSession(RunConfig(dataset="hopper-mixed"), "labels.db", annotator="ada")
+    q = session.next_query()              # a Query, or None when N = T
+    session.answer(q.query_id, "left")    # left | right | equal | skip  (or a | b)
+    session.undo()                        # the last answer of this annotator
+    session.state()                       # progress, test log-likelihood, posterior digest
+
+Every answer is committed to the store (:mod:`prefekf.app.store`) before the posterior is
+updated; the update and the next pass run on a background :class:`~prefekf.app.worker.Worker`.
+While the person looks at a query the worker computes the position after each answer
+they may give — the more likely side first (the model's prediction), then the other,
+then "equal", then "skip" — so the matching one is usually ready when the answer
+arrives (:meth:`Engine.advance` with the same keys: a speculative result is bit-identical
+to one computed after the answer).
+
+One posterior per annotator by default (posterior key = the annotator); with
+``shared_posterior`` every annotator feeds one posterior (key ``*``) in the order the
+answers are committed, the budget is shared and progress counts the pooled answers.
+Opening a store replays its answers (updates only, then one pass), reaching the live
+posterior bit for bit.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import threading
+import time
+import uuid
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from ..config import RunConfig
+from ..datasets import TrajectoryDataset, load_dataset
+from .engine import Engine, Position, posterior_digest
+from .records import (Conflict, InvalidRequest, Query, QueryTimeout, annotation_task, canonical_answer, check_annotator,
+                      config_differences, dataset_fingerprint, label_of, learner_record, request_sha, segments_of)
+from .store import AnswerStore, StoreError, now_iso
+from .worker import SPECULATIVE, URGENT, Worker
+
+__all__ = ["AnnotationSession"]
+
+log = logging.getLogger(__name__)
+SHARED = "*"
+
+
+class _Posterior:
+    """Mutable bookkeeping of one posterior (guarded by the session's condition)."""
+
+    def __init__(self, key: str, pos: Position, committed: int, curve: list[tuple[int, float]]):
+        self.key, self.pos, self.committed, self.curve = key, pos, committed, curve
+        self.pending: dict[str, Query] = {}                       # annotator -> the query it is shown
+        self.spec: dict[tuple[str, Any], tuple[Position, Any]] = {}  # (query_id, label) -> (base, future)
+        self.busy = 0                                             # transitions queued or running
+        self.updates = 0                                          # committed answers that update (pool, not skip)
+        self.error: BaseException | None = None
+
+
+class AnnotationSession:
+    """See the module docstring. ``store=None`` keeps the answers in memory only."""
+
+    def __init__(self, config: RunConfig, store: str | os.PathLike | None = None, *, annotator: str = "default",
+                 shared_posterior: bool = False, speculate: bool = True, dataset: TrajectoryDataset | None = None,
+                 on_media: Callable[[list], None] | None = None):
+        self.config, self.default_annotator = config, check_annotator(annotator)
+        self.shared, self.speculate, self._on_media = bool(shared_posterior), bool(speculate), on_media
+        ds = dataset if dataset is not None else load_dataset(config.task.dataset, seed=config.task.dataset_seed, require_rewards=False)
+        self.dataset, self.fingerprint = ds, dataset_fingerprint(ds)
+        self.store = self._open_store(store)
+        try:
+            self.task = annotation_task(config, ds)
+            self.engine = Engine(config, self.task)
+            self._cv = threading.Condition(threading.RLock())
+            self._posteriors: dict[str, _Posterior] = {}
+            self.worker = Worker()
+            for key in self.store.posteriors():
+                self._posteriors[key] = self._rebuild(key)
+        except BaseException:
+            self.store.close()
+            raise
+
+    # -- opening
+    def _open_store(self, path: str | os.PathLike | None) -> AnswerStore:
+        meta = {"config": json.dumps(learner_record(self.config), sort_keys=True), "dataset_fingerprint": self.fingerprint,
+                "dataset": self.dataset.source or self.dataset.name, "shared_posterior": "1" if self.shared else "0"}
+        if path is None:
+            import tempfile
+
+            self._tmp = tempfile.TemporaryDirectory(prefix="prefekf-annotate-")
+            path = Path(self._tmp.name) / "answers.db"
+        store = AnswerStore.open(path, create_meta=meta)
+        try:
+            diffs = config_differences(json.loads(store.meta["config"]), learner_record(self.config))
+            if diffs:
+                raise StoreError(f"{store.path}: made with other learner settings: {'; '.join(diffs)}; "
+                                 "use the store's settings or another --store")
+            if store.meta.get("shared_posterior") != meta["shared_posterior"]:
+                was = "with" if store.meta.get("shared_posterior") == "1" else "without"
+                raise StoreError(f"{store.path}: made {was} --shared-posterior; use the same setting or another --store")
+            if store.meta.get("dataset_fingerprint") != self.fingerprint:
+                raise StoreError(f"{store.path}: made with another dataset ({store.meta.get('dataset')}, fingerprint "
+                                 f"{store.meta.get('dataset_fingerprint', '')[:12]}…; now {meta['dataset']}, {self.fingerprint[:12]}…)")
+        except BaseException:
+            store.close()
+            raise
+        return store
+
+    def _rebuild(self, key: str, upto: int | None = None) -> _Posterior:
+        """A posterior from its recorded answers (the store is the truth), those up to
+        ``seq = upto`` if given."""
+        rows = [r for r in self.store.rows(posterior=key) if upto is None or r["seq"] <= upto]
+        pos = self.engine.replay([(r["phase"], r["pair_index"], r["label"]) for r in rows])
+        curve = [(r["step"], r["test_loglik"]) for r in rows if r["test_loglik"] is not None]
+        if pos.test_loglik is not None and (not curve or curve[-1][0] != pos.n):
+            curve.append((pos.n, pos.test_loglik))
+        post = _Posterior(key, pos, len(rows), curve)
+        post.updates = sum(1 for r in rows if r["phase"] == "pool" and r["label"] is not None)
+        return post
+
+    def close(self) -> None:
+        self.worker.close()
+        self.store.close()
+
+    def __enter__(self) -> "AnnotationSession":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    # -- helpers
+    @property
+    def total(self) -> int:
+        """T = warm-up + budget: answers per posterior."""
+        return self.engine.total
+
+    def _annotator(self, annotator: str | None) -> str:
+        return self.default_annotator if annotator is None else check_annotator(annotator)
+
+    def _posterior(self, annotator: str) -> _Posterior:
+        key = SHARED if self.shared else annotator
+        post = self._posteriors.get(key)
+        if post is None:
+            post = self._posteriors[key] = _Posterior(key, self.engine.start(), 0, [])
+            if post.pos.test_loglik is not None:
+                post.curve.append((0, post.pos.test_loglik))
+        return post
+
+    def _wait_idle(self, post: _Posterior, deadline: float) -> None:
+        while post.busy:
+            if not self._cv.wait(max(0.0, deadline - time.monotonic())) and time.monotonic() >= deadline:
+                raise QueryTimeout("the posterior is still being updated; ask again")
+        if post.error is not None:
+            raise RuntimeError(f"the posterior update failed: {post.error!r}") from post.error
+
+    def _new_query(self, post: _Posterior, annotator: str, phase: str, index: int, cand) -> Query:
+        qs = self.task.warmup if phase == "warmup" else self.task.pool
+        a, b = segments_of(qs, index)
+        n = post.committed
+        coin = hashlib.sha256(f"{self.config.seed}/{annotator}/{n}/{phase}/{index}".encode()).digest()[0] & 1
+        return Query(query_id=f"{annotator}.{n}.{phase[0]}{index}", annotator=annotator, posterior=post.key, step=n,
+                     budget=self.total, phase=phase, index=int(index), a=a, b=b, left="a" if coin else "b",
+                     score=None if cand is None else cand.score, prob=None if cand is None else cand.prob)
+
+    def _candidate(self, post: _Posterior, annotator: str):
+        """What to ask ``annotator`` next: ("done",), ("wait",), ("compute", exclude) or
+        ("ask", phase, index, candidate). Called with the lock held and no transition running."""
+        pos, others = post.pos, [q for a, q in post.pending.items() if a != annotator]
+        if post.committed >= self.total:
+            return ("done",)
+        if post.committed + len(others) >= self.total:
+            return ("wait",)  # the last queries of a shared budget are out with others
+        if len(pos.warm) < self.engine.num_warmup:
+            taken = {i for i, _ in pos.warm} | {q.index for q in others if q.phase == "warmup"}
+            free = [i for i in range(self.engine.num_warmup) if i not in taken]
+            return ("ask", "warmup", free[0], None) if free else ("wait",)
+        if pos.nxt is None:
+            return ("done",)  # the pool is exhausted
+        busy = {q.index for q in others if q.phase == "pool"}
+        if pos.nxt.index not in busy:
+            return ("ask", "pool", pos.nxt.index, pos.nxt)
+        mask = np.zeros(self.task.pool.size, bool)
+        mask[list(busy)] = True
+        return ("compute", mask)
+
+    # -- the public API
+    def next_query(self, annotator: str | None = None, *, timeout: float = 60.0) -> Query | None:
+        """The query ``annotator`` is to answer (the same one until it is answered), or
+        None when its posterior has all T answers. Blocks up to ``timeout`` seconds while
+        it is computed (:class:`QueryTimeout` after that)."""
+        annotator = self._annotator(annotator)
+        deadline = time.monotonic() + timeout
+        with self._cv:
+            post = self._posterior(annotator)
+            while True:
+                self._wait_idle(post, deadline)
+                q = post.pending.get(annotator)
+                if q is not None:
+                    if q.shown_at is None:
+                        q = post.pending[annotator] = _replace(q, shown_at=now_iso())
+                    return q
+                c = self._candidate(post, annotator)
+                if c[0] == "done":
+                    return None
+                if c[0] == "ask":
+                    q = post.pending[annotator] = self._new_query(post, annotator, *c[1:])
+                    self._speculate(post, q)
+                    continue
+                if c[0] == "compute":
+                    post.busy += 1
+                    self.worker.submit(URGENT, lambda b=post.pos, m=c[1]: self._requery(post, annotator, b, m))
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise QueryTimeout("no query is free yet (the shared budget's last queries are with other annotators)")
+                self._cv.wait(min(remaining, 1.0))
+
+    def answer(self, query_id: str, answer: str, *, annotator: str | None = None, answer_id: str | None = None) -> dict[str, Any]:
+        """Record an answer to the current query and schedule the update; returns
+        ``{"step": N, "done": N == T, "predicted_left": p | None}``. A repeated
+        ``answer_id`` gets the original response; see :mod:`prefekf.app.records` for
+        the errors."""
+        annotator = self._annotator(annotator)
+        if not isinstance(query_id, str) or not query_id:
+            raise InvalidRequest("query_id: expected a non-empty string")
+        if answer not in ("left", "right", "equal", "skip", "a", "b"):
+            raise InvalidRequest(f"answer {answer!r}: expected one of left, right, equal, skip")
+        answer_id = str(uuid.uuid4()) if answer_id is None else str(answer_id)
+        sha = request_sha(query_id, answer, annotator)
+        with self._cv:
+            old = self.store.get(answer_id)
+            if old is not None:
+                if old["request_sha"] != sha:
+                    raise Conflict(f"answer_id {answer_id!r} was already used for another answer")
+                return json.loads(old["response"])
+            post = self._posterior(annotator)
+            q = post.pending.get(annotator)
+            if q is None or q.query_id != query_id:
+                raise Conflict(f"query {query_id!r} is not the current query of {annotator!r}"
+                               + (f" (that is {q.query_id!r})" if q is not None else ""))
+            canonical = canonical_answer(q, answer)
+            label = label_of(canonical)
+            n_after = post.committed + 1
+            response = {"step": n_after, "done": n_after >= self.total, "predicted_left": q.predicted_left()}
+            row = self._row(post, q, answer, canonical, label, n_after, answer_id, sha, response)
+            seq = self.store.insert(row)  # committed before any update
+            post.committed += 1
+            post.updates += int(row["update_step"] is not None)
+            del post.pending[annotator]
+            chosen = post.spec.pop((q.query_id, label), None)
+            for _, fut in post.spec.values():
+                fut.cancel()
+            post.spec.clear()
+            post.busy += 1
+            self.worker.submit(URGENT, lambda: self._apply(post, q, label, seq, chosen))
+        return response
+
+    def undo(self, annotator: str | None = None, *, timeout: float = 60.0) -> dict[str, Any]:
+        """Undo ``annotator``'s last answer: its row keeps ``undone_at``, the posterior is
+        rebuilt by replaying the remaining answers, and the pair may be asked again."""
+        annotator = self._annotator(annotator)
+        with self._cv:
+            post = self._posterior(annotator)
+            self._wait_idle(post, time.monotonic() + timeout)
+            rows = self.store.rows(posterior=post.key)
+            mine = [r for r in rows if r["annotator"] == annotator]
+            if not mine:
+                raise Conflict(f"{annotator!r} has no answer to undo")
+            last = mine[-1]
+            if last["phase"] == "warmup" and any(r["phase"] == "pool" for r in rows):
+                raise Conflict("the warm-up is complete; its answers can no longer be undone")
+            self.store.mark_undone(last["seq"])
+            post.committed -= 1
+            post.updates -= int(last["phase"] == "pool" and last["label"] is not None)
+            upto = max(r["seq"] for r in rows)
+            for _, fut in post.spec.values():
+                fut.cancel()
+            post.spec.clear()
+            post.pending.pop(annotator, None)
+            post.busy += 1
+            self.worker.submit(URGENT, lambda: self._replace_posterior(post, upto))
+            return {"step": post.committed, "undone": last["query_id"]}
+
+    def state(self, annotator: str | None = None, *, timeout: float = 60.0) -> dict[str, Any]:
+        """Progress, the latest test log-likelihood (None without test labels), the curve
+        and the posterior digest, once pending updates are applied."""
+        annotator = self._annotator(annotator)
+        with self._cv:
+            post = self._posterior(annotator)
+            self._wait_idle(post, time.monotonic() + timeout)
+            pos = post.pos
+            own = post.committed if not self.shared else len(self.store.rows(posterior=post.key, annotator=annotator))
+            return {"annotator": annotator, "num_answers": post.committed, "own_answers": own, "budget": self.total,
+                    "warmup": self.engine.num_warmup, "labels_budget": self.engine.budget, "done": post.committed >= self.total,
+                    "phase": "pool" if pos.ready else "warmup", "test_loglik": pos.test_loglik,
+                    "curve": [[n, v] for n, v in post.curve], "posterior_digest": posterior_digest(pos.belief),
+                    "shared_posterior": self.shared, "has_test_labels": self.engine.has_labels,
+                    "method": self.config.method.name, "acquisition": self.config.acquisition.name,
+                    "dataset": self.dataset.name}
+
+    def oracle_answer(self, query: Query) -> str:
+        """The synthetic annotator's answer to ``query`` ('a' or 'b'); ValueError when the
+        dataset has no rewards (no synthetic annotator)."""
+        y = self.engine.oracle_label(query.phase, query.index)
+        if y is None:
+            raise InvalidRequest(f"{self.dataset.name}: no rewards, so no synthetic annotator (autopilot) for it")
+        return "a" if y >= 0.5 else "b"
+
+    def belief(self, annotator: str | None = None) -> Any:
+        """The current posterior state of ``annotator``'s posterior (None in the warm-up)."""
+        with self._cv:
+            post = self._posterior(self._annotator(annotator))
+            self._wait_idle(post, time.monotonic() + 60.0)
+            return post.pos.belief
+
+    # -- the worker's jobs
+    def _row(self, post, q: Query, answer, canonical, label, n_after, answer_id, sha, response) -> dict[str, Any]:
+        u = post.updates + 1 if (q.phase == "pool" and label is not None) else None
+        return {"answer_id": answer_id, "annotator": q.annotator, "posterior": post.key, "query_id": q.query_id, "phase": q.phase,
+                "pair_index": q.index, "a_traj": q.a.traj, "a_start": q.a.start, "a_len": q.a.length, "b_traj": q.b.traj,
+                "b_start": q.b.start, "b_len": q.b.length, "left_slot": q.left, "answer": canonical, "screen_answer": answer,
+                "label": label, "step": n_after, "update_step": u, "acq_score": q.score, "pred_prob": q.prob,
+                "shown_at": q.shown_at or now_iso(), "answered_at": now_iso(), "undone_at": None, "test_loglik": None,
+                "request_sha": sha, "response": json.dumps(response), "dataset_fingerprint": self.fingerprint,
+                "config": self.store.meta["config"]}
+
+    def _apply(self, post: _Posterior, q: Query, label, seq: int, chosen) -> None:
+        try:
+            with self._cv:
+                base = post.pos
+            fut = chosen[1] if chosen is not None and chosen[0] is base else None
+            if fut is not None and fut.done() and not fut.cancelled() and fut.exception() is None:
+                new = fut.result()
+            else:
+                if fut is not None:
+                    fut.cancel()
+                new, _ = self.engine.advance(base, q.phase, q.index, label)
+            self.store.set_test_loglik(seq, new.test_loglik)
+            with self._cv:
+                post.pos = new
+                if new.test_loglik is not None:
+                    post.curve.append((new.n, new.test_loglik))
+                post.busy -= 1
+                if not post.busy and q.annotator not in post.pending and self._candidate(post, q.annotator)[0] == "ask":
+                    c = self._candidate(post, q.annotator)
+                    nq = post.pending[q.annotator] = self._new_query(post, q.annotator, *c[1:])
+                    self._speculate(post, nq)
+                self._cv.notify_all()
+        except BaseException as e:
+            self._failed(post, e)
+
+    def _requery(self, post: _Posterior, annotator: str, base: Position, mask: np.ndarray) -> None:
+        try:
+            new = self.engine.evaluated(base, exclude=mask)
+            with self._cv:
+                post.busy -= 1
+                busy = {q.index for a, q in post.pending.items() if a != annotator and q.phase == "pool"}
+                if post.pos is base and annotator not in post.pending and new.nxt is not None and new.nxt.index not in busy:
+                    post.pending[annotator] = self._new_query(post, annotator, "pool", new.nxt.index, new.nxt)
+                self._cv.notify_all()
+        except BaseException as e:
+            self._failed(post, e)
+
+    def _replace_posterior(self, post: _Posterior, upto: int) -> None:
+        try:
+            fresh = self._rebuild(post.key, upto)
+            with self._cv:
+                post.pos, post.curve = fresh.pos, fresh.curve
+                post.busy -= 1
+                self._cv.notify_all()
+        except BaseException as e:
+            self._failed(post, e)
+
+    def _failed(self, post: _Posterior, e: BaseException) -> None:
+        log.error("posterior %s: update failed: %r", post.key, e)
+        with self._cv:
+            post.error = e
+            post.busy = max(0, post.busy - 1)
+            self._cv.notify_all()
+
+    def _speculate(self, post: _Posterior, q: Query) -> None:
+        """Queue the positions after each answer ``q`` may get, most likely first."""
+        if self._on_media is not None:
+            self._on_media([q.left_segment, q.right_segment])
+        base = post.pos
+        last_warmup = q.phase == "warmup" and len(base.warm) == self.engine.num_warmup - 1
+        if not self.speculate or (q.phase == "warmup" and not last_warmup) or post.committed + 1 >= self.total:
+            return
+        first = 1.0 if (q.prob is None or q.prob >= 0.5) else 0.0
+        for rank, y in enumerate((first, 1.0 - first, 0.5, None)):
+            def job(y=y):
+                new, _ = self.engine.advance(base, q.phase, q.index, y)
+                if self._on_media is not None and new.nxt is not None:
+                    self._on_media(list(segments_of(self.task.pool, new.nxt.index)))
+                return new
+            post.spec[(q.query_id, y)] = (base, self.worker.submit(SPECULATIVE + rank, job))
+
+
+def _replace(q: Query, **changes: Any) -> Query:
+    import dataclasses
+
+    return dataclasses.replace(q, **changes)
