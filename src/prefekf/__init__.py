@@ -7,6 +7,7 @@ Quick start::
     print(result.final["test_loglik"])
 """
 
+from .app import AnnotationSession
 from .acquisition import ACQUISITIONS, disagreement, entropy, infogain, random_scores, select
 from .config import AcquisitionConfig, ConfigError, MethodConfig, ModelConfig, RunConfig, RuntimeConfig, TaskConfig
 from .datasets import DatasetError, TrajectoryDataset, list_builtin, load_dataset
@@ -21,7 +22,7 @@ from .task import Task, prepare_task
 __version__ = "0.1.0"
 
 __all__ = [
-    "ACQUISITIONS", "AcquisitionConfig", "ConfigError", "DatasetError", "LabelledPairs", "LoadedRun", "METHODS", "MethodConfig",
+    "ACQUISITIONS", "AcquisitionConfig", "AnnotationSession", "ConfigError", "DatasetError", "LabelledPairs", "LoadedRun", "METHODS", "MethodConfig",
     "ModelConfig", "PosteriorMethod", "QueryError", "Result", "RewardMLP", "RunConfig", "RunDirError", "RuntimeConfig", "Steps",
     "Task", "TaskConfig", "TrajectoryDataset", "accuracy", "brier", "build_method", "compile_steps", "disagreement", "ece",
     "entropy", "evaluate", "infogain", "list_builtin", "load_dataset", "load_run", "log_likelihood", "make_method",

@@ -20,7 +20,7 @@ Answers (see docs/annotate.md):
   again, and the next pass (same keys, same belief) picks the next-best pair.
 
 In the warm-up the person answers the task's random warm-up pairs; the belief is built
-from the answered ones (skipped pairs are left out) once all have been answered.
+once all have been answered, skipped pairs entering with weight 0 (no data).
 """
 
 from __future__ import annotations
@@ -73,16 +73,14 @@ class Position:
 
 
 def posterior_digest(belief: Any) -> str | None:
-    """SHA-256 of the posterior's bytes: mean and covariance for a Gaussian belief (the
-    EKF), else every state leaf; None before the warm-up is complete."""
+    """SHA-256 of the posterior's bytes (every state leaf with its dtype and shape); None
+    before the warm-up is complete. For PreferenceEKF that is the mean and covariance of
+    the subspace coordinates *and* the subspace (basis, offset): the mean and covariance
+    alone start at (0, W·I) whatever the warm-up answers were."""
     if belief is None:
         return None
-    if hasattr(belief, "mean") and hasattr(belief, "cov"):
-        leaves = [belief.mean, belief.cov]
-    else:
-        leaves = jax.tree.leaves(belief)
     h = hashlib.sha256()
-    for x in leaves:
+    for x in jax.tree.leaves(belief):
         a = np.ascontiguousarray(np.asarray(x))
         h.update(f"{a.dtype.str}{a.shape}".encode())
         h.update(a.tobytes())
@@ -113,7 +111,8 @@ class Engine:
             return jnp.mean(jax.vmap(lambda th: pair_probs(self.model, th, batched, beta)[0])(thetas))
 
         self._predict = jax.jit(predict).lower(self.k_init, belief_shape, one).compile()
-        self._init_any = jax.jit(self.steps.init)  # warm-up sets with skipped pairs (other shapes)
+        self._init_any = jax.jit(self.steps.init)  # every warm-up pair skipped (an empty set)
+        self._inits: dict[tuple, Any] = {}          # warm-up answers -> initial belief (init is deterministic)
         self.compile_s["predict"] = time.perf_counter() - t0 - sum(self.compile_s.values())
 
     # -- the pieces of a step
@@ -121,15 +120,28 @@ class Engine:
         return self.task.pool_pair(index, label=label)
 
     def _init(self, warm: Sequence[tuple[int, float | None]]):
+        """The belief after the warm-up answers, cached: an undo or a replay in this
+        process does not repeat the subspace construction."""
         kept = sorted((i, y) for i, y in warm if y is not None)
-        if len(kept) == self.num_warmup:
-            y = np.asarray([y for _, y in kept], np.float32)
-            pairs = jax.tree.map(jnp.asarray, self.task.pairs(self.task.warmup, y))
-            return self.compiled.init(self.k_init, pairs)
-        idx = np.asarray([i for i, _ in kept], np.int64)
-        y = np.asarray([y for _, y in kept], np.float32)
-        pairs = jax.tree.map(jnp.asarray, self.task.pairs(self.task.warmup.take(idx), y))
-        return self._init_any(self.k_init, pairs)
+        key = tuple(kept)
+        if key not in self._inits:
+            if len(self._inits) >= 16:
+                self._inits.pop(next(iter(self._inits)))
+            self._inits[key] = self._init_uncached(kept)
+        return self._inits[key]
+
+    def _init_uncached(self, kept: list[tuple[int, float]]):
+        """Skipped warm-up pairs enter with weight w = 0 (as padding rows do), so the
+        compiled ``init`` serves; only when every pair was skipped is there no data (the
+        random subspace of a run without warm-up, compiled for the empty set)."""
+        if not kept:
+            empty = self.task.pairs(self.task.warmup.take(np.arange(0)), np.zeros(0, np.float32))
+            return self._init_any(self.k_init, jax.tree.map(jnp.asarray, empty))
+        y, w = np.zeros(self.num_warmup, np.float32), np.zeros(self.num_warmup, np.float32)
+        for i, label in kept:
+            y[i], w[i] = label, 1.0
+        pairs = self.task.pairs(self.task.warmup, y)._replace(w=w)
+        return self.compiled.init(self.k_init, jax.tree.map(jnp.asarray, pairs))
 
     def _test_loglik(self, p: np.ndarray) -> float | None:
         return float(evaluate(p, self.task.test_y)["test_loglik"]) if self.has_labels else None

@@ -62,19 +62,25 @@ class _Posterior:
 
 
 class AnnotationSession:
-    """See the module docstring. ``store=None`` keeps the answers in memory only."""
+    """See the module docstring. ``store=None`` keeps the answers in a temporary file;
+    ``engine`` reuses the compiled steps of another session with the same config;
+    ``on_media(segments)`` hears the segments about to be shown (to render them early)."""
 
     def __init__(self, config: RunConfig, store: str | os.PathLike | None = None, *, annotator: str = "default",
                  shared_posterior: bool = False, speculate: bool = True, dataset: TrajectoryDataset | None = None,
-                 on_media: Callable[[list], None] | None = None):
+                 on_media: Callable[[list], None] | None = None, engine: Engine | None = None):
         self.config, self.default_annotator = config, check_annotator(annotator)
         self.shared, self.speculate, self._on_media = bool(shared_posterior), bool(speculate), on_media
+        if engine is not None and (engine.config != config or (dataset is not None and engine.task.dataset is not dataset)):
+            raise ValueError("engine: compiled for another config or dataset")
+        if engine is not None:
+            dataset = engine.task.dataset
         ds = dataset if dataset is not None else load_dataset(config.task.dataset, seed=config.task.dataset_seed, require_rewards=False)
         self.dataset, self.fingerprint = ds, dataset_fingerprint(ds)
         self.store = self._open_store(store)
         try:
-            self.task = annotation_task(config, ds)
-            self.engine = Engine(config, self.task)
+            self.task = annotation_task(config, ds) if engine is None else engine.task
+            self.engine = Engine(config, self.task) if engine is None else engine
             self._cv = threading.Condition(threading.RLock())
             self._posteriors: dict[str, _Posterior] = {}
             self.worker = Worker()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import typer
 
+from .annotate import annotate, export_labels
 from .experiments import MultiValueCommand, datasets, report, sweep
 from .run import run
 
@@ -14,6 +15,8 @@ app.command()(run)
 app.command(cls=MultiValueCommand)(sweep)
 app.command()(report)
 app.command()(datasets)
+app.command()(annotate)
+app.command(name="export-labels")(export_labels)
 
 
 def main() -> None:

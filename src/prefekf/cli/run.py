@@ -45,6 +45,8 @@ def run(
     out_dir: Path = typer.Option(Path("runs/latest"), "--out", help="Run directory to write (created; refused if it holds anything else)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an earlier run in --out (only the files prefekf wrote)."),
     resume: Optional[Path] = typer.Option(None, "--resume", help="Continue the incomplete run in this directory with its recorded config."),
+    labels: Optional[Path] = typer.Option(None, "--labels", help="Replay recorded answers (a prefekf annotate store, or its .jsonl/.csv export) with their recorded settings instead of the synthetic annotator."),
+    annotator: Optional[str] = typer.Option(None, "--annotator", help="With --labels: whose answers (a store of several annotators)."),
     quiet: bool = typer.Option(False, help="No progress bar."),
     debug: bool = typer.Option(False, help="Show tracebacks."),
 ) -> None:
@@ -57,6 +59,10 @@ def run(
     from ..experiments.runner import NonFiniteMetricError, run as run_fn
 
     quiet_third_party()
+    if labels is not None:
+        from .annotate import run_labels
+
+        return run_labels(labels, out_dir, annotator=annotator, settings=settings, overwrite=overwrite, debug=debug)
     try:
         config = _config(settings, option, resume)
         target = resume if resume is not None else out_dir

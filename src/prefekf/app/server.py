@@ -1,0 +1,154 @@
+"""The web app: a thin FastAPI layer over :class:`~prefekf.app.session.AnnotationSession`.
+
+Routes (documented for clients in docs/annotate.md):
+
+    GET  /                        the page (server-rendered; JavaScript and CSS from /static)
+    GET  /api/query?annotator=ID  the current query (blocks ≤ 60 s while it is computed)
+    POST /api/answer              {"query_id", "answer", "answer_id", "annotator"}
+    POST /api/undo                {"annotator"}
+    GET  /api/state?annotator=ID  progress, test log-likelihood, posterior digest
+    GET  /api/export?format=jsonl|csv[&annotator=ID]
+    GET  /media/<start>-<length>.webm|json   a segment's video or plot data
+
+Session errors map to HTTP statuses: :class:`InvalidRequest` → 422, :class:`Conflict`
+→ 409, :class:`QueryTimeout` → 503. With a token every request needs it: ``?token=``
+once (answered with a cookie), the cookie, or ``Authorization: Bearer``; else 401.
+"""
+
+
+import html
+import json
+import secrets
+from importlib import resources
+from typing import Any, Literal, Optional
+
+from .._optional import require
+from .export import EXPORT_FORMATS, export_text
+from .media import Media
+from .records import ANNOTATOR_PATTERN, Conflict, InvalidRequest, Query, QueryTimeout
+from .session import AnnotationSession
+
+__all__ = ["create_app", "query_json", "LOCAL_HOSTS", "TOKEN_COOKIE"]
+
+LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
+TOKEN_COOKIE = "prefekf_token"
+_STATIC = resources.files("prefekf.app") / "static"
+
+
+def query_json(session: AnnotationSession, media: Media | None, q: Query) -> dict[str, Any]:
+    """The API's form of a query (no model prediction: it is shown after the answer)."""
+    ext = media.ext if media is not None else "json"
+    url = lambda s: f"/media/{s.start}-{s.length}.{ext}"  # noqa: E731
+    return {"done": False, "query_id": q.query_id, "annotator": q.annotator, "step": q.step, "budget": q.budget,
+            "phase": q.phase, "media_kind": media.kind if media is not None else "plot",
+            "media": {"left": url(q.left_segment), "right": url(q.right_segment)},
+            "segments": {"left": q.left_segment._asdict(), "right": q.right_segment._asdict()}}
+
+
+def create_app(session: AnnotationSession, media: Media | None = None, *, token: str | None = None, title: str | None = None):
+    """The FastAPI application serving ``session`` (and ``media``, if given)."""
+    fastapi = require("fastapi", "app", "prefekf annotate")
+    from fastapi import Body, FastAPI, HTTPException, Query as Q, Request
+    from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, PlainTextResponse, RedirectResponse
+    from fastapi.staticfiles import StaticFiles
+    from pydantic import BaseModel, ConfigDict, Field
+
+    class AnswerBody(BaseModel):
+        model_config = ConfigDict(extra="forbid")
+        query_id: str = Field(min_length=1, max_length=200)
+        answer: Literal["left", "right", "equal", "skip"]
+        answer_id: str = Field(min_length=8, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
+        annotator: Optional[str] = Field(default=None, pattern=f"^{ANNOTATOR_PATTERN}$")
+
+    class UndoBody(BaseModel):
+        model_config = ConfigDict(extra="forbid")
+        annotator: Optional[str] = Field(default=None, pattern=f"^{ANNOTATOR_PATTERN}$")
+
+    app = FastAPI(title="prefekf annotate", docs_url=None, redoc_url=None, openapi_url=None)
+    annotator_q = Q(None, pattern=f"^{ANNOTATOR_PATTERN}$")
+
+    @app.middleware("http")
+    async def check_token(request: Request, call_next):
+        if token is None:
+            return await call_next(request)
+        given = request.query_params.get("token")
+        if given is not None and secrets.compare_digest(given, token):
+            if request.method == "GET" and not request.url.path.startswith(("/api/", "/media/")):
+                params = [(k, v) for k, v in request.query_params.multi_items() if k != "token"]
+                target = request.url.path + ("?" + "&".join(f"{k}={v}" for k, v in params) if params else "")
+                response = RedirectResponse(target, status_code=303)
+            else:
+                response = await call_next(request)
+            response.set_cookie(TOKEN_COOKIE, token, httponly=True, samesite="strict")
+            return response
+        auth = request.headers.get("authorization", "")
+        cookie = request.cookies.get(TOKEN_COOKIE, "")
+        if secrets.compare_digest(cookie, token) or secrets.compare_digest(auth, f"Bearer {token}"):
+            return await call_next(request)
+        return JSONResponse({"detail": "access token required: open the URL printed by prefekf annotate (…?token=…)"},
+                            status_code=401)
+
+    def call(fn, *args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except InvalidRequest as e:
+            raise HTTPException(422, str(e)) from None
+        except Conflict as e:
+            raise HTTPException(409, str(e)) from None
+        except QueryTimeout as e:
+            raise HTTPException(503, str(e), headers={"Retry-After": "1"}) from None
+
+    @app.get("/api/query")
+    def get_query(annotator: Optional[str] = annotator_q):
+        q = call(session.next_query, annotator, timeout=60.0)
+        if q is None:
+            st = call(session.state, annotator)
+            return {"done": True, "step": st["num_answers"], "budget": st["budget"]}
+        return query_json(session, media, q)
+
+    @app.post("/api/answer")
+    def post_answer(body: AnswerBody = Body(...)):
+        return call(session.answer, body.query_id, body.answer, annotator=body.annotator, answer_id=body.answer_id)
+
+    @app.post("/api/undo")
+    def post_undo(body: Optional[UndoBody] = Body(None)):
+        return call(session.undo, body.annotator if body is not None else None)
+
+    @app.get("/api/state")
+    def get_state(annotator: Optional[str] = annotator_q):
+        return call(session.state, annotator)
+
+    @app.get("/api/export")
+    def get_export(format: str = Q("jsonl"), annotator: Optional[str] = annotator_q):
+        if format not in ("jsonl", "csv"):
+            raise HTTPException(422, f"format {format!r}: expected jsonl or csv")
+        text = export_text(session.store.rows(annotator=annotator), format)
+        return PlainTextResponse(text, media_type=EXPORT_FORMATS[format],
+                                 headers={"Content-Disposition": f'attachment; filename="labels.{format}"'})
+
+    @app.get("/media/{name}")
+    def get_media(name: str):
+        seg = media.parse(name) if media is not None else None
+        if seg is None:
+            raise HTTPException(404, f"{name}: not a segment of this dataset")
+        if media.kind == "plot":
+            return media.plot(seg)
+        return FileResponse(media.video(seg), media_type="video/webm", headers={"Cache-Control": "max-age=86400"})
+
+    @app.get("/", response_class=HTMLResponse)
+    def page(annotator: Optional[str] = annotator_q):
+        who = annotator or session.default_annotator
+        boot = {"annotator": who, "budget": session.total, "warmup": session.engine.num_warmup,
+                "media_kind": media.kind if media is not None else "plot", "shared": session.shared,
+                "has_test_labels": session.engine.has_labels, "task_text": media.task_text if media is not None else ""}
+        heading = title or f"{session.dataset.name}: which is better?"
+        text = (_STATIC / "index.html").read_text()
+        for key, value in {"title": html.escape(heading), "annotator": html.escape(who), "budget": str(session.total),
+                           "method": html.escape(f"{session.config.method.name} / {session.config.acquisition.name}"),
+                           "boot": json.dumps(boot).replace("</", "<\\/")}.items():
+            text = text.replace("{{" + key + "}}", value)
+        return HTMLResponse(text, headers={"Cache-Control": "no-store"})
+
+    app.mount("/static", StaticFiles(directory=str(_STATIC)), name="static")
+    del fastapi
+    return app

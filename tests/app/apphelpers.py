@@ -1,0 +1,53 @@
+"""Helpers of the app tests (constants, answering, a server subprocess)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import socket
+import time
+from pathlib import Path
+
+#: 4 warm-up + 46 labels = 50 answers per annotator (the concurrency test's count).
+TINY = dict(dataset="synthetic", segment_length=10, pool_size=300, test_size=100, budget=46, warmup=4, num_samples=8,
+            subspace_dim=20, method_options={"sgd": {"num_steps": 60, "burnin": 10}})
+SRC = Path(__file__).resolve().parents[2] / "src"
+
+
+def answer_all(session, answers, annotator=None):
+    """Answer the next queries with ``answers`` (a list of left/right/equal/skip/a/b or
+    'oracle'); returns the queries answered."""
+    asked = []
+    for a in answers:
+        q = session.next_query(annotator)
+        assert q is not None
+        session.answer(q.query_id, session.oracle_answer(q) if a == "oracle" else a, annotator=annotator)
+        asked.append(q)
+    return asked
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_server(args: list[str], port: int, env_extra: dict | None = None, timeout: float = 240.0) -> subprocess.Popen:
+    """``prefekf annotate ARGS --port PORT`` in a subprocess; returns once it answers."""
+    import urllib.request
+
+    env = {**os.environ, "PYTHONPATH": str(SRC) + os.pathsep + os.environ.get("PYTHONPATH", ""), **(env_extra or {})}
+    proc = subprocess.Popen([sys.executable, "-c", "from prefekf.cli import main; main()", "annotate", *args, "--port", str(port)],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if proc.poll() is not None:
+            raise RuntimeError(f"server exited {proc.returncode}: {proc.stdout.read()}")
+        try:
+            urllib.request.urlopen(f"http://127.0.0.1:{port}/api/state", timeout=2).read()
+            return proc
+        except OSError:
+            time.sleep(0.3)
+    proc.kill()
+    raise RuntimeError(f"server did not start in {timeout} s")
