@@ -28,11 +28,21 @@ from .media import Media
 from .records import ANNOTATOR_PATTERN, Conflict, InvalidRequest, Query, QueryTimeout
 from .session import AnnotationSession
 
-__all__ = ["create_app", "query_json", "LOCAL_HOSTS", "TOKEN_COOKIE"]
+__all__ = ["create_app", "query_json", "access_token", "LOCAL_HOSTS", "TOKEN_COOKIE"]
 
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
 TOKEN_COOKIE = "prefekf_token"
 _STATIC = resources.files("prefekf.app") / "static"
+
+
+def access_token(host: str, token: str | None) -> tuple[str | None, str | None]:
+    """The token to require and a warning to print: on localhost none unless given; on any
+    other address the given one or a generated one, and the warning that the traffic is
+    unencrypted."""
+    if host in LOCAL_HOSTS:
+        return token, None
+    return (token or secrets.token_urlsafe(18),
+            f"serving on {host}: the traffic is unencrypted; beyond a trusted network put a TLS reverse proxy in front")
 
 
 def query_json(session: AnnotationSession, media: Media | None, q: Query) -> dict[str, Any]:

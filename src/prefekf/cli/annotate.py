@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import os
-import secrets
 from pathlib import Path
 from typing import Any, Optional
 
@@ -52,7 +51,7 @@ def annotate(
         uvicorn = require("uvicorn", "app", "prefekf annotate")
         from ..app import AnnotationSession, Media, create_app, start_autopilot
         from ..app.records import check_annotator, dataset_fingerprint
-        from ..app.server import LOCAL_HOSTS
+        from ..app.server import LOCAL_HOSTS, access_token
         from ..config import RunConfig
         from ..datasets import load_dataset
 
@@ -62,8 +61,7 @@ def annotate(
             settings = {**settings, "hidden": parse_hidden(settings["hidden"], "--hidden")}
         config = RunConfig(**settings, **({"method_options": opts} if opts else {}))
         local = host in LOCAL_HOSTS
-        if not local and token is None:
-            token = secrets.token_urlsafe(18)
+        token, warning = access_token(host, token)
         console.print(f"loading {config.task.dataset}…", highlight=False)
         ds = load_dataset(config.task.dataset, seed=config.task.dataset_seed, require_rewards=False)
         media = Media(ds, dataset_fingerprint(ds), render=render, cache_dir=media_dir)
@@ -81,9 +79,8 @@ def annotate(
         url = f"http://{host if local or host not in ('0.0.0.0', '::') else 'HOST'}:{port}/" + (f"?token={token}" if token else "")
         out.print(f"prefekf annotate: {ds.name}, {config.method.name}/{config.acquisition.name}, store {session.store.path} "
                   f"({st['num_answers']} / {st['budget']} answers of {annotator})\nopen {url}", highlight=False, soft_wrap=True)
-        if not local:
-            console.print("[yellow]warning:[/] traffic is unencrypted; beyond a trusted network put a TLS reverse proxy in front",
-                          highlight=False)
+        if warning:
+            console.print(f"[yellow]warning:[/] {warning}", highlight=False)
         if autopilot:
             start_autopilot(session, annotator, think_s=autopilot_think)
         uvicorn.run(app, host=host, port=port, log_level="warning")
