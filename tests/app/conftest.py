@@ -19,6 +19,24 @@ from prefekf.datasets import make_synthetic, write_d4rl_hdf5  # noqa: E402
 from apphelpers import TINY  # noqa: E402
 
 
+@pytest.fixture(scope="package", autouse=True)
+def compilation_cache(tmp_path_factory):
+    """JAX's persistent compilation cache while the app tests run: the sessions, replays
+    and runs of one config compile the same steps; a cached executable is the same binary,
+    so results are unchanged. Switched off again afterwards."""
+    import jax
+    from jax.experimental.compilation_cache import compilation_cache as cc
+
+    old = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.mktemp("jax-cache")))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    cc.reset_cache()
+    yield
+    jax.config.update("jax_compilation_cache_dir", old[0])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", old[1])
+    cc.reset_cache()
+
+
 @pytest.fixture(scope="session")
 def tiny_config() -> RunConfig:
     return RunConfig(**TINY)

@@ -72,6 +72,7 @@ class Query:
     score: float | None  # acquisition score (pool queries)
     prob: float | None   # model's p(a ≻ b) before the answer (pool queries)
     shown_at: str | None = None
+    shown: float | None = dataclasses.field(default=None, compare=False, repr=False)  # time.monotonic() when first shown
 
     @property
     def left_segment(self) -> Segment:

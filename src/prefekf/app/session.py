@@ -83,6 +83,10 @@ class AnnotationSession:
             self.engine = Engine(config, self.task) if engine is None else engine
             self._cv = threading.Condition(threading.RLock())
             self._posteriors: dict[str, _Posterior] = {}
+            #: transitions served by a finished speculation (hit), one still running when the
+            #: answer came (late), or computed after the answer (miss)
+            self.speculation = {"hit": 0, "late": 0, "miss": 0}
+            self._timing = {"transition_s": 0.0, "think_s": 3.0}  # running means (see _speculate)
             self.worker = Worker()
             for key in self.store.posteriors():
                 self._posteriors[key] = self._rebuild(key)
@@ -207,7 +211,7 @@ class AnnotationSession:
                 q = post.pending.get(annotator)
                 if q is not None:
                     if q.shown_at is None:
-                        q = post.pending[annotator] = _replace(q, shown_at=now_iso())
+                        q = post.pending[annotator] = _replace(q, shown_at=now_iso(), shown=time.monotonic())
                     return q
                 c = self._candidate(post, annotator)
                 if c[0] == "done":
@@ -249,6 +253,8 @@ class AnnotationSession:
                                + (f" (that is {q.query_id!r})" if q is not None else ""))
             canonical = canonical_answer(q, answer)
             label = label_of(canonical)
+            if q.shown is not None:
+                self._observe("think_s", time.monotonic() - q.shown)
             n_after = post.committed + 1
             response = {"step": n_after, "done": n_after >= self.total, "predicted_left": q.predicted_left()}
             row = self._row(post, q, answer, canonical, label, n_after, answer_id, sha, response)
@@ -257,6 +263,8 @@ class AnnotationSession:
             post.updates += int(row["update_step"] is not None)
             del post.pending[annotator]
             chosen = post.spec.pop((q.query_id, label), None)
+            if chosen is not None and chosen[1].running():
+                chosen[1].finished_after_answer = True  # the worker finishes it before the transition runs
             for _, fut in post.spec.values():
                 fut.cancel()
             post.spec.clear()
@@ -338,12 +346,17 @@ class AnnotationSession:
             with self._cv:
                 base = post.pos
             fut = chosen[1] if chosen is not None and chosen[0] is base else None
-            if fut is not None and fut.done() and not fut.cancelled() and fut.exception() is None:
+            if fut is not None and fut.done() and not fut.cancelled() and fut.exception() is None and fut.result() is not None:
                 new = fut.result()
+                self.speculation["late" if getattr(fut, "finished_after_answer", False) else "hit"] += 1
             else:
+                self.speculation["miss"] += int(chosen is not None)
                 if fut is not None:
                     fut.cancel()
+                t0 = time.monotonic()
                 new, _ = self.engine.advance(base, q.phase, q.index, label)
+                if q.phase == "pool":
+                    self._observe("transition_s", time.monotonic() - t0)
             self.store.set_test_loglik(seq, new.test_loglik)
             with self._cv:
                 post.pos = new
@@ -388,21 +401,35 @@ class AnnotationSession:
             self._cv.notify_all()
 
     def _speculate(self, post: _Posterior, q: Query) -> None:
-        """Queue the positions after each answer ``q`` may get, most likely first."""
+        """Queue the positions after each answer ``q`` may get, most likely first.
+
+        A running job cannot be stopped, and one still running when the answer arrives
+        delays it; so a speculation after the first starts only if it is expected to end
+        before the person answers (running means of the time a transition takes and of
+        the time people take to answer)."""
         if self._on_media is not None:
             self._on_media([q.left_segment, q.right_segment])
         base = post.pos
         last_warmup = q.phase == "warmup" and len(base.warm) == self.engine.num_warmup - 1
         if not self.speculate or (q.phase == "warmup" and not last_warmup) or post.committed + 1 >= self.total:
             return
+        created = time.monotonic()
         first = 1.0 if (q.prob is None or q.prob >= 0.5) else 0.0
         for rank, y in enumerate((first, 1.0 - first, 0.5, None)):
-            def job(y=y):
+            def job(y=y, rank=rank):
+                t0 = time.monotonic()
+                if rank and t0 - created + self._timing["transition_s"] > self._timing["think_s"]:
+                    return None  # it would most likely still run when the answer comes
                 new, _ = self.engine.advance(base, q.phase, q.index, y)
+                self._observe("transition_s", time.monotonic() - t0)
                 if self._on_media is not None and new.nxt is not None:
                     self._on_media(list(segments_of(self.task.pool, new.nxt.index)))
                 return new
             post.spec[(q.query_id, y)] = (base, self.worker.submit(SPECULATIVE + rank, job))
+
+    def _observe(self, name: str, value: float, weight: float = 0.3) -> None:
+        """Exponential running mean of a duration (seconds)."""
+        self._timing[name] = (1.0 - weight) * self._timing[name] + weight * value
 
 
 def _replace(q: Query, **changes: Any) -> Query:
