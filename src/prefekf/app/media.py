@@ -122,7 +122,10 @@ def encode_webm(frames: np.ndarray, fps: float, path: Path) -> None:
     try:
         stream = container.add_stream("libvpx", rate=max(1, int(round(fps))))
         stream.width, stream.height, stream.pix_fmt = frames.shape[2], frames.shape[1], "yuv420p"
-        stream.options = {"deadline": "realtime", "cpu-used": "8", "crf": "12", "b": "600k"}
+        stream.bit_rate = 400_000
+        # libvpx's fastest settings: one thread, no look-ahead (≈ 60 ms for 50 frames at 240 px,
+        # against seconds at cpu-used 8); the clips stay sharp at this size
+        stream.options = {"deadline": "realtime", "cpu-used": "16", "threads": "1", "lag-in-frames": "0"}
         for f in frames:
             for packet in stream.encode(av.VideoFrame.from_ndarray(f, format="rgb24")):
                 container.mux(packet)
@@ -155,7 +158,7 @@ class Media:
         self._futures: dict[Segment, Future] = {}
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
-        self._count = 0
+        self._count = self._generation = 0
         if self.kind == "video":
             self.dir.mkdir(parents=True, exist_ok=True)
             self._ready = threading.Event()
@@ -200,13 +203,19 @@ class Media:
             return path
         return self._submit(seg, 0).result(timeout)
 
-    def prerender(self, segments: list[Segment]) -> None:
-        """Render these in the background (after any requested video)."""
-        if self.kind != "video":
+    def prerender(self, segments: list[Segment], rank: int = 0) -> None:
+        """Render these in the background, after any requested video: ``rank`` 0 for the
+        query now shown (it starts a new generation: older prerenders not begun are
+        dropped), 1 for the likeliest next query; higher ranks are not worth the CPU the
+        passes need."""
+        if self.kind != "video" or rank > 1:
             return
+        with self._lock:
+            if rank == 0:
+                self._generation += 1
         for seg in segments:
             if not (self.dir / self.name(seg)).is_file():
-                self._submit(seg, 1)
+                self._submit(seg, 1 + rank)
 
     def _submit(self, seg: Segment, priority: int) -> Future:
         with self._lock:
@@ -214,7 +223,7 @@ class Media:
             if fut is None or (fut.done() and fut.exception() is not None):
                 fut = self._futures[seg] = Future()
             self._count += 1
-            self._jobs.put((priority, self._count, seg, fut))
+            self._jobs.put((priority, self._count, seg, fut, self._generation))
             return fut
 
     def _run(self) -> None:
@@ -228,12 +237,12 @@ class Media:
             return
         self._ready.set()
         while True:
-            _, _, seg, fut = self._jobs.get()
+            priority, _, seg, fut, generation = self._jobs.get()
             if seg is None:
                 renderer.close()
                 return
-            if fut.done():
-                continue
+            if fut.done() or (priority > 0 and generation < self._generation):
+                continue  # done, or a prerender for a query that is no longer next
             path = self.dir / self.name(seg)
             try:
                 if not path.is_file():
@@ -245,5 +254,5 @@ class Media:
 
     def close(self) -> None:
         if self._thread is not None and self._thread.is_alive():
-            self._jobs.put((-1, -1, None, None))
+            self._jobs.put((-1, -1, None, None, 0))
             self._thread.join(timeout=30)

@@ -20,7 +20,7 @@ from ..task import Task, prepare_task
 __all__ = [
     "SessionError", "InvalidRequest", "Conflict", "QueryTimeout", "Segment", "Query", "ANSWERS", "ANNOTATOR_PATTERN",
     "check_annotator", "canonical_answer", "label_of", "dataset_fingerprint", "learner_record", "config_differences",
-    "annotation_task", "request_sha",
+    "annotation_task", "request_sha", "segments_of",
 ]
 
 #: Answers a client gives: the screen side preferred, about equal, or can't tell (skip).

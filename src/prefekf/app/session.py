@@ -64,11 +64,12 @@ class _Posterior:
 class AnnotationSession:
     """See the module docstring. ``store=None`` keeps the answers in a temporary file;
     ``engine`` reuses the compiled steps of another session with the same config;
-    ``on_media(segments)`` hears the segments about to be shown (to render them early)."""
+    ``on_media(segments, rank)`` hears the segments about to be shown (rank 0: the query
+    shown now; 1 + k: the query after the k-th likeliest answer), to render them early."""
 
     def __init__(self, config: RunConfig, store: str | os.PathLike | None = None, *, annotator: str = "default",
                  shared_posterior: bool = False, speculate: bool = True, dataset: TrajectoryDataset | None = None,
-                 on_media: Callable[[list], None] | None = None, engine: Engine | None = None):
+                 on_media: Callable[[list, int], None] | None = None, engine: Engine | None = None):
         self.config, self.default_annotator = config, check_annotator(annotator)
         self.shared, self.speculate, self._on_media = bool(shared_posterior), bool(speculate), on_media
         if engine is not None and (engine.config != config or (dataset is not None and engine.task.dataset is not dataset)):
@@ -135,6 +136,8 @@ class AnnotationSession:
     def close(self) -> None:
         self.worker.close()
         self.store.close()
+        if getattr(self, "_tmp", None) is not None:
+            self._tmp.cleanup()
 
     def __enter__(self) -> "AnnotationSession":
         return self
@@ -408,7 +411,7 @@ class AnnotationSession:
         before the person answers (running means of the time a transition takes and of
         the time people take to answer)."""
         if self._on_media is not None:
-            self._on_media([q.left_segment, q.right_segment])
+            self._on_media([q.left_segment, q.right_segment], 0)
         base = post.pos
         last_warmup = q.phase == "warmup" and len(base.warm) == self.engine.num_warmup - 1
         if not self.speculate or (q.phase == "warmup" and not last_warmup) or post.committed + 1 >= self.total:
@@ -423,7 +426,7 @@ class AnnotationSession:
                 new, _ = self.engine.advance(base, q.phase, q.index, y)
                 self._observe("transition_s", time.monotonic() - t0)
                 if self._on_media is not None and new.nxt is not None:
-                    self._on_media(list(segments_of(self.task.pool, new.nxt.index)))
+                    self._on_media(list(segments_of(self.task.pool, new.nxt.index)), 1 + rank)
                 return new
             post.spec[(q.query_id, y)] = (base, self.worker.submit(SPECULATIVE + rank, job))
 

@@ -277,7 +277,3 @@ class AnswerStore:
                 self._conn.execute("ROLLBACK")
                 raise
 
-
-def decode_config(meta: dict[str, str]) -> dict[str, Any]:
-    """The learner's config recorded in a store's meta table."""
-    return json.loads(meta["config"])
