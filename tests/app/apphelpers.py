@@ -27,6 +27,15 @@ def answer_all(session, answers, annotator=None):
     return asked
 
 
+def server_args(dataset, store, *extra: str) -> list[str]:
+    """``prefekf annotate`` flags of the server tests: a small task on ``dataset`` (the
+    same learner flags everywhere, so JAX's compilation cache serves every start after
+    the first)."""
+    return ["--dataset", str(dataset), "--store", str(store), "--segment-length", "20", "--pool-size", "200",
+            "--test-size", "50", "--budget", "12", "--warmup", "3", "--num-samples", "8", "--subspace-dim", "20",
+            "-o", "sgd.num_steps=60", "-o", "sgd.burnin=10", *extra]
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -4,12 +4,14 @@ dataset without rewards, and a server subprocess helper."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 pytest.importorskip("fastapi")
+os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports MuJoCo (the HalfCheetah fixture)
 
 from prefekf import RunConfig  # noqa: E402
 from prefekf.app import AnnotationSession, Engine  # noqa: E402
@@ -63,6 +65,13 @@ def make_session(tmp_path, tiny_config, tiny_engine):
             s.close()
         except Exception:
             pass
+
+
+@pytest.fixture(scope="session")
+def server_env(tmp_path_factory) -> dict:
+    """Environment of server subprocesses: one JAX compilation cache for all of them."""
+    return {"JAX_COMPILATION_CACHE_DIR": str(tmp_path_factory.mktemp("server-jax-cache")),
+            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "MUJOCO_GL": "egl"}
 
 
 @pytest.fixture(scope="session")

@@ -10,7 +10,7 @@ import shutil
 
 import pytest
 
-from apphelpers import free_port, start_server
+from apphelpers import free_port, server_args, start_server
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 ARGS = ["--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking", "--disable-component-update",
@@ -36,12 +36,10 @@ def browser():
         b.close()
 
 
-def test_answer_in_the_browser_kill_restart_and_continue(browser, cheetah_file, tmp_path):
+def test_answer_in_the_browser_kill_restart_and_continue(browser, cheetah_file, server_env, tmp_path):
     port = free_port()
-    args = ["--dataset", str(cheetah_file), "--store", str(tmp_path / "web.db"), "--annotator", "web", "--segment-length", "20",
-            "--pool-size", "200", "--test-size", "50", "--budget", "12", "--warmup", "3", "--num-samples", "8",
-            "--subspace-dim", "20", "-o", "sgd.num_steps=60", "-o", "sgd.burnin=10", "--media-dir", str(tmp_path / "media")]
-    env = {"JAX_COMPILATION_CACHE_DIR": str(tmp_path / "jax-cache"), "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
+    args = server_args(cheetah_file, tmp_path / "web.db", "--annotator", "web", "--media-dir", str(tmp_path / "media"))
+    env = server_env
     server = start_server(args, port, env)
     try:
         page = browser.new_page()

@@ -32,8 +32,6 @@ import numpy as np
 from ..datasets import TrajectoryDataset, cache_root
 from .records import Segment
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 __all__ = ["Media", "VideoSource", "video_source", "MEDIA_NAME"]
 
 log = logging.getLogger(__name__)
@@ -160,6 +158,9 @@ class Media:
         self._thread: threading.Thread | None = None
         self._count = self._generation = 0
         if self.kind == "video":
+            # headless rendering; MuJoCo reads this when it is first imported (prefekf annotate
+            # sets it before anything imports MuJoCo)
+            os.environ.setdefault("MUJOCO_GL", "egl")
             self.dir.mkdir(parents=True, exist_ok=True)
             self._ready = threading.Event()
             self._thread = threading.Thread(target=self._run, name="prefekf-render", daemon=True)

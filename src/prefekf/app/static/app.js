@@ -236,5 +236,17 @@
     else if (e.key === "Escape") { toggleHelp(false); }
   });
 
-  refreshState().then(loadQuery).catch((e) => { if (!stopped) status(`could not start: ${e.message}`); });
+  // Another tab or the autopilot may answer for this annotator: follow it.
+  async function poll() {
+    try {
+      if (!stopped && !busy && current && document.visibilityState === "visible") {
+        const next = await api("GET", "/api/query" + q({ annotator: who }));
+        if (!busy && current && (next.done || next.query_id !== current.query_id)) { await loadQuery(); await refreshState(); }
+      }
+    } catch (e) { /* shown by api() */ }
+    if (!stopped) setTimeout(poll, 3000);
+  }
+
+  refreshState().then(loadQuery).then(() => setTimeout(poll, 3000))
+    .catch((e) => { if (!stopped) status(`could not start: ${e.message}`); });
 })();
