@@ -69,7 +69,7 @@ def _child_quality(args: dict) -> dict:
 
     import prefekf
     from prefekf.acquisition import infogain
-    from prefekf.loop import _pass_keys, step_keys
+    from prefekf.loop import pass_keys, step_keys
     from prefekf.predictive import build_pair_index, make_pair_prob_fn
 
     cfg = prefekf.RunConfig(**args["config"])
@@ -85,7 +85,7 @@ def _child_quality(args: dict) -> dict:
     asked = jnp.zeros(task.pool.size, bool)
     cache, pct = None, []
     for t in range(cfg.budget):
-        ks, kc = _pass_keys(keys, t)
+        ks, kc = pass_keys(keys, t)
         if cache is None:
             idx, _, _, cache, _ = compiled.scoring_start(ks, kc, belief, asked)
         else:

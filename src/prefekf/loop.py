@@ -43,7 +43,7 @@ from .task import Task
 
 __all__ = [
     "Steps", "make_steps", "compile_steps", "CompiledSteps", "build_method", "resolve_beta", "run_loop", "LoopResult",
-    "LoopCheckpoint", "METRIC_COLUMNS", "step_keys",
+    "LoopCheckpoint", "METRIC_COLUMNS", "step_keys", "pass_keys",
 ]
 
 #: Columns every metrics row has (plus ``info_*`` diagnostics of the method's update).
@@ -111,10 +111,12 @@ class CompiledSteps(NamedTuple):
     scoring_step: Any
 
 
-def compile_steps(steps: Steps, key: Any, warmup: Any, pair: Any, num_pool: int) -> tuple[CompiledSteps, Any, dict[str, float]]:
+def compile_steps(steps: Steps, key: Any, warmup: Any, pair: Any, num_pool: int, *, donate: bool = True
+                  ) -> tuple[CompiledSteps, Any, dict[str, float]]:
     """Compile every step ahead of time for the run's fixed shapes; returns the compiled
-    steps, the belief's abstract shape and the compile time per step (seconds). The
-    scoring cache is donated to ``scoring_step``, which updates it in place."""
+    steps, the belief's abstract shape and the compile time per step (seconds). With
+    ``donate`` the scoring cache is donated to ``scoring_step``, which updates it in place
+    (a driver that passes one cache to several speculative steps sets it False)."""
     compile_s: dict[str, float] = {}
 
     def aot(name, fn, *args, donate=()):
@@ -131,7 +133,7 @@ def compile_steps(steps: Steps, key: Any, warmup: Any, pair: Any, num_pool: int)
     start_c = aot("acquire", steps.scoring_start, key, key, belief, asked)
     cache = jax.eval_shape(steps.scoring_start, key, key, belief, asked)[3]
     if jax.tree.leaves(cache):  # amortised: the pass keeps a cache between labels
-        step_c = aot("acquire", steps.scoring_step, key, key, belief, asked, cache, donate=(4,))
+        step_c = aot("acquire", steps.scoring_step, key, key, belief, asked, cache, donate=(4,) if donate else ())
     else:  # exact: every pass starts afresh
         step_c = lambda k_sample, k_score, belief, asked, cache: start_c(k_sample, k_score, belief, asked)  # noqa: E731
     # the stateless exact pass, for drivers that want it (compiled on first use)
@@ -145,7 +147,7 @@ def step_keys(config: RunConfig) -> tuple[Any, Any]:
     return k_init, jax.random.split(k_loop, 3 * (config.budget + 1)).reshape(config.budget + 1, 3)
 
 
-def _pass_keys(keys: Any, t: int) -> tuple[Any, Any]:
+def pass_keys(keys: Any, t: int) -> tuple[Any, Any]:
     """(sampling, scoring) keys of the pass after step t. The same for every acquisition,
     so an active run and a random run with the same seed share the warm-up belief *and*
     its M posterior draws: their step-0 metrics agree (paired by seed)."""
@@ -236,10 +238,10 @@ def run_loop(
         if t < config.budget or amortised:
             saved = _saved_part(cache) if amortised and cache is not None else None
             if cache is None:
-                (idx, sc, p, cache, ess), pass_s = _timed(compiled.scoring_start, *_pass_keys(keys, t), belief, asked)
+                (idx, sc, p, cache, ess), pass_s = _timed(compiled.scoring_start, *pass_keys(keys, t), belief, asked)
                 passes += 1.0
             else:
-                (idx, sc, p, cache, ess), pass_s = _timed(compiled.scoring_step, *_pass_keys(keys, t), belief, asked, cache)
+                (idx, sc, p, cache, ess), pass_s = _timed(compiled.scoring_step, *pass_keys(keys, t), belief, asked, cache)
                 passes += 1.0 / config.acquisition.refresh_groups if amortised else 1.0
             last = t == config.budget
             if scores_pool and not last:  # the pass is the acquisition; the test predictive came with it

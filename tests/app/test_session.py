@@ -195,3 +195,27 @@ def test_a_dataset_without_rewards_works_without_a_test_curve(tmp_path, rewardle
         assert st["posterior_digest"] is not None
     finally:
         s.close()
+
+
+def test_amortised_scoring_session_equals_prefekf_run_and_replays(tmp_path):
+    """With amortised scoring the draws carry over between passes: the session still
+    follows `prefekf run`, speculation included, and a restart replays every pass."""
+    from prefekf import RunConfig
+    from prefekf.app import Engine
+
+    config = RunConfig(**{**TINY, "budget": 12, "scoring": "amortised", "refresh_groups": 4})
+    engine = Engine(config, annotation_task(config, make_synthetic(seed=0)))
+    s = AnnotationSession(config, tmp_path / "a.db", engine=engine, annotator="ann")
+    answer_all(s, ["oracle"] * s.total)
+    ref = run(config)
+    st = s.state()
+    assert [v for _, v in st["curve"]] == [r["test_loglik"] for r in ref.rows]
+    assert st["posterior_digest"] == posterior_digest(ref.state)
+    s.close()
+    s2 = AnnotationSession(config, tmp_path / "b.db", engine=engine, annotator="ann")
+    answer_all(s2, ["left", "skip", "equal", "right"] * 2)
+    before = (s2.state()["posterior_digest"], s2.next_query().index)
+    s2.close()
+    s3 = AnnotationSession(config, tmp_path / "b.db", engine=engine, annotator="ann")
+    assert (s3.state()["posterior_digest"], s3.next_query().index) == before
+    s3.close()

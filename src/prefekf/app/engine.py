@@ -36,7 +36,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..config import RunConfig
-from ..loop import _pass_keys, build_method, compile_steps, make_steps, resolve_beta, step_keys
+from ..loop import build_method, compile_steps, make_steps, pass_keys, resolve_beta, step_keys
+from ..scoring import resolved_scoring
 from ..metrics import evaluate
 from ..models import pair_probs
 from ..task import Task
@@ -66,6 +67,7 @@ class Position:
     nxt: Candidate | None = None                         # the next pool query (None: warm-up, done or not computed)
     test_p: np.ndarray | None = None                     # [T] test predictive of the belief
     test_loglik: float | None = None
+    cache: Any = None                                    # amortised scoring: the draws after the last pass
 
     @property
     def ready(self) -> bool:
@@ -101,7 +103,10 @@ class Engine:
         self.has_labels = bool(task.test_y.size) and bool(np.all(np.isfinite(task.test_y)))
         one = task.pool_pair(0)
         t0 = time.perf_counter()
-        self.compiled, belief_shape, self.compile_s = compile_steps(self.steps, self.k_init, task.warmup_pairs(), one, task.pool.size)
+        # one cache may feed several speculative passes: no donation
+        self.compiled, belief_shape, self.compile_s = compile_steps(self.steps, self.k_init, task.warmup_pairs(), one, task.pool.size,
+                                                                    donate=False)
+        self.amortised = resolved_scoring(config, self.method) == "amortised"
         m, beta = self.method.num_samples, resolve_beta(config, task.max_len)
 
         def predict(key, belief, pair):
@@ -146,25 +151,30 @@ class Engine:
     def _test_loglik(self, p: np.ndarray) -> float | None:
         return float(evaluate(p, self.task.test_y)["test_loglik"]) if self.has_labels else None
 
-    def predict_and_next(self, u: int, belief: Any, asked: np.ndarray) -> tuple[np.ndarray, Candidate | None]:
+    def predict_and_next(self, u: int, belief: Any, asked: np.ndarray, cache: Any = None) -> tuple[np.ndarray, Candidate | None, Any]:
         """Test predictive after step u and, while labels remain, the next query (the
-        host loop's ``predict_and_next``)."""
-        if u < self.budget:
-            k_s, k_a = _pass_keys(self.keys, u, self.scores_pool)
-            idx, sc, p = self.compiled.acquire_evaluate(k_s, k_a, belief, jnp.asarray(asked))
+        host loop's ``predict_and_next``, amortised scoring's cache included); returns
+        (test predictive, candidate, cache after the pass)."""
+        if u < self.budget or self.amortised:
+            k_s, k_a = pass_keys(self.keys, u)
+            asked_j = jnp.asarray(asked)
+            if cache is None:
+                idx, sc, p, cache, _ = self.compiled.scoring_start(k_s, k_a, belief, asked_j)
+            else:
+                idx, sc, p, cache, _ = self.compiled.scoring_step(k_s, k_a, belief, asked_j, cache)
             idx = int(idx)
-            if idx < 0:
-                return np.asarray(p, np.float64), None
+            if idx < 0 or u >= self.budget:
+                return np.asarray(p, np.float64), None, cache
             prob = self._predict(k_s, belief, self.task.pool_pair(idx))
-            return np.asarray(p, np.float64), Candidate(idx, float(sc), float(prob))
-        return np.asarray(self.compiled.evaluate(self.keys[u, 0], belief), np.float64), None
+            return np.asarray(p, np.float64), Candidate(idx, float(sc), float(prob)), cache
+        return np.asarray(self.compiled.evaluate(self.keys[u, 0], belief), np.float64), None, cache
 
     def evaluated(self, pos: Position, exclude: np.ndarray | None = None) -> Position:
         """``pos`` with its pass run: next query (avoiding ``exclude``, bool [P]) and test
         predictive."""
         asked = pos.asked if exclude is None else (pos.asked | exclude)
-        p, nxt = self.predict_and_next(pos.u, pos.belief, asked)
-        return dataclasses.replace(pos, nxt=nxt, test_p=p, test_loglik=self._test_loglik(p))
+        p, nxt, cache = self.predict_and_next(pos.u, pos.belief, asked, pos.cache)
+        return dataclasses.replace(pos, nxt=nxt, test_p=p, test_loglik=self._test_loglik(p), cache=cache)
 
     # -- positions
     def start(self, *, evaluate: bool = True) -> Position:
@@ -199,12 +209,14 @@ class Engine:
         return (self.evaluated(new) if evaluate else new), info
 
     def replay(self, answers: Sequence[tuple[str, int, float | None]]) -> Position:
-        """The position after ``answers`` ((phase, index, label) in order): updates only,
-        then one pass for the last position."""
-        pos = self.start(evaluate=False)
+        """The position after ``answers`` ((phase, index, label) in order). Exact scoring:
+        updates only, then one pass for the last position. Amortised scoring keeps draws
+        between passes, so every pass the live session ran is run again (each 1/R of a
+        pass)."""
+        pos = self.start(evaluate=self.amortised)
         for phase, index, label in answers:
-            pos, _ = self.advance(pos, phase, index, label, evaluate=False)
-        return self.evaluated(pos) if pos.ready else pos
+            pos, _ = self.advance(pos, phase, index, label, evaluate=self.amortised)
+        return self.evaluated(pos) if pos.ready and not self.amortised else pos
 
     def oracle_label(self, phase: str, index: int) -> float | None:
         """The synthetic annotator's label of a pair (None when the dataset has none)."""

@@ -26,7 +26,7 @@ from ..config import ConfigError, RunConfig, config_from_dict
 from ..datasets import load_dataset
 from ..experiments.figures import plot_metrics
 from ..experiments.rundir import RunWriter
-from ..experiments.runner import _config_record, _posterior_arrays, environment
+from ..experiments.runner import config_record, posterior_arrays, environment
 from ..loop import METRIC_COLUMNS
 from ..metrics import evaluate, reliability
 from .engine import Engine, posterior_digest
@@ -100,6 +100,8 @@ def _replay_rows(engine: Engine, rows: list[dict[str, Any]], on_step: Callable[[
         grew = (r["phase"] == "warmup" and new.ready and not pos.ready) or (r["phase"] == "pool" and r["label"] is not None)
         pos = new
         if not grew:
+            if engine.amortised and pos.ready:  # the live session ran a pass after the skip: its draws moved on
+                pos = engine.evaluated(pos)
             continue
         pos = engine.evaluated(pos)
         pass_s = time.perf_counter() - t1
@@ -155,8 +157,8 @@ def replay_labels(labels: str | os.PathLike, out_dir: str | os.PathLike, *, anno
         }
         title = f"{config.method.name} / {config.acquisition.name} on {ds.name} (human labels)"
         figure = (lambda path: plot_metrics(out, path, title=title)) if engine.has_labels else None
-        writer.complete(config=_config_record(config, task, engine.method), rows=out, columns=METRIC_COLUMNS, summary=summary,
-                        posterior=_posterior_arrays(pos.belief, engine.model, task, capacity), figure=figure)
+        writer.complete(config=config_record(config, task, engine.method), rows=out, columns=METRIC_COLUMNS, summary=summary,
+                        posterior=posterior_arrays(pos.belief, engine.model, task, capacity), figure=figure)
     except BaseException as e:
         if writer.status != "complete":
             writer.fail(f"{type(e).__name__}: {e}")

@@ -29,7 +29,7 @@ from ..task import Task, prepare_task
 from .figures import plot_metrics
 from .rundir import RunDirError, RunWriter, load_arrays, read_run
 
-__all__ = ["RunState", "Result", "enable_compile_cache", "run", "write_run", "load_run", "LoadedRun", "NonFiniteMetricError", "environment"]
+__all__ = ["RunState", "Result", "enable_compile_cache", "config_record", "posterior_arrays", "run", "write_run", "load_run", "LoadedRun", "NonFiniteMetricError", "environment"]
 
 _METRICS = ("test_loglik", "test_acc", "ece", "brier")
 
@@ -108,11 +108,11 @@ def _resolved(config: RunConfig, task: Task, method: PosteriorMethod) -> dict[st
             "precision": resolve_precision(config.runtime.precision)}
 
 
-def _config_record(config: RunConfig, task: Task, method: PosteriorMethod) -> dict[str, Any]:
+def config_record(config: RunConfig, task: Task, method: PosteriorMethod) -> dict[str, Any]:
     return {**config.to_dict(), "resolved": _resolved(config, task, method)}
 
 
-def _posterior_arrays(state: Any, model: RewardMLP, task: Task, capacity: int) -> dict[str, np.ndarray]:
+def posterior_arrays(state: Any, model: RewardMLP, task: Task, capacity: int) -> dict[str, np.ndarray]:
     import json
 
     leaves = jax.tree.leaves(state)
@@ -252,7 +252,7 @@ def _run(config, writer, t0, phase, on_step, on_ready) -> Result:
     capacity = task.warmup.size + config.budget
     resume_from = _resume_point(writer, config, method, model, task) if writer is not None else None
     if writer is not None:
-        writer.write_config(_config_record(config, task, method))
+        writer.write_config(config_record(config, task, method))
 
     def step_done(row: dict[str, Any], point: LoopCheckpoint) -> None:
         _check_finite(row)
@@ -278,8 +278,8 @@ def _run(config, writer, t0, phase, on_step, on_ready) -> Result:
 
 def _complete(writer: RunWriter, result: Result, capacity: int) -> None:
     title = f"{result.config.method.name} / {result.config.acquisition.name} on {result.summary['dataset']['name']}"
-    writer.complete(config=_config_record(result.config, result.task, result.method), rows=result.rows, columns=METRIC_COLUMNS,
-                    summary=result.summary, posterior=_posterior_arrays(result.state, result.model, result.task, capacity),
+    writer.complete(config=config_record(result.config, result.task, result.method), rows=result.rows, columns=METRIC_COLUMNS,
+                    summary=result.summary, posterior=posterior_arrays(result.state, result.model, result.task, capacity),
                     figure=lambda path: plot_metrics(result.rows, path, title=title))
 
 
