@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 import prefekf
-from conftest import SOAR_TASKS as SOAR_DIRS, needs_soar
+from testkit import SOAR_TASKS as SOAR_DIRS, needs_soar
 from prefekf import build_method, prepare_task, run_loop
 from prefekf.datasets import make_synthetic
 

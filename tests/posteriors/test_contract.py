@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import CAPACITY, MODEL, WARM_N, built, random_pairs, row
+from testkit import CAPACITY, MODEL, WARM_N, built, random_pairs, row
 from prefekf.posteriors import METHODS, PosteriorMethod, make_method, reduced_compute
 from prefekf.posteriors.ensemble import EnsembleConfig
 

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from conftest import BETA, CAPACITY, MODEL, SHARED_OVERRIDES, WARM_N, built, random_pairs, row
+from testkit import BETA, CAPACITY, MODEL, SHARED_OVERRIDES, WARM_N, built, random_pairs, row
 from prefekf.models import pair_logits, pair_probs
 from prefekf.posteriors import make_method
 from prefekf.posteriors.retraining import make_buffer

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from conftest import MODEL, SEG_LEN, random_pairs
+from testkit import MODEL, SEG_LEN, random_pairs
 from prefekf.models import bt_loss, pair_logits
 from prefekf.posteriors.llmcmc import last_layer_design, last_layer_logdensity, run_nuts
 

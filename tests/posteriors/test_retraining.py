@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import BETA, CAPACITY, MODEL, built, concat, random_pairs, row
+from testkit import BETA, CAPACITY, MODEL, built, concat, random_pairs, row
 from prefekf.models import pair_probs
 from prefekf.posteriors.retraining import append_pair, make_buffer, sample_minibatch
 
