@@ -13,7 +13,7 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "prefekf"
 
 #: Bottom to top; a module may import from its own layer and the ones below.
 LAYERS = [
-    ("maths", {"_fields", "_optional", "linalg", "models", "metrics", "acquisition", "stats", "kernels", "amortised"}),
+    ("maths", {"_fields", "_optional", "linalg", "models", "metrics", "acquisition", "stats", "kernels", "amortised", "reward_metrics"}),
     ("data", {"datasets", "queries", "oracles", "predictive"}),
     ("methods", {"posteriors"}),
     ("run", {"config", "task", "scoring", "loop"}),

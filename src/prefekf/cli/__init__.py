@@ -5,6 +5,7 @@ from __future__ import annotations
 import typer
 
 from .experiments import MultiValueCommand, datasets, report, sweep
+from .offline_rl import label, offline_rl
 from .run import run
 
 __all__ = ["app", "main"]
@@ -14,6 +15,8 @@ app.command()(run)
 app.command(cls=MultiValueCommand)(sweep)
 app.command()(report)
 app.command()(datasets)
+app.command()(label)
+app.command("offline-rl")(offline_rl)
 
 
 def main() -> None:

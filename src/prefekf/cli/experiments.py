@@ -102,7 +102,10 @@ def sweep(
     methods: Optional[list[str]] = typer.Option(None, "--methods", help="Methods: ekf ensemble dropout laplace llmcmc."),
     acquisitions: Optional[list[str]] = typer.Option(None, "--acquisitions", help="Acquisitions (default infogain); random is added unless --no-random."),
     include_random: Optional[bool] = typer.Option(None, "--random/--no-random", help="Add random querying to the grid (default: yes)."),
-    preset_name: Optional[str] = typer.Option(None, "--preset", help="Start from a preset: main, acquisition, same-m, same-compute, no-warmup, scaling-m, scaling-params, subspace-ablation, calibration, soar."),
+    preset_name: Optional[str] = typer.Option(None, "--preset", help="Start from a preset: main, acquisition, same-m, same-compute, no-warmup, scaling-m, scaling-params, subspace-ablation, calibration, soar; or offline-rl (IQL on the runs of --reward-sweep)."),
+    reward_sweep: Optional[Path] = typer.Option(None, "--reward-sweep", help="offline-rl preset: RESULTS_DIR of a reward-learning sweep whose runs' rewards train IQL (plus gt and zero per task and seed)."),
+    iql_steps: Optional[int] = typer.Option(None, "--iql-steps", min=1, help="offline-rl preset: IQL steps per run (default 100000; paper scale 1000000)."),
+    eval_every: Optional[int] = typer.Option(None, "--eval-every", min=1, help="offline-rl preset: steps between evaluations (default 10000; paper scale 50000)."),
     paper_scale: Optional[bool] = typer.Option(None, "--paper-scale/--small-scale", help="Preset at the paper's scale (12 seeds, budget 60, pool 150000, test 3000) instead of the small CPU scale."),
     spec: Optional[Path] = typer.Option(None, "--spec", help="Sweep file (.toml, .yaml or .json); flags override it."),
     soar_root: Optional[Path] = typer.Option(None, help="Folder of SOAR task folders, for the soar preset (or $PREFEKF_SOAR_ROOT)."),
@@ -129,6 +132,12 @@ def sweep(
     from ..experiments.rundir import run_status
 
     quiet_third_party()
+    if preset_name == "offline-rl" or reward_sweep is not None:
+        _offline_rl_sweep(reward_sweep, out_dir, preset_name, paper_scale=bool(paper_scale), steps=iql_steps, eval_every=eval_every,
+                          tasks=tasks, seeds=seeds, methods=methods, acquisitions=acquisitions, dry_run=dry_run, debug=debug,
+                          run_kwargs=dict(backend=backend, address=address, num_cpus=num_cpus, cpus_per_run=cpus_per_run,
+                                          max_retries=max_retries, jax_cache=jax_cache, show_progress=not quiet))
+        return
     try:
         base = dict(settings)
         if "hidden" in base:
@@ -150,8 +159,12 @@ def sweep(
     except user_errors() as e:
         fail(e, debug)
         return
+    _print_counts(spec_obj.name, result)
+
+
+def _print_counts(name: str, result: Any) -> None:
     c = result.counts
-    out.print(f"sweep {spec_obj.name}: {c['planned']} runs · {c['done']} done · {c['skipped']} skipped (complete) · "
+    out.print(f"sweep {name}: {c['planned']} runs · {c['done']} done · {c['skipped']} skipped (complete) · "
               f"{c['resumed']} resumed · {c['failed']} failed → {result.out}", highlight=False, soft_wrap=True)
     if result.failures:
         for f in result.failures[:5]:
@@ -159,6 +172,35 @@ def sweep(
             console.print(f"[red]failed[/] {escape(f['run_id'])}: {escape(last)}", highlight=False, soft_wrap=True)
         console.print(f"tracebacks in {result.out / 'failures.json'}", highlight=False)
         raise typer.Exit(code=1)
+
+
+def _offline_rl_sweep(reward_sweep: Optional[Path], out_dir: Path, preset_name: Optional[str], *, paper_scale: bool, steps, eval_every,
+                      tasks, seeds, methods, acquisitions, dry_run: bool, debug: bool, run_kwargs: dict) -> None:
+    from ..config import ConfigError
+    from ..experiments import sweeps
+    from ..experiments.rundir import run_status
+    from ..offline_rl.sweep import plan_offline_rl, run_offline_rl_sweep
+
+    try:
+        if preset_name not in (None, "offline-rl"):
+            raise ConfigError(f"--reward-sweep goes with --preset offline-rl, not --preset {preset_name}")
+        if reward_sweep is None:
+            raise ConfigError("--preset offline-rl: give the reward-learning sweep's RESULTS_DIR with --reward-sweep DIR")
+        planned = plan_offline_rl(reward_sweep, paper_scale=paper_scale, steps=steps, eval_every=eval_every,
+                                  tasks=list(tasks or []) or None,
+                                  seeds=sweeps.parse_seeds(_split_values(seeds)) if seeds else None,
+                                  methods=_split_values(methods), acquisitions=_split_values(acquisitions))
+        if dry_run:
+            for p in planned:
+                state = run_status(out_dir / sweeps.RESULTS_SUBDIR / p.run_id) or "todo"
+                out.print(f"{state:9s} {p.run_id}", highlight=False, soft_wrap=True)
+            out.print(f"{len(planned)} offline-RL runs", highlight=False)
+            return
+        result = run_offline_rl_sweep(reward_sweep, out_dir, planned=planned, paper_scale=paper_scale, **run_kwargs)
+    except user_errors() as e:
+        fail(e, debug)
+        return
+    _print_counts("offline-rl", result)
 
 
 def report(

@@ -2,7 +2,10 @@
 
 Tasks (see :data:`GENERATED_TASKS`): ``halfcheetah-mixed`` (HalfCheetah-v5),
 ``hopper-mixed`` (Hopper-v5), ``walker2d-mixed`` (Walker2d-v5). Like D4RL's
-"medium-replay" / "medium-expert" they mix poor to good behaviour; the recipe (version
+"medium-replay" / "medium-expert" they mix poor to good behaviour; ``halfcheetah-replay``
+(HalfCheetah-v5) is a "medium-replay"-style mix — the CEM search's candidates with small
+noise and only 10 % of the best controller — on which behaviour cloning is poor, so
+offline RL with the true reward separates clearly from zero-reward IQL; the recipe (version
 :data:`RECIPE_VERSION`) is documented in :mod:`prefekf.datasets.mujoco_recipe`. Files are
 cached under :func:`cache_root` ``/ "datasets"`` in the D4RL schema, with names like
 ``hopper-mixed-seed0-n50000-r1.hdf5`` (plus a hash of non-default options) and reused.
@@ -58,6 +61,10 @@ GENERATED_TASKS: dict[str, GenRecipe] = {
     "hopper-mixed": GenRecipe("Hopper-v5", "Hopper-v5, random to CEM-tuned PD gait controller"),
     "walker2d-mixed": GenRecipe(
         "Walker2d-v5", "Walker2d-v5, random to CEM-tuned PD gait controller", search_iters=14
+    ),
+    "halfcheetah-replay": GenRecipe(
+        "HalfCheetah-v5", "HalfCheetah-v5, replay of the CEM search's candidates, 10 % best controller", search_horizon=300,
+        mix="replay",
     ),
 }
 

@@ -35,6 +35,14 @@ Exactly:
    A noisy action is ``clip((1 - eps) * pi(o, t) + eps * u, -1, 1)`` with
    ``u ~ U(-1, 1)^nj`` drawn fresh every step. The last episode is cut so that exactly
    ``num_states`` steps are stored; its last step is marked as a timeout.
+   **Replay mix** (``GenRecipe(mix="replay")``, D4RL "medium-replay" style: the data a
+   search leaves behind, mostly poor to medium, little of the best): the same search,
+   then 5 % ``random``; 85 % ``candidate``: the search's candidates in search order
+   (iteration by iteration, every ``stride``-th one so that the episodes span the whole
+   search, wrapping around), each episode with noise ``eps ~ U(0, 0.1)``; 10 % ``best``:
+   ``pi_best`` with ``eps ~ U(0, 0.1)``. ``infos/policy`` is then the CEM iteration a
+   candidate came from (``search_iters`` for ``pi_best``). Adding the mix changed no
+   array of the ``"mixed"`` tasks (same random streams, same draws).
 4. **Determinism.** One ``np.random.SeedSequence(seed)`` spawns a search and a data
    stream; every episode (search or data) resets the env with its own seed drawn from
    them. Same seed and options give identical arrays.
@@ -58,13 +66,16 @@ import numpy as np
 
 from .d4rl_hdf5 import split_episodes
 
-__all__ = ["RECIPE_VERSION", "GenRecipe", "GaitController", "generate_arrays", "make_env", "mujoco_warnings_to_log", "recipe_identity", "run_episode"]
+__all__ = ["MIXES", "RECIPE_VERSION", "GenRecipe", "GaitController", "generate_arrays", "make_env", "mujoco_warnings_to_log", "recipe_identity", "run_episode"]
 
 log = logging.getLogger(__name__)
 
 RECIPE_VERSION = 1
 _GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0
 _SHARES = (("random", 0.05), ("iterate", 0.30), ("mixture", 0.65))
+_REPLAY_SHARES = (("random", 0.05), ("candidate", 0.85), ("best", 0.10))
+_REPLAY_NOISE = 0.1
+MIXES = {"mixed": _SHARES, "replay": _REPLAY_SHARES}
 
 
 @dataclass(frozen=True)
@@ -77,6 +88,7 @@ class GenRecipe:
     search_pop: int = 20
     search_horizon: int = 1000
     max_episode_steps: int = 1000
+    mix: str = "mixed"
 
 
 # --------------------------------------------------------------------------- controller
@@ -174,13 +186,14 @@ def run_episode(
 
 def _cem_search(
     env: Any, recipe: GenRecipe, rng: np.random.Generator
-) -> tuple[list[np.ndarray], np.ndarray, list[float], list[float]]:
+) -> tuple[list[np.ndarray], np.ndarray, list[float], list[float], np.ndarray]:
     """CEM over controller parameters.
 
-    Returns ``(iterates, best, candidate_best_scores, mean_scores)``: the mean at the start
-    of each iteration, the evaluated mean (start-of-iteration means and the final mean,
-    one rollout each) with the highest return, the best candidate score and the
-    evaluated mean score per iteration (the final mean's score appended last).
+    Returns ``(iterates, best, candidate_best_scores, mean_scores, candidates)``: the mean
+    at the start of each iteration, the evaluated mean (start-of-iteration means and the
+    final mean, one rollout each) with the highest return, the best candidate score and
+    the evaluated mean score per iteration (the final mean's score appended last), and
+    every candidate ``[search_iters, search_pop, P]`` in search order.
     """
     nj = env.action_space.shape[0]
     dt = float(env.unwrapped.dt)
@@ -190,6 +203,7 @@ def _cem_search(
     iterates: list[np.ndarray] = []
     cand_scores: list[float] = []
     mean_scores: list[float] = []
+    all_cands: list[np.ndarray] = []
 
     def evaluate(theta: np.ndarray) -> float:
         s = int(rng.integers(0, 2**31 - 1))
@@ -199,6 +213,7 @@ def _cem_search(
         iterates.append(mu.copy())
         mean_scores.append(evaluate(mu))
         cands = mu + sd * rng.standard_normal((recipe.search_pop, P))
+        all_cands.append(cands)
         rets = np.array([evaluate(th) for th in cands])
         elite = cands[np.argsort(rets)[-n_elite:]]
         mu, sd = elite.mean(axis=0), elite.std(axis=0) + 0.05
@@ -206,14 +221,18 @@ def _cem_search(
     mean_scores.append(evaluate(mu))
     evaluated = [*iterates, mu]
     best = evaluated[int(np.argmax(mean_scores))]
-    return iterates, best, cand_scores, mean_scores
+    return iterates, best, cand_scores, mean_scores, np.asarray(all_cands)
 
 def recipe_identity(name: str, seed: int, num_states: int, recipe: "GenRecipe") -> dict[str, Any]:
     """The metadata that identifies a generated file: a cached file whose metadata differs
-    in any of these was made by another recipe or settings."""
-    return {"name": name, "env_id": recipe.env_id, "recipe_version": RECIPE_VERSION, "seed": int(seed),
-            "num_states": int(num_states), "search_iters": recipe.search_iters, "search_pop": recipe.search_pop,
-            "search_horizon": recipe.search_horizon, "max_episode_steps": recipe.max_episode_steps}
+    in any of these was made by another recipe or settings (``mix`` only when it is not
+    the original ``"mixed"``, so the files of the mixed tasks keep their identity)."""
+    ident = {"name": name, "env_id": recipe.env_id, "recipe_version": RECIPE_VERSION, "seed": int(seed),
+             "num_states": int(num_states), "search_iters": recipe.search_iters, "search_pop": recipe.search_pop,
+             "search_horizon": recipe.search_horizon, "max_episode_steps": recipe.max_episode_steps}
+    if recipe.mix != "mixed":
+        ident["mix"] = recipe.mix
+    return ident
 
 
 def generate_arrays(name: str, seed: int, num_states: int, recipe: GenRecipe) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -232,28 +251,38 @@ def _generate_arrays_impl(
         dt = float(env.unwrapped.dt)
         ss_search, ss_data = np.random.SeedSequence(int(seed)).spawn(2)
         rng_search, rng = np.random.default_rng(ss_search), np.random.default_rng(ss_data)
-        iterates, best, search_scores, mean_scores = _cem_search(env, recipe, rng_search)
+        iterates, best, search_scores, mean_scores, cands = _cem_search(env, recipe, rng_search)
         t_search = time.perf_counter() - t0
         pi_best = GaitController(best, nj, dt)
         K = len(iterates)
+        shares = MIXES[recipe.mix]
+        flat_cands = cands.reshape(-1, cands.shape[-1])
+        n_cand_eps = max(1, int(round(dict(shares).get("candidate", 0.0) * num_states / recipe.max_episode_steps)))
+        stride = max(1, flat_cands.shape[0] // n_cand_eps)
 
         chunks: list[dict[str, np.ndarray]] = []
         labels: list[tuple[str, int, float, int]] = []  # (group, policy id, eps, n steps)
         total = 0
         target = 0.0
-        counters = {"iterate": 0, "mixture": 0}
-        for group, share in _SHARES:
+        counters = {"iterate": 0, "mixture": 0, "candidate": 0}
+        for group, share in shares:
             target += share * num_states
-            limit = num_states if group == _SHARES[-1][0] else int(round(target))
+            limit = num_states if group == shares[-1][0] else int(round(target))
             while total < limit:
                 if group == "random":
                     policy, pid, eps = None, -1, 1.0
                 elif group == "iterate":
                     k = counters["iterate"] % K
                     policy, pid, eps = GaitController(iterates[k], nj, dt), k, float(rng.uniform(0.0, 0.2))
-                else:
+                elif group == "mixture":
                     k = counters["mixture"]
                     policy, pid, eps = pi_best, K, float((k * _GOLDEN) % 1.0)
+                elif group == "candidate":
+                    c = (counters["candidate"] * stride) % flat_cands.shape[0]
+                    policy, pid = GaitController(flat_cands[c], nj, dt), c // cands.shape[1]
+                    eps = float(rng.uniform(0.0, _REPLAY_NOISE))
+                else:  # "best"
+                    policy, pid, eps = pi_best, K, float(rng.uniform(0.0, _REPLAY_NOISE))
                 if group in counters:
                     counters[group] += 1
                 reset_seed = int(rng.integers(0, 2**31 - 1))
@@ -293,13 +322,14 @@ def _generate_arrays_impl(
     q = np.quantile(rets, [0.0, 0.1, 0.5, 0.9, 1.0])
     composition = {
         g: {"episodes": int(np.sum(groups == g)), "states": int(sum(n for gg, *_, n in labels if gg == g))}
-        for g, _ in _SHARES
+        for g, _ in shares
     }
     random_rets = rets[groups == "random"] if len(rets) == len(groups) else np.array([])
     md: dict[str, Any] = {
         **recipe_identity(name, seed, num_states, recipe),
         "description": recipe.description,
-        "recipe": "cem-pd-sinusoid-gait + eps-mixture (see prefekf.datasets.mujoco_recipe)",
+        "recipe": ("cem-pd-sinusoid-gait + eps-mixture" if recipe.mix == "mixed" else
+                   "cem-pd-sinusoid-gait + search-replay") + " (see prefekf.datasets.mujoco_recipe)",
         "search_best_scores": [round(s, 3) for s in search_scores],
         "search_mean_scores": [round(s, 3) for s in mean_scores],
         "best_params": [round(float(x), 6) for x in best],

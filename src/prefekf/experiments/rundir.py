@@ -11,6 +11,13 @@ A run directory holds::
                        commit point — with the rows, asked queries and timings)
     metrics.csv, summary.json, posterior.npz, metrics.png    once complete
 
+An **offline-RL run directory** (``prefekf offline-rl``) has the same marker with
+``"kind": "offline-rl"``, ``config.json``, ``metrics.json`` / ``metrics.csv`` (one row per
+evaluation), ``checkpoint/`` (the IQL state at the last evaluation), and once complete
+``summary.json`` and ``policy.npz`` instead of ``posterior.npz``. A marker without
+``kind`` is a reward-learning run (:data:`REWARD_KIND`); readers ask for a kind
+(:func:`run_kind`, :func:`iter_run_dirs`), and a run is resumed only as its own kind.
+
 Safety rules (:meth:`RunWriter.open`): a directory is a run directory only if it holds
 the marker (or, for runs written before the marker existed, every legacy run file).
 Nothing else is ever deleted or overwritten: ``--out`` on a non-empty folder that is not a
@@ -41,7 +48,7 @@ import numpy as np
 
 __all__ = [
     "RunDirError", "RunWriter", "RunFiles", "Checkpoints", "check_target", "RUN_FORMAT_VERSION", "MARKER", "run_status", "is_complete", "is_run_dir",
-    "read_run", "iter_run_dirs", "json_safe", "os_error", "write_json", "read_json", "clean_leftovers", "save_arrays", "load_arrays",
+    "read_run", "iter_run_dirs", "run_kind", "REWARD_KIND", "OFFLINE_RL_KIND", "json_safe", "os_error", "write_json", "read_json", "clean_leftovers", "save_arrays", "load_arrays",
 ]
 
 RUN_FORMAT_VERSION = 2
@@ -51,7 +58,10 @@ CHECKPOINT = "checkpoint"
 FINAL_FILES = ("config.json", "metrics.json", "metrics.csv", "summary.json", "posterior.npz", "metrics.png")
 #: What a run written before the marker existed (format version 1) holds when complete.
 LEGACY_FILES = FINAL_FILES
-_OWN = (MARKER, LOCK, CHECKPOINT, *FINAL_FILES)
+#: Run kinds (the marker's ``kind``; absent = a reward-learning run).
+REWARD_KIND = "reward"
+OFFLINE_RL_KIND = "offline-rl"
+_OWN = (MARKER, LOCK, CHECKPOINT, *FINAL_FILES, "policy.npz")
 _TMP = ".tmp-"
 
 
@@ -152,6 +162,19 @@ def run_status(path: str | os.PathLike) -> str | None:
     return None
 
 
+def run_kind(path: str | os.PathLike) -> str | None:
+    """:data:`REWARD_KIND` or :data:`OFFLINE_RL_KIND` for a run directory (a legacy or
+    unreadable marker counts as a reward-learning run), None for anything else."""
+    p = Path(path)
+    if run_status(p) is None:
+        return None
+    try:
+        marker = read_json(p / MARKER) if (p / MARKER).is_file() else {}
+    except RunDirError:
+        marker = {}
+    return str(marker.get("kind") or REWARD_KIND)
+
+
 def is_complete(path: str | os.PathLike) -> bool:
     return run_status(path) == "complete"
 
@@ -214,14 +237,15 @@ def read_run(path: str | os.PathLike, *, require_complete: bool = True) -> RunFi
     return RunFiles(p, marker, config, rows, summary)
 
 
-def iter_run_dirs(root: str | os.PathLike) -> Iterable[Path]:
-    """Complete run directories under ``root`` (any depth; hidden folders skipped)."""
+def iter_run_dirs(root: str | os.PathLike, *, kind: str | None = REWARD_KIND) -> Iterable[Path]:
+    """Complete run directories of ``kind`` (None: any kind) under ``root`` (any depth;
+    hidden folders skipped)."""
     base = Path(root)
     for cfg in sorted(base.rglob("config.json")):
         rel = cfg.parent.relative_to(base)
         if any(part.startswith(".") for part in rel.parts):
             continue
-        if is_complete(cfg.parent):
+        if is_complete(cfg.parent) and (kind is None or run_kind(cfg.parent) == kind):
             yield cfg.parent
 
 
@@ -301,9 +325,12 @@ class RunWriter:
         self._checkpoints = Checkpoints(path / CHECKPOINT)
 
     @classmethod
-    def open(cls, path: str | os.PathLike, *, overwrite: bool = False, resume: bool = False, budget: int | None = None) -> "RunWriter":
+    def open(cls, path: str | os.PathLike, *, overwrite: bool = False, resume: bool = False, budget: int | None = None,
+             kind: str = REWARD_KIND) -> "RunWriter":
         """Check the target, create it if needed, take the lock; raise RunDirError (naming
-        the path and the flag that would help) before any computation."""
+        the path and the flag that would help) before any computation. ``kind`` is
+        recorded in a new marker (module docstring); resuming a run of another kind is
+        refused."""
         p = Path(path).expanduser().absolute()
         status = check_target(p, overwrite=overwrite, resume=resume)
         try:
@@ -332,6 +359,11 @@ class RunWriter:
             os.close(fd)
             raise RunDirError(f"{p}: written in run directory format version {marker.get('format_version', 1)}; "
                               f"resuming needs version {RUN_FORMAT_VERSION} (rerun it with --overwrite)")
+        if status is None and kind != REWARD_KIND:
+            marker["kind"] = kind
+        if status is not None and resume and str(marker.get("kind") or REWARD_KIND) != kind:
+            os.close(fd)
+            raise RunDirError(f"{p}: holds a {marker.get('kind') or REWARD_KIND} run, not a {kind} run; choose another --out")
         writer = cls(p, fd, marker)
         if status != "complete":
             writer._set_marker(status="running", budget=budget, step=marker.get("step"))
@@ -373,28 +405,39 @@ class RunWriter:
         self._set_marker(status="failed", error=error)
 
     def complete(self, *, config: dict[str, Any], rows: Sequence[dict[str, Any]], columns: Sequence[str], summary: dict[str, Any],
-                 posterior: dict[str, np.ndarray], figure: Callable[[Path], None] | None = None) -> None:
-        """Write the final files, then mark the run complete and drop the checkpoint."""
+                 posterior: dict[str, np.ndarray] | None, figure: Callable[[Path], None] | None = None,
+                 arrays: dict[str, dict[str, np.ndarray]] | None = None, csv_columns: Sequence[str] | None = None) -> None:
+        """Write the final files, then mark the run complete and drop the checkpoint.
+
+        ``posterior`` goes to ``posterior.npz`` (None: no such file), each entry of
+        ``arrays`` to its own ``.npz`` (e.g. ``{"policy.npz": {...}}``); ``metrics.csv``
+        has ``csv_columns`` (default: every column of ``metrics.json``)."""
         self.write_config(config)
         self.write_metrics(rows, columns)
-        cols = read_json(self.path / "metrics.json")["columns"]
-
-        def write_csv(t: Path) -> None:
-            with open(t, "w", newline="") as f:
-                w = csv.DictWriter(f, fieldnames=cols)
-                w.writeheader()
-                for r in rows:
-                    w.writerow({k: r.get(k, "") for k in cols})
-
-        _replace_into(self.path / "metrics.csv", write_csv)
+        self.write_csv(rows, csv_columns or read_json(self.path / "metrics.json")["columns"])
         write_json(self.path / "summary.json", summary)
-        save_arrays(self.path / "posterior.npz", posterior)
+        if posterior is not None:
+            save_arrays(self.path / "posterior.npz", posterior)
+        for name, arrs in (arrays or {}).items():
+            save_arrays(self.path / name, arrs)
         if figure is not None:
             _replace_into(self.path / "metrics.png", figure)
         self._set_marker(status="complete", step=int(rows[-1]["step"]) if rows else 0, error=None)
         self.marker.pop("error", None)
         write_json(self.path / MARKER, self.marker)
         shutil.rmtree(self.path / CHECKPOINT, ignore_errors=True)
+
+    def write_csv(self, rows: Sequence[dict[str, Any]], cols: Sequence[str]) -> None:
+        """Atomically write ``metrics.csv`` with the columns ``cols`` (missing values empty)."""
+
+        def write_csv(t: Path) -> None:
+            with open(t, "w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=list(cols), extrasaction="ignore")
+                w.writeheader()
+                for r in rows:
+                    w.writerow({k: "" if r.get(k) is None else r.get(k) for k in cols})
+
+        _replace_into(self.path / "metrics.csv", write_csv)
 
     def read_checkpoint(self) -> tuple[dict[str, Any], list[np.ndarray]] | None:
         """``(meta, leaves)`` of the last committed checkpoint, or None if there is none."""

@@ -27,9 +27,10 @@ from ..posteriors import PosteriorMethod
 from ..queries import Normalizer
 from ..task import Task, prepare_task
 from .figures import plot_metrics
+from .reward_quality import run_reward_quality
 from .rundir import RunDirError, RunWriter, load_arrays, read_run
 
-__all__ = ["RunState", "Result", "enable_compile_cache", "run", "write_run", "load_run", "LoadedRun", "NonFiniteMetricError", "environment"]
+__all__ = ["RunState", "Result", "reward_function", "enable_compile_cache", "run", "write_run", "load_run", "LoadedRun", "NonFiniteMetricError", "environment"]
 
 _METRICS = ("test_loglik", "test_acc", "ece", "brier")
 
@@ -65,6 +66,13 @@ class RunState:
         x = jnp.asarray(self.normalizer(np.asarray(observations, np.float32)))
         return np.asarray(jax.vmap(self.model.reward, in_axes=(0, None))(thetas, x))
 
+    def reward_function(self, key: jax.Array | None = None, n: int | None = None,
+                        chunk: int = 16384) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
+        """The learned reward as a function of raw observations ``[T, obs_dim]`` →
+        ``(mean [T], std [T])`` over ``n`` posterior models (:func:`reward_function`)."""
+        return reward_function(self.model, self.method, self.state, self.normalizer, self.config.seed, key=key, n=n,
+                               chunk=chunk)
+
 
 @dataclass
 class Result(RunState):
@@ -79,6 +87,43 @@ class LoadedRun(RunState):
     """A run directory loaded back."""
 
     path: Path | None = None
+
+
+def reward_function(model: RewardMLP, method: PosteriorMethod, state: Any, normalizer: Normalizer, seed: int, *,
+                    key: jax.Array | None = None, n: int | None = None,
+                    chunk: int = 16384) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    """The learned reward as a function of raw observations ``[T, obs_dim]`` → ``(mean [T],
+    std [T])`` (float32) over ``n`` posterior models (default the method's M), drawn
+    **once** here so every call uses the same models; the run's feature normalisation is
+    applied inside. ``key`` defaults to one fixed per run ``seed`` (used by nothing else),
+    so a run and its directory loaded back give the same function. States go through in
+    chunks of ``chunk`` rows (one compiled shape: the last chunk is padded), models one at
+    a time (``lax.map``; a ``vmap`` over models would hold ``[n, chunk, width]`` activations).
+    """
+    n = n or method.num_samples
+    key = jax.random.fold_in(jax.random.key(seed), 0x5E7A) if key is None else key
+    thetas = method.sample(key, state, n)
+
+    @jax.jit
+    def stats(x: jax.Array) -> tuple[jax.Array, jax.Array]:
+        r = jax.lax.map(lambda th: model.reward(th, x), thetas)  # [n, c]
+        return jnp.mean(r, axis=0), jnp.std(r, axis=0)
+
+    def reward(observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        obs = np.asarray(observations, np.float32)
+        if obs.ndim != 2 or obs.shape[1] != model.obs_dim:
+            raise ValueError(f"observations have shape {obs.shape}; the run's reward takes [T, {model.obs_dim}]")
+        T = obs.shape[0]
+        size = max(1, min(chunk, T))
+        mean, std = np.zeros(T, np.float32), np.zeros(T, np.float32)
+        for i in range(0, T, size):
+            x = normalizer(obs[i:i + size])
+            c = x.shape[0]
+            m, s = stats(jnp.asarray(np.pad(x, ((0, size - c), (0, 0)))))
+            mean[i:i + c], std[i:i + c] = np.asarray(m)[:c], np.asarray(s)[:c]
+        return mean, std
+
+    return reward
 
 
 def environment() -> dict[str, Any]:
@@ -267,7 +312,13 @@ def _run(config, writer, t0, phase, on_step, on_ready) -> Result:
     loop = run_loop(config, task, model, method, on_step=step_done, resume=resume_from, on_phase=phase)
     timing = {"load_data_s": t_data, "prepare_task_s": t_task, "total_s": time.perf_counter() - t0,
               "resumed_at_step": None if resume_from is None else len(resume_from.rows) - 1}
+    t_q = time.perf_counter()
+    fn = reward_function(model, method, loop.state, task.normalizer, config.seed)
+    quality = run_reward_quality(jax.random.fold_in(jax.random.key(config.seed), 0xE71C), lambda o: fn(o)[0], ds, task)
+    timing["reward_quality_s"] = time.perf_counter() - t_q
+    timing["total_s"] = time.perf_counter() - t0
     summary = _summary(config, ds, task, model, method, loop, timing, same_compute)
+    summary["reward_quality"] = quality
     result = Result(config=config, rows=loop.rows, summary=summary, model=model, method=method, state=loop.state,
                     normalizer=task.normalizer, task=task)
     if writer is not None:

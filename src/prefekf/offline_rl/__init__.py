@@ -16,7 +16,16 @@ Typical use (the caller jits once)::
 """
 
 from . import iql
-from .epic import (
+from ..datasets.mujoco_rewards import (
+    MUJOCO_SPECS,
+    SimTransitions,
+    epic_to_true_reward,
+    load_sim_transitions,
+    obs_from_state,
+    sim_state,
+    true_reward_fn,
+)
+from ..reward_metrics import (
     canonicalize,
     epic_distance,
     pearson,
@@ -24,26 +33,30 @@ from .epic import (
     reward_quality,
     sample_marginals,
     segment_returns,
+    separable_reward,
     spearman,
     state_reward,
 )
 from .iql import IQLConfig, IQLData, IQLInfo, IQLState, Policy
 from .reference_scores import ReferenceScores, compute_reference_returns, env_id_of, reference_scores, sidecar_path
-from .reward_transform import REWARD_CLIP, RewardTransform, apply_reward_transform, fit_reward_transform, transform_rewards
-from .rollouts import EvalResult, episode_seeds, evaluate_policy, normalized_score
-from .transitions import (
-    SimTransitions,
-    Transitions,
-    TransitionsError,
-    load_sim_transitions,
-    load_transitions,
-    read_file_attrs,
-    transitions_from_arrays,
+from .learned_reward import LearnedReward, RewardSourceError, load_reward
+from .reward_transform import (
+    REWARD_CLIP,
+    RewardTransform,
+    absorbing_rewards,
+    apply_reward_transform,
+    fit_reward_transform,
+    transform_rewards,
 )
-from .true_rewards import MUJOCO_SPECS, epic_to_true_reward, obs_from_state, sim_state, true_reward_fn
+from .rollouts import EvalResult, episode_seeds, evaluate_policy, normalized_score
+from .transitions import Transitions, TransitionsError, load_transitions, read_file_attrs, transitions_from_arrays
 
 __all__ = [
     "EvalResult",
+    "LearnedReward",
+    "RewardSourceError",
+    "absorbing_rewards",
+    "load_reward",
     "IQLConfig",
     "IQLData",
     "IQLInfo",
@@ -77,6 +90,7 @@ __all__ = [
     "reward_quality",
     "sample_marginals",
     "segment_returns",
+    "separable_reward",
     "sidecar_path",
     "sim_state",
     "spearman",

@@ -55,7 +55,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["REWARD_CLIP", "RewardTransform", "fit_reward_transform", "apply_reward_transform", "transform_rewards"]
+__all__ = ["REWARD_CLIP", "RewardTransform", "absorbing_rewards", "fit_reward_transform", "apply_reward_transform",
+           "transform_rewards"]
 
 REWARD_CLIP = 10.0
 _REL_TOL = 1e-8  # σ below this fraction of (1 + |μ|) counts as a constant reward
@@ -107,3 +108,18 @@ def transform_rewards(rewards: np.ndarray, *, clip: float = REWARD_CLIP) -> tupl
     """Fit on ``rewards`` and apply: returns ``(r' float32 [N], fitted transform)``."""
     t = fit_reward_transform(rewards, clip=clip)
     return apply_reward_transform(t, rewards), t
+
+
+def absorbing_rewards(rewards: np.ndarray, dones: np.ndarray, floor: float, discount: float) -> np.ndarray:
+    """Fold the absorbing state's value into the terminal rows' rewards::
+
+        r̃_t = r_t + d_t γ ρ / (1 − γ),
+
+    so that IQL with ``terminal_reward = 0`` has exactly the targets of IQL with
+    ``terminal_reward = ρ`` (:func:`prefekf.offline_rl.iql._td_target`:
+    ``y = r + γ [(1 − d) V(s') + d ρ / (1 − γ)]``). Runs that differ in ``ρ`` (one per
+    reward source) can then share one compiled, vmapped program. ``[N] → float32 [N]``.
+    """
+    r = np.asarray(rewards, np.float64)
+    d = np.asarray(dones, np.float64)
+    return (r + d * discount * float(floor) / (1.0 - discount)).astype(np.float32)

@@ -60,6 +60,7 @@ def evaluate_policy(
     *,
     seed: int = 0,
     max_episode_steps: int = 1000,
+    reset_seeds: np.ndarray | None = None,
 ) -> EvalResult:
     """Run ``num_episodes`` episodes of a deterministic policy in lockstep.
 
@@ -70,6 +71,8 @@ def evaluate_policy(
         num_episodes: ``E``.
         seed: seeds the episodes' resets (:func:`episode_seeds`).
         max_episode_steps: time limit of each episode.
+        reset_seeds: int ``[E]`` reset seeds that replace :func:`episode_seeds`
+            (e.g. the same seeds tiled over several policies evaluated in lockstep).
 
     Returns:
         :class:`EvalResult` with the returns and lengths.
@@ -88,7 +91,10 @@ def evaluate_policy(
     try:
         with mujoco_warnings_to_log():
             low, high = envs[0].action_space.low, envs[0].action_space.high
-            obs = np.stack([env.reset(seed=int(s))[0] for env, s in zip(envs, episode_seeds(seed, num_episodes))])
+            seeds = episode_seeds(seed, num_episodes) if reset_seeds is None else np.asarray(reset_seeds).reshape(-1)
+            if seeds.shape != (num_episodes,):
+                raise ValueError(f"reset_seeds has {seeds.size} entries, expected {num_episodes}")
+            obs = np.stack([env.reset(seed=int(s))[0] for env, s in zip(envs, seeds)])
             obs = obs.astype(np.float32)
             active = np.ones(num_episodes, dtype=bool)
             while active.any():

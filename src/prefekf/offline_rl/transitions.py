@@ -27,10 +27,8 @@ from ..datasets.base import DatasetError
 from ..datasets.d4rl_hdf5 import METADATA_ATTR, load_d4rl_hdf5, split_episodes
 
 __all__ = [
-    "SimTransitions",
     "Transitions",
     "TransitionsError",
-    "load_sim_transitions",
     "load_transitions",
     "read_file_attrs",
     "transitions_from_arrays",
@@ -199,46 +197,3 @@ def load_transitions(path: str | os.PathLike[str]) -> Transitions:
         fields["next_observations"],
         where=where,
     )
-
-
-class SimTransitions(NamedTuple):
-    """Transitions between stored simulator states (``infos/qpos``, ``infos/qvel``).
-
-    Fields: states / next_states float64 ``[n, nq + nv]`` (``[qpos, qvel]`` before step
-    ``t`` and before step ``t + 1``), actions float32 ``[n, act_dim]``, rows int64 ``[n]``
-    (the file's step index ``t``, to look up per-step rewards).
-    """
-
-    states: np.ndarray
-    actions: np.ndarray
-    next_states: np.ndarray
-    rows: np.ndarray
-
-
-def load_sim_transitions(path: str | os.PathLike[str]) -> SimTransitions:
-    """Steps ``t`` whose successor ``t + 1`` is stored in the same episode.
-
-    The file stores the simulator state *before* each step, so the last step of every
-    episode (a fall, a timeout) has no successor state and is left out.
-
-    Raises:
-        TransitionsError: the file lacks ``infos/qpos`` / ``infos/qvel`` or ``actions``.
-    """
-    import h5py
-
-    where = str(path)
-    with h5py.File(path, "r") as f:
-        for k in ("infos/qpos", "infos/qvel", "actions", "terminals"):
-            if k not in f:
-                raise TransitionsError(f"{where}: missing field '{k}' (needed for simulator-state transitions)")
-        qpos, qvel = np.asarray(f["infos/qpos"][()], np.float64), np.asarray(f["infos/qvel"][()], np.float64)
-        acts = np.asarray(f["actions"][()], np.float32)
-        ends = np.asarray(f["terminals"][()]).reshape(-1) != 0
-        if "timeouts" in f:
-            ends |= np.asarray(f["timeouts"][()]).reshape(-1) != 0
-    T = qpos.shape[0]
-    if qvel.shape[0] != T or acts.shape[0] != T or ends.shape[0] != T:
-        raise TransitionsError(f"{where}: fields 'infos/qpos', 'infos/qvel', 'actions', 'terminals' differ in rows")
-    states = np.concatenate([qpos, qvel], axis=1)
-    rows = np.flatnonzero(~ends[:-1])
-    return SimTransitions(states[rows], acts.reshape(T, -1)[rows], states[rows + 1], rows.astype(np.int64))

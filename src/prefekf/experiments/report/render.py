@@ -23,9 +23,10 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from ..rundir import RunDirError, os_error, read_json
+from ..rundir import OFFLINE_RL_KIND, RunDirError, iter_run_dirs, os_error, read_json
 from . import aggregate as agg
 from .figures import Style, legend, plot_curves, plot_reliability, plot_runtime, plot_series
+from .offline_rl_section import offline_rl_header, offline_rl_section
 from .records import METHOD_NAMES, GroupKey, RunRecord, factor_label, fmt_value, group_label, group_runs, load_results, method_rank
 
 __all__ = ["make_report", "SECTIONS"]
@@ -406,6 +407,7 @@ SECTIONS: list[tuple[str, Callable[[Report], str | None]]] = [
     ("reliability", reliability), ("scaling in M (scaling_m.png): no method has runs with different M", scaling_m),
     ("scaling in network size (scaling_params.png): no method has runs with different hidden sizes", scaling_params),
     ("subspace ablation (subspace_ablation.png): the EKF runs do not vary the subspace", subspace_ablation),
+    ("offline RL (offline_rl_curves.png): no offline-RL run directories", offline_rl_section),
 ]
 
 
@@ -421,7 +423,8 @@ def make_report(results_dir: str | os.PathLike, *, n_resamples: int = 10000, see
     if not root.is_dir():
         raise RunDirError(f"{root}: results directory does not exist")
     runs = load_results(root)
-    if not runs:
+    offline_only = not runs and any(iter_run_dirs(root, kind=OFFLINE_RL_KIND))
+    if not runs and not offline_only:
         raise RunDirError(f"{root}: no complete run directories (with prefekf-run.json, config.json, metrics.json, …) found")
     try:
         (root / "figures").mkdir(exist_ok=True)
@@ -429,7 +432,8 @@ def make_report(results_dir: str | os.PathLike, *, n_resamples: int = 10000, see
         groups = group_runs(runs)
         report = Report(root, runs, groups, agg.Estimator(n_resamples, seed), Style(list(groups), [group_label(*k) for k in groups]))
         texts, skipped = [], []
-        for name, section in [*SECTIONS, *extra_sections]:
+        sections = [("header", offline_rl_header), SECTIONS[-1]] if offline_only else SECTIONS
+        for name, section in [*sections, *extra_sections]:
             text = section(report)
             (texts if text else skipped).append(text or name)
         notes = "\n".join(f"- {n}: skipped" for n in skipped) if skipped else "None: every figure applies to these runs."

@@ -11,6 +11,11 @@ as its traceback; a crashed worker process (killed, out of memory) is retried by
 ``max_retries`` times and then recorded as failed. Failures go to
 ``RESULTS_DIR/failures.json`` and never stop the sweep; ``RESULTS_DIR/sweep.json`` records
 the spec, machine, date, Ray address and counts.
+
+:func:`run_jobs` is the same machinery for any planned runs and any picklable
+``execute(config_dict, out_dir, jax_cache) -> result dict`` (the offline-RL sweep,
+:mod:`prefekf.offline_rl.sweep`, runs IQL with it); :func:`run_sweep` plans a
+:class:`SweepSpec` and runs it with :func:`prefekf.experiments.runner.run`.
 """
 
 from __future__ import annotations
@@ -33,7 +38,10 @@ from ..rundir import RunDirError, is_complete, is_run_dir, read_json, write_json
 from .plan import RESULTS_SUBDIR, PlannedRun, plan
 from .spec import SweepSpec, spec_summary
 
-__all__ = ["SweepResult", "run_sweep"]
+__all__ = ["SweepResult", "run_sweep", "run_jobs", "Execute"]
+
+#: ``execute(config_dict, out_dir, jax_cache) -> {"ok": bool, "seconds": float, "error": str, …}``; never raises.
+Execute = Callable[[dict[str, Any], str, "str | None"], dict[str, Any]]
 
 
 @dataclass
@@ -41,7 +49,7 @@ class SweepResult:
     """What :func:`run_sweep` returns."""
 
     out: Path
-    planned: list[PlannedRun]
+    planned: list[Any]
     counts: dict[str, int]
     failures: list[dict[str, Any]]
     ray_address: str | None = None
@@ -81,8 +89,8 @@ def _prepare_dataset(dataset: str, seed: int) -> str | None:
 class _Tracker:
     """Counts, failures, sweep.json / failures.json and the rich progress display."""
 
-    def __init__(self, out: Path, spec: SweepSpec, planned: list[PlannedRun], backend: str, show_progress: bool,
-                 on_result: Callable[[PlannedRun, dict], None] | None):
+    def __init__(self, out: Path, spec: dict[str, Any], planned: list[Any], backend: str, show_progress: bool,
+                 on_result: Callable[[Any, dict], None] | None):
         self.out, self.spec, self.planned, self.backend = out, spec, planned, backend
         self.on_result = on_result
         self.counts = {"planned": len(planned), "done": 0, "skipped": 0, "failed": 0, "running": 0, "resumed": 0}
@@ -101,7 +109,7 @@ class _Tracker:
                                      TextColumn("done {task.fields[done]} · running {task.fields[running]} · "
                                                 "failed {task.fields[failed]} · skipped {task.fields[skipped]}"),
                                      TimeElapsedColumn(), console=Console(stderr=True))
-            self.bar = self.progress.add_task(spec.name, total=len(planned), done=0, running=0, failed=0, skipped=0)
+            self.bar = self.progress.add_task(spec["name"], total=len(planned), done=0, running=0, failed=0, skipped=0)
 
     def __enter__(self):
         if self.progress is not None:
@@ -142,9 +150,9 @@ class _Tracker:
     def write_sweep_json(self, *, finished: bool) -> None:
         c = {k: v for k, v in self.counts.items() if k != "running"}
         d = {
-            "name": self.spec.name,
-            "grid": spec_summary(self.spec),
-            "spec": self.spec.to_dict(),
+            "name": self.spec["name"],
+            "grid": self.spec["grid"],
+            "spec": self.spec["spec"],
             "backend": self.backend,
             "ray_address": self.ray_address,
             "machine": environment(),
@@ -163,7 +171,21 @@ class _Tracker:
 def run_sweep(
     spec: SweepSpec,
     out: str | os.PathLike,
+    **kwargs: Any,
+) -> SweepResult:
+    """Run every incomplete run of ``spec`` into ``out`` (RESULTS_DIR) and return the counts
+    (keyword arguments: :func:`run_jobs`)."""
+    planned = plan(spec)
+    record = {"name": spec.name, "grid": spec_summary(spec), "spec": spec.to_dict()}
+    return run_jobs(planned, out, record, execute=_execute, **kwargs)
+
+
+def run_jobs(
+    planned: list[Any],
+    out: str | os.PathLike,
+    spec_record: dict[str, Any],
     *,
+    execute: Execute,
     backend: str = "ray",
     address: str | None = None,
     num_cpus: int | None = None,
@@ -174,9 +196,14 @@ def run_sweep(
     show_progress: bool = True,
     on_result: Callable[[PlannedRun, dict], None] | None = None,
 ) -> SweepResult:
-    """Run every incomplete run of ``spec`` into ``out`` (RESULTS_DIR) and return the counts.
+    """Run every incomplete planned run into ``out`` (RESULTS_DIR) and return the counts.
 
     Args:
+        planned: runs with ``run_id`` (directory under ``RESULTS_DIR/runs/``), ``settings``
+            and ``config`` (``to_dict()``; ``task.dataset`` / ``task.dataset_seed`` or
+            ``dataset`` / ``dataset_seed`` name a built-in dataset to prepare once).
+        spec_record: ``{"name", "grid" (one line), "spec" (dict)}`` for sweep.json.
+        execute: runs one config into a directory (:data:`Execute`).
         backend: ``"ray"`` or ``"serial"`` (in this process, one run after another).
         address: Ray cluster address (``ray.init(address=...)``); None starts a local Ray
             instance with ``num_cpus`` CPUs (default: all), no dashboard, its temp files
@@ -203,14 +230,13 @@ def run_sweep(
     if out.is_dir() and any(out.iterdir()) and not (out / "sweep.json").is_file() and not (out / RESULTS_SUBDIR).is_dir():
         raise ConfigError(f"--out {out}: not empty and not a sweep's RESULTS_DIR; nothing there is touched — choose another --out")
     cache = str(Path(jax_cache).expanduser().resolve()) if jax_cache else None
-    planned = plan(spec)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise ConfigError(f"--out {out}: cannot create ({e.strerror})") from None
     (out / "failures.json").unlink(missing_ok=True)
     todo: list[PlannedRun] = []
-    with _Tracker(out, spec, planned, backend, show_progress, on_result) as tr:
+    with _Tracker(out, spec_record, planned, backend, show_progress, on_result) as tr:
         for p in planned:
             d = out / RESULTS_SUBDIR / p.run_id
             if is_complete(d):
@@ -222,9 +248,9 @@ def run_sweep(
         tr.write_sweep_json(finished=False)
         if todo:
             if backend == "serial":
-                _run_serial(todo, out, tr, cache)
+                _run_serial(todo, out, tr, cache, execute)
             else:
-                _run_ray(todo, out, tr, address=address, num_cpus=num_cpus, cpus_per_run=cpus_per_run,
+                _run_ray(todo, out, tr, execute, address=address, num_cpus=num_cpus, cpus_per_run=cpus_per_run,
                          max_retries=max_retries, worker_max_calls=worker_max_calls, jax_cache=cache)
         tr.counts["running"] = 0
     counts = {k: v for k, v in tr.counts.items() if k != "running"}
@@ -241,16 +267,22 @@ def _previous_invocations(path: Path) -> list[dict[str, Any]]:
     return (list(old.get("history") or []) + [{k: old.get(k) for k in keep}])[-50:]
 
 
-def _run_serial(todo: list[PlannedRun], out: Path, tr: _Tracker, jax_cache: str | None) -> None:
+def _dataset_of(config: Any) -> tuple[str, int]:
+    """The (dataset, dataset seed) a run's config names (a RunConfig's task, or the config itself)."""
+    task = getattr(config, "task", config)
+    return str(task.dataset), int(task.dataset_seed)
+
+
+def _run_serial(todo: list[Any], out: Path, tr: _Tracker, jax_cache: str | None, execute: Execute) -> None:
     for p in todo:
         tr.counts["running"] = 1
         tr.refresh()
-        res = _execute(p.config.to_dict(), str(out / RESULTS_SUBDIR / p.run_id), jax_cache)
+        res = execute(p.config.to_dict(), str(out / RESULTS_SUBDIR / p.run_id), jax_cache)
         tr.counts["running"] = 0
         tr.record(p, res)
 
 
-def _run_ray(todo: list[PlannedRun], out: Path, tr: _Tracker, *, address: str | None, num_cpus: int | None,
+def _run_ray(todo: list[Any], out: Path, tr: _Tracker, execute: Execute, *, address: str | None, num_cpus: int | None,
              cpus_per_run: float, max_retries: int, worker_max_calls: int, jax_cache: str | None) -> None:
     if address is None:
         # A private local instance: no token authentication (nothing else connects to it; a
@@ -260,7 +292,7 @@ def _run_ray(todo: list[PlannedRun], out: Path, tr: _Tracker, *, address: str | 
     ray = require("ray", "sweeps", "prefekf sweep on Ray (or pass --backend serial)")
 
     temp_dir = None
-    pending: dict[Any, PlannedRun] = {}
+    pending: dict[Any, Any] = {}
     started_here = not ray.is_initialized()
     try:
         if started_here and address is None:
@@ -291,11 +323,11 @@ def _run_ray(todo: list[PlannedRun], out: Path, tr: _Tracker, *, address: str | 
         generated = _generated_builtin_names()
         prep_refs: dict[tuple[str, int], Any] = {}
         for p in todo:
-            key = (p.config.task.dataset, p.config.task.dataset_seed)
-            if p.config.task.dataset in generated and key not in prep_refs:
+            key = _dataset_of(p.config)
+            if key[0] in generated and key not in prep_refs:
                 prep_refs[key] = prep.remote(*key)
             dep = prep_refs.get(key)
-            ref = run_remote.remote(dep, p.config.to_dict(), str(out / RESULTS_SUBDIR / p.run_id), jax_cache)
+            ref = run_remote.remote(dep, execute, p.config.to_dict(), str(out / RESULTS_SUBDIR / p.run_id), jax_cache)
             pending[ref] = p
         while pending:
             tr.counts["running"] = min(len(pending), slots)
@@ -323,9 +355,10 @@ def _run_ray(todo: list[PlannedRun], out: Path, tr: _Tracker, *, address: str | 
             shutil.rmtree(temp_dir, ignore_errors=True)
 
 
-def _execute_after(_dependency: Any, config_dict: dict[str, Any], out_dir: str, jax_cache: str | None) -> dict[str, Any]:
-    """:func:`_execute` once ``_dependency`` (a dataset preparation, or None) is done."""
-    return _execute(config_dict, out_dir, jax_cache)
+def _execute_after(_dependency: Any, execute: Execute, config_dict: dict[str, Any], out_dir: str,
+                   jax_cache: str | None) -> dict[str, Any]:
+    """``execute`` once ``_dependency`` (a dataset preparation, or None) is done."""
+    return execute(config_dict, out_dir, jax_cache)
 
 
 def _generated_builtin_names() -> set[str]:

@@ -21,7 +21,7 @@ from ...config import ConfigError
 from ...posteriors import METHODS
 from .spec import SweepSpec, load_spec_file, merge_spec
 
-__all__ = ["PRESETS", "preset", "resolve_spec", "canonical_task", "task_label", "find_soar_tasks", "ALL_METHODS", "BASELINES",
+__all__ = ["PRESETS", "OFFLINE_RL_PRESET", "offline_rl_preset", "preset", "resolve_spec", "canonical_task", "task_label", "find_soar_tasks", "ALL_METHODS", "BASELINES",
            "SAME_COMPUTE_UPDATE_STEPS"]
 
 #: Every registered posterior method (PreferenceEKF first), and the baselines.
@@ -155,6 +155,26 @@ PRESETS: dict[str, Callable[[dict], dict]] = {
 }
 
 
+#: The ``offline-rl`` preset (issue 13; the paper's downstream test): IQL on the reward of
+#: every complete run of a reward-learning sweep (all its methods × InfoGain and random
+#: querying), plus the ``gt`` and ``zero`` references per task and seed, each IQL run with
+#: the seed of its reward run. It refers to the reward sweep by its RESULTS_DIR
+#: (``prefekf sweep --preset offline-rl --reward-sweep DIR --out DIR2``; planning and
+#: execution: :mod:`prefekf.offline_rl.sweep`).
+OFFLINE_RL_PRESET = "offline-rl"
+_OFFLINE_RL_SCALES = {
+    False: {"steps": 100_000, "eval_every": 10_000, "eval_episodes": 5},    # small CPU scale
+    True: {"steps": 1_000_000, "eval_every": 50_000, "eval_episodes": 5},   # the paper's 1M IQL steps
+}
+
+
+def offline_rl_preset(*, paper_scale: bool = False) -> dict[str, Any]:
+    """IQL settings of the ``offline-rl`` preset: ``steps``, ``eval_every``,
+    ``eval_episodes`` (small scale 100K steps, paper scale 1M), and the references
+    ``("gt", "zero")``."""
+    return {**_OFFLINE_RL_SCALES[bool(paper_scale)], "references": ("gt", "zero")}
+
+
 def preset(name: str, *, paper_scale: bool = False, soar_root: str | os.PathLike | None = None) -> SweepSpec:
     """The sweep of one of the paper's experiments (see the module docstring).
 
@@ -163,8 +183,11 @@ def preset(name: str, *, paper_scale: bool = False, soar_root: str | os.PathLike
     pairs). Paper scale: 12 seeds and the RunConfig defaults (budget 60, pool 150,000,
     test 3,000). Scaling presets use walker2d-mixed only and active querying only.
     """
+    if name == OFFLINE_RL_PRESET:
+        raise ConfigError(f"preset {name!r} runs offline RL on a reward-learning sweep's runs, not a grid of runs: "
+                          "prefekf sweep --preset offline-rl --reward-sweep RESULTS_DIR --out DIR")
     if name not in PRESETS:
-        raise ConfigError(f"preset={name!r}: unknown; presets: {', '.join(PRESETS)}")
+        raise ConfigError(f"preset={name!r}: unknown; presets: {', '.join([*PRESETS, OFFLINE_RL_PRESET])}")
     parts = PRESETS[name]({"paper": paper_scale, "soar_root": soar_root})
     replace_base = parts.pop("_replace_base", False)
     base = {} if paper_scale else dict(SMALL_BASE)

@@ -1,4 +1,6 @@
-"""Ground-truth rewards of the MuJoCo v5 tasks as vectorised functions of ``(s, a, s')``.
+"""Ground-truth rewards of the MuJoCo v5 tasks as vectorised functions of ``(s, a, s')``,
+the stored simulator-state transitions of a D4RL-schema file, and the EPIC distance of a
+learned reward to the true one.
 
 The environment reward needs the torso's x position, which the observation drops, so
 these functions take the simulator state ``s = [qpos, qvel]`` (the built-in datasets
@@ -19,17 +21,19 @@ reward of observations can be evaluated on the same states (:func:`obs_from_stat
 
 from __future__ import annotations
 
+import json
 import os
 from typing import Callable, NamedTuple
 
-import jax
 import numpy as np
 from jax import Array
 
-from .epic import RewardFn, epic_distance, sample_marginals, state_reward
-from .transitions import load_sim_transitions, read_file_attrs
+from ..reward_metrics import RewardFn, epic_distance, host_rng, sample_from_marginals, separable_reward, state_reward
+from .base import DatasetError
+from .d4rl_hdf5 import METADATA_ATTR
 
-__all__ = ["MUJOCO_SPECS", "MujocoRewardSpec", "epic_to_true_reward", "obs_from_state", "sim_state", "true_reward_fn"]
+__all__ = ["MUJOCO_SPECS", "MujocoRewardSpec", "SimTransitions", "env_id_of_file", "epic_to_true_reward", "load_sim_transitions",
+           "obs_from_state", "sim_state", "true_reward_fn"]
 
 
 class MujocoRewardSpec(NamedTuple):
@@ -79,17 +83,29 @@ def _healthy(spec: MujocoRewardSpec, state: np.ndarray) -> np.ndarray:
 
 
 def true_reward_fn(env_id: str) -> RewardFn:
-    """``(s [n, nq+nv], a [n, A], s' [n, nq+nv]) → r [n]`` for a v5 task (module docstring)."""
+    """``(s [n, nq+nv], a [n, A], s' [n, nq+nv]) → r [n]`` for a v5 task (module docstring).
+
+    The reward is a sum of a term of ``s``, one of ``a`` and one of ``s'``
+    (``−x/dt``, ``−w_c‖a‖²``, ``x'/dt + h·healthy(s')``), marked as such
+    (:func:`prefekf.reward_metrics.separable_reward`) so that EPIC's canonicalisation
+    takes ``O(N + M)`` evaluations instead of ``O(N M)``.
+    """
     spec = _spec(env_id)
 
-    def reward(s: np.ndarray, a: np.ndarray, s2: np.ndarray) -> np.ndarray:
-        s, a, s2 = np.asarray(s, np.float64), np.asarray(a, np.float64), np.asarray(s2, np.float64)
-        r = (s2[:, 0] - s[:, 0]) / spec.dt - spec.ctrl_cost * np.sum(a**2, axis=-1)
+    def of_state(s: np.ndarray) -> np.ndarray:
+        return -np.asarray(s, np.float64)[:, 0] / spec.dt
+
+    def of_action(a: np.ndarray) -> np.ndarray:
+        return -spec.ctrl_cost * np.sum(np.asarray(a, np.float64) ** 2, axis=-1)
+
+    def of_next(s2: np.ndarray) -> np.ndarray:
+        s2 = np.asarray(s2, np.float64)
+        r = s2[:, 0] / spec.dt
         if spec.healthy_reward:
             r = r + spec.healthy_reward * _healthy(spec, s2)
         return r
 
-    return reward
+    return separable_reward(of_state, of_action, of_next)
 
 
 def obs_from_state(env_id: str, state: np.ndarray) -> np.ndarray:
@@ -110,6 +126,7 @@ def epic_to_true_reward(
     gamma: float = 0.99,
     num_coverage: int = 10_000,
     num_samples: int = 256,
+    env_id: str | None = None,
 ) -> float | None:
     """EPIC distance between a learned per-observation reward and the true reward of a
     D4RL-schema file that stores simulator states, or None where the true reward cannot
@@ -119,19 +136,81 @@ def epic_to_true_reward(
     replacement; ``D_S`` / ``D_A``: ``num_samples`` draws from the stored states and
     actions. ``learned_reward`` maps observations ``[n, obs_dim]`` to ``[n]`` (e.g. the
     posterior-mean reward); it is applied to :func:`obs_from_state` of each state.
+    ``env_id`` defaults to the one the file names (:func:`env_id_of_file`).
     """
-    env_id = read_file_attrs(path).get("env_id")
+    env_id = env_id_of_file(path) if env_id is None else env_id
     if env_id not in MUJOCO_SPECS:
         return None
     try:
         sim = load_sim_transitions(path)
-    except ValueError:
+    except (ValueError, OSError):
         return None
-    k_cov, k_marg = jax.random.split(key)
+    rng = host_rng(key)
     n = min(int(num_coverage), sim.rows.size)
-    idx = np.sort(np.asarray(jax.random.choice(k_cov, sim.rows.size, (n,), replace=False)))
-    S, A = sample_marginals(k_marg, sim.states, sim.actions, int(num_samples))
+    idx = np.sort(rng.choice(sim.rows.size, n, replace=False))
+    S, A = sample_from_marginals(rng, sim.states, sim.actions, int(num_samples))
     learned = state_reward(lambda x: learned_reward(obs_from_state(env_id, x)))
     return epic_distance(
         true_reward_fn(env_id), learned, sim.states[idx], sim.actions[idx], sim.next_states[idx], S, A, gamma=gamma
     )
+
+
+class SimTransitions(NamedTuple):
+    """Transitions between stored simulator states (``infos/qpos``, ``infos/qvel``).
+
+    Fields: states / next_states float64 ``[n, nq + nv]`` (``[qpos, qvel]`` before step
+    ``t`` and before step ``t + 1``), actions float32 ``[n, act_dim]``, rows int64 ``[n]``
+    (the file's step index ``t``, to look up per-step rewards).
+    """
+
+    states: np.ndarray
+    actions: np.ndarray
+    next_states: np.ndarray
+    rows: np.ndarray
+
+
+def load_sim_transitions(path: str | os.PathLike[str]) -> SimTransitions:
+    """Steps ``t`` whose successor ``t + 1`` is stored in the same episode.
+
+    The file stores the simulator state *before* each step, so the last step of every
+    episode (a fall, a timeout) has no successor state and is left out.
+
+    Raises:
+        DatasetError: the file lacks ``infos/qpos`` / ``infos/qvel`` or ``actions``.
+    """
+    import h5py
+
+    where = str(path)
+    with h5py.File(path, "r") as f:
+        for k in ("infos/qpos", "infos/qvel", "actions", "terminals"):
+            if k not in f:
+                raise DatasetError(f"{where}: missing field '{k}' (needed for simulator-state transitions)")
+        qpos, qvel = np.asarray(f["infos/qpos"][()], np.float64), np.asarray(f["infos/qvel"][()], np.float64)
+        acts = np.asarray(f["actions"][()], np.float32)
+        ends = np.asarray(f["terminals"][()]).reshape(-1) != 0
+        if "timeouts" in f:
+            ends |= np.asarray(f["timeouts"][()]).reshape(-1) != 0
+    T = qpos.shape[0]
+    if qvel.shape[0] != T or acts.shape[0] != T or ends.shape[0] != T:
+        raise DatasetError(f"{where}: fields 'infos/qpos', 'infos/qvel', 'actions', 'terminals' differ in rows")
+    states = np.concatenate([qpos, qvel], axis=1)
+    rows = np.flatnonzero(~ends[:-1])
+    return SimTransitions(states[rows], acts.reshape(T, -1)[rows], states[rows + 1], rows.astype(np.int64))
+
+
+def env_id_of_file(path: str | os.PathLike[str]) -> str | None:
+    """The gymnasium id a D4RL-schema file names: its ``env_id`` attribute, else the
+    ``env_id`` of its prefekf metadata (generated files), else None."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        attrs = dict(f.attrs.items())
+    v = attrs.get("env_id")
+    if v is None and METADATA_ATTR in attrs:
+        try:
+            v = json.loads(attrs[METADATA_ATTR]).get("env_id")
+        except (TypeError, ValueError, AttributeError):
+            v = None
+    if isinstance(v, bytes):
+        v = v.decode("utf-8", errors="replace")
+    return str(v) if v else None

@@ -1,4 +1,5 @@
-"""Reward-quality measures: EPIC distance and per-transition / segment-return correlations.
+"""Reward-quality measures: EPIC distance and per-transition / segment-return correlations
+(used at the end of every run, :mod:`prefekf.experiments.runner`, and by offline RL).
 
 **EPIC** (Gleave et al. 2021, "Quantifying differences in reward functions"). With
 state and action samplers ``D_S``, ``D_A`` (here: marginals of the dataset), the
@@ -46,8 +47,11 @@ __all__ = [
     "pearson",
     "pearson_distance",
     "reward_quality",
+    "host_rng",
+    "sample_from_marginals",
     "sample_marginals",
     "segment_returns",
+    "separable_reward",
     "spearman",
     "state_reward",
 ]
@@ -77,15 +81,49 @@ def state_reward(fn: Callable[[np.ndarray], np.ndarray]) -> RewardFn:
     return _StateReward(fn)
 
 
+class _SeparableReward:
+    """``R(s, a, s') = f(s) + g(a) + h(s')``, marked so that :func:`canonicalize` uses
+    ``m(x) = f(x) + mean_j g(A_j) + mean_j h(S'_j)`` (exact: the mean over the samples of
+    a sum of one-argument terms) instead of ``M`` reward calls per state."""
+
+    def __init__(self, f: Callable[[np.ndarray], np.ndarray], g: Callable[[np.ndarray], np.ndarray],
+                 h: Callable[[np.ndarray], np.ndarray]) -> None:
+        self.f, self.g, self.h = f, g, h
+
+    def __call__(self, s: np.ndarray, a: np.ndarray, s2: np.ndarray) -> np.ndarray:
+        return np.asarray(self.f(s), np.float64) + np.asarray(self.g(a), np.float64) + np.asarray(self.h(s2), np.float64)
+
+
+def separable_reward(f: Callable[[np.ndarray], np.ndarray], g: Callable[[np.ndarray], np.ndarray],
+                     h: Callable[[np.ndarray], np.ndarray]) -> RewardFn:
+    """Wrap ``R(s, a, s') = f(s) + g(a) + h(s')`` (each ``[n, ·] → [n]``), e.g. the MuJoCo
+    rewards ``−x/dt − w‖a‖² + x'/dt + h·healthy(s')``; :func:`canonicalize` then needs
+    ``O(N + M)`` evaluations instead of ``O(N M)``, with the same result."""
+    return _SeparableReward(f, g, h)
+
+
+def host_rng(key: Array) -> np.random.Generator:
+    """A NumPy generator seeded from a JAX key's data: host-side sampling (indices into
+    host arrays) without compiling a JAX program per call (an eager
+    ``jax.random.choice`` costs ~1 s of compilation on a busy CPU)."""
+    return np.random.default_rng(np.asarray(jax.random.key_data(key)).astype(np.uint64).ravel())
+
+
 def sample_marginals(key: Array, states: np.ndarray, actions: np.ndarray, num_samples: int) -> tuple[np.ndarray, np.ndarray]:
     """Independent draws (with replacement) from the state and action marginals.
 
     ``states [N, Ds]``, ``actions [N, Da]`` → ``(S [M, Ds], A [M, Da])``; the row
-    indices of ``S`` and ``A`` are drawn independently, so the pairs are independent.
+    indices of ``S`` and ``A`` are drawn independently (:func:`host_rng` of ``key``), so
+    the pairs are independent.
     """
-    k_s, k_a = jax.random.split(key)
-    i_s = np.asarray(jax.random.randint(k_s, (num_samples,), 0, states.shape[0]))
-    i_a = np.asarray(jax.random.randint(k_a, (num_samples,), 0, actions.shape[0]))
+    return sample_from_marginals(host_rng(key), states, actions, num_samples)
+
+
+def sample_from_marginals(rng: np.random.Generator, states: np.ndarray, actions: np.ndarray,
+                          num_samples: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`sample_marginals` with a NumPy generator."""
+    i_s = rng.integers(0, states.shape[0], num_samples)
+    i_a = rng.integers(0, actions.shape[0], num_samples)
     return np.asarray(states)[i_s], np.asarray(actions)[i_a]
 
 
@@ -137,6 +175,8 @@ def canonicalize(
     pool = np.concatenate([obs, next_obs, S], axis=0)
     if getattr(reward_fn, "state_only", False):
         m = np.asarray(reward_fn.fn(pool), dtype=np.float64).reshape(-1)  # type: ignore[attr-defined]
+    elif isinstance(reward_fn, _SeparableReward):
+        m = np.asarray(reward_fn.f(pool), np.float64).reshape(-1) + float(np.mean(reward_fn.g(A))) + float(np.mean(reward_fn.h(S)))
     else:
         m = _mean_reward_over_samples(reward_fn, pool, A, S, max_rows)
     m_s, m_next, c = m[:N], m[N : 2 * N], m[2 * N :].mean()

@@ -1,0 +1,84 @@
+"""A reward-learning run's reward, as a function of raw observations.
+
+:func:`load_reward` loads a complete run directory (:func:`prefekf.load_run`), draws the
+posterior's ``M`` models once, and returns :class:`LearnedReward`: a callable
+``obs [T, obs_dim] → (mean [T], std [T])`` of the per-state reward ``r_θ(s)`` over the
+``M`` models, with the run's own feature normalisation (fitted on its training states)
+applied inside. The per-state mean is what relabelling and offline RL use
+(:mod:`.relabel`); the std is the posterior's disagreement.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from ..config import ConfigError
+from ..experiments import load_run
+from ..experiments.rundir import REWARD_KIND, RunDirError, run_kind
+
+__all__ = ["LearnedReward", "RewardSourceError", "load_reward"]
+
+
+class RewardSourceError(ConfigError):
+    """A reward source cannot be used (unknown, or its observation size does not match the
+    dataset); the message names the source and the sizes."""
+
+
+class LearnedReward:
+    """The learned reward of one run (see the module docstring).
+
+    Attributes:
+        run_dir: the run directory; obs_dim: observation size the reward takes;
+        num_models: ``M``; config: the run's config as a dict; method: its method name;
+        summary: its ``summary.json``.
+    """
+
+    def __init__(self, run_dir: Path, fn: Any, obs_dim: int, num_models: int, config: dict[str, Any], method: str,
+                 summary: dict[str, Any]) -> None:
+        self.run_dir, self._fn, self.obs_dim, self.num_models = run_dir, fn, obs_dim, num_models
+        self.config, self.method, self.summary = config, method, summary
+
+    def __call__(self, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        obs = np.asarray(observations)
+        if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
+            raise RewardSourceError(f"{self.run_dir}: the run's reward takes observations of size {self.obs_dim}, "
+                                    f"got shape {tuple(obs.shape)}")
+        return self._fn(obs)
+
+    def mean(self, observations: np.ndarray) -> np.ndarray:
+        """Only the posterior-mean reward ``[T]``."""
+        return self(observations)[0]
+
+    def __repr__(self) -> str:
+        return f"LearnedReward({str(self.run_dir)!r}, method={self.method!r}, M={self.num_models}, obs_dim={self.obs_dim})"
+
+
+def load_reward(run_dir: str | os.PathLike[str], *, num_models: int | None = None, key: jax.Array | None = None) -> LearnedReward:
+    """The learned reward of a complete run directory.
+
+    Args:
+        run_dir: a directory written by ``prefekf run`` (or a sweep).
+        num_models: ``M`` (default: the run's ``num_samples``).
+        key: PRNG key of the posterior draws (default: fixed per run seed, so the same
+            directory always gives the same function).
+
+    Returns:
+        :class:`LearnedReward`: ``obs [T, obs_dim] → (mean [T], std [T])``.
+
+    Raises:
+        RunDirError: not a complete run directory (an offline-RL run directory, a
+            running or failed run); the message names the path.
+    """
+    p = Path(run_dir).expanduser()
+    kind = run_kind(p)
+    if kind is not None and kind != REWARD_KIND:
+        raise RunDirError(f"{p}: a {kind} run directory, not a reward-learning run (prefekf run)")
+    run = load_run(p)
+    fn = run.reward_function(key=key, n=num_models)
+    return LearnedReward(p, fn, int(run.model.obs_dim), int(num_models or run.method.num_samples), run.config.to_dict(),
+                         run.config.method.name, run.summary)

@@ -1,0 +1,166 @@
+"""Relabelling a dataset with a learned reward (``prefekf label``), and resolving the
+dataset and reward source of an offline-RL run.
+
+:func:`relabel` gives every transition ``t`` of a D4RL-schema dataset the learned reward
+
+    r'_t = clip((r̄(s_t) − μ) / σ, −10, 10),   r̄(s) = 1/M Σ_m r_θm(s),
+
+the posterior mean of the run's ``M`` models (:func:`.load_reward`, with the run's own
+feature normalisation) passed through the one transform of :mod:`.reward_transform`
+(``μ``, ``σ`` over the dataset's transitions), and writes it in the D4RL schema
+(:func:`prefekf.datasets.write_d4rl_hdf5`) with the dataset's actions, terminals,
+timeouts, next observations and ``infos/*`` (``qpos``, ``qvel``, ...) copied, the raw
+``r̄`` and the models' std as ``infos/learned_reward_mean`` / ``infos/learned_reward_std``,
+and the provenance in the file's attributes: the run's config, method and acquisition,
+the prefekf git commit when known, the date, the transform, ``env_id`` and
+``ref_min_score`` / ``ref_max_score`` (:func:`.reference_scores` of the source, so
+normalised scores work on the new file too).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..datasets import DatasetError, detect_kind, generate_builtin, load_d4rl_hdf5, write_d4rl_hdf5
+from .learned_reward import LearnedReward, RewardSourceError, load_reward
+from .reference_scores import ENV_ID_ATTR, REF_MAX_ATTR, REF_MIN_ATTR, reference_scores
+from .reward_transform import REWARD_CLIP, RewardTransform, transform_rewards
+from .transitions import TransitionsError, read_file_attrs
+
+__all__ = ["TRANSFORM_NAME", "git_commit", "learned_rewards", "read_d4rl_arrays", "relabel", "resolve_dataset"]
+
+TRANSFORM_NAME = "zscore_clip"
+_COPIED = ("actions", "terminals", "timeouts", "next_observations")
+
+
+def resolve_dataset(name_or_path: str | os.PathLike[str], *, seed: int = 0, flag: str = "--dataset") -> Path:
+    """The D4RL-schema file of a built-in task (generated / exported once into the cache,
+    :func:`prefekf.datasets.generate_builtin`) or of a path.
+
+    Raises:
+        DatasetError: unknown name or missing path; a Minari or SOAR folder (offline RL
+            needs one D4RL-schema file; the message names the flag).
+    """
+    kind = detect_kind(str(name_or_path))
+    if kind == "builtin":
+        return generate_builtin(str(name_or_path), seed=seed)
+    if kind != "d4rl":
+        raise DatasetError(f"{flag} {name_or_path}: a {kind} dataset; offline RL and relabelling need a D4RL-schema "
+                           ".hdf5 file or a built-in task name")
+    return Path(name_or_path).expanduser()
+
+
+def read_d4rl_arrays(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
+    """Every field of a D4RL-schema file (validated by the reader; ``rewards`` may be
+    absent), keyed by its HDF5 path.
+
+    Raises:
+        TransitionsError: no ``actions`` (offline RL needs them); DatasetError: any
+            schema error, naming the file and field.
+    """
+    import h5py
+
+    where = str(path)
+    with h5py.File(path, "r") as f:
+        has_actions = "actions" in f
+    if not has_actions:
+        raise TransitionsError(f"{where}: missing field 'actions' (relabelling and offline RL need the actions)")
+    load_d4rl_hdf5(path, require_rewards=False)
+    out: dict[str, np.ndarray] = {}
+    with h5py.File(path, "r") as f:
+        f.visititems(lambda name, obj: out.__setitem__(name, np.asarray(obj[()])) if isinstance(obj, h5py.Dataset) else None)
+    return out
+
+
+def git_commit() -> str | None:
+    """The git commit of this prefekf source tree, or None (an installed package)."""
+    try:
+        res = subprocess.run(["git", "-C", str(Path(__file__).resolve().parent), "rev-parse", "HEAD"], capture_output=True,
+                             text=True, timeout=5)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return res.stdout.strip() or None if res.returncode == 0 else None
+
+
+def learned_rewards(reward: LearnedReward, observations: np.ndarray, *, where: str) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                                                                 RewardTransform]:
+    """``(r' [T], r̄ [T], std [T], transform)`` of a learned reward on ``observations``.
+
+    Raises:
+        RewardSourceError: the observation sizes differ (naming both).
+    """
+    obs = np.asarray(observations)
+    if obs.ndim != 2 or obs.shape[1] != reward.obs_dim:
+        raise RewardSourceError(f"{reward.run_dir}: the run's reward takes observations of size {reward.obs_dim}, "
+                                f"{where} has observations of size {obs.shape[1] if obs.ndim == 2 else obs.shape}")
+    mean, std = reward(obs)
+    r, t = transform_rewards(mean)
+    return r, mean, std, t
+
+
+def _transform_record(t: RewardTransform) -> dict[str, Any]:
+    return {"name": TRANSFORM_NAME, "formula": "clip((r - mean) / std, -clip, clip)", "mean": t.mean, "std": t.std,
+            "clip": t.clip, "floor": t.floor, "doc": "prefekf.offline_rl.reward_transform"}
+
+
+def relabel(run_dir: str | os.PathLike[str], out: str | os.PathLike[str], *, dataset: str | os.PathLike[str] | None = None,
+            overwrite: bool = False) -> Path:
+    """Write ``out``: ``dataset`` (default: the run's own ``task.dataset``) with the run's
+    learned reward (module docstring). Returns the path written.
+
+    Raises:
+        RunDirError: ``run_dir`` is not a complete reward-learning run.
+        RewardSourceError: the dataset's observation size differs from the run's.
+        TransitionsError / DatasetError: no ``actions``, a schema error, ``out`` exists
+            (without ``overwrite``) or cannot be written.
+    """
+    out = Path(out).expanduser()
+    if out.exists() and (out.is_dir() or not overwrite):
+        raise DatasetError(f"{out}: exists; choose another --out" + ("" if out.is_dir() else " or pass --overwrite"))
+    reward = load_reward(run_dir)
+    task = reward.config.get("task", {})
+    name = str(dataset) if dataset is not None else str(task.get("dataset"))
+    src = resolve_dataset(name, seed=int(task.get("dataset_seed", 0)) if dataset is None else 0)
+    arrays = read_d4rl_arrays(src)
+    obs = arrays["observations"]
+    r, mean, std, t = learned_rewards(reward, obs, where=f"dataset {name}")
+    refs = reference_scores(src)
+    attrs = read_file_attrs(src)
+    env_id = attrs.get(ENV_ID_ATTR)
+    infos = {k: v for k, v in arrays.items() if k.startswith("infos/") and k not in ("infos/qpos", "infos/qvel")}
+    infos.update({"infos/learned_reward_mean": mean, "infos/learned_reward_std": std})
+    md = {
+        "name": f"{Path(src).stem}-relabelled",
+        "kind": "relabelled",
+        "source_dataset": name,
+        "source_path": str(src),
+        "reward_run": str(Path(run_dir).expanduser().resolve()),
+        "run_config": reward.config,
+        "method": reward.method,
+        "acquisition": reward.config.get("acquisition", {}).get("name"),
+        "num_models": reward.num_models,
+        "reward": "posterior mean over the run's models of the per-state reward r(s_t), then the transform",
+        "reward_transform": _transform_record(t),
+        "reward_clip": REWARD_CLIP,
+        "reward_floor": t.floor,
+        "git_commit": git_commit(),
+        "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "prefekf_command": "prefekf label",
+    }
+    if env_id:
+        md[ENV_ID_ATTR] = str(env_id)
+    for key in ("max_episode_steps",):
+        if key in attrs:
+            md[key] = attrs[key]
+    if refs is not None:
+        md[REF_MIN_ATTR], md[REF_MAX_ATTR] = refs.r_random, refs.r_best
+    return write_d4rl_hdf5(out, obs, arrays["actions"], r, arrays["terminals"],
+                           arrays.get("timeouts", np.zeros(obs.shape[0], bool)), qpos=arrays.get("infos/qpos"),
+                           qvel=arrays.get("infos/qvel"), next_observations=arrays.get("next_observations"), metadata=md,
+                           extra_fields=infos)

@@ -1,0 +1,154 @@
+"""The ``offline-rl`` sweep: IQL on every reward of a reward-learning sweep, plus the
+ground-truth and zero-reward references, on Ray like every sweep.
+
+Given a reward sweep's RESULTS_DIR (``--reward-sweep``), :func:`plan_offline_rl` finds
+its complete reward-learning runs (every method × acquisition present, e.g. the ``main``
+preset's methods × {InfoGain, random}) and plans one offline-RL run per reward run — on
+the run's own dataset, with the run's seed as IQL seed — plus one ``gt`` and one
+``zero`` run per (task, dataset seed, seed). Run directories::
+
+    RESULTS_DIR/runs/<task>/<reward>_seed<seed>_<hash8>
+
+with ``<reward>`` = ``gt``, ``zero`` or the reward run's directory name, and ``hash8``
+of the offline-RL config (so another step count gives new directories and a re-run
+finds the same ones). :func:`run_offline_rl_sweep` runs them with
+:func:`prefekf.experiments.sweeps.run_jobs` (skips complete runs, resumes incomplete ones
+from their last evaluation, records failures). Datasets that offline RL cannot use
+(SOAR, Minari folders) are left out of the plan.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import socket
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+from ..config import ConfigError
+from ..experiments.rundir import REWARD_KIND, is_run_dir, iter_run_dirs, json_safe, read_run
+from ..experiments.sweeps import RESULTS_SUBDIR, run_jobs
+from ..experiments.sweeps.presets import OFFLINE_RL_PRESET, offline_rl_preset, task_label
+from .runner import OfflineRLConfig, run_offline_rl
+
+__all__ = ["PlannedOfflineRun", "execute_offline_rl", "plan_offline_rl", "run_offline_rl_sweep"]
+
+
+@dataclass(frozen=True)
+class PlannedOfflineRun:
+    """One offline-RL run of the sweep: directory (relative to RESULTS_DIR/runs), config,
+    and the settings the report groups by (task, seed, reward, method, acquisition)."""
+
+    run_id: str
+    config: OfflineRLConfig
+    settings: dict[str, Any]
+
+
+def _usable(dataset: str) -> bool:
+    from ..datasets import detect_kind
+
+    try:
+        kind = detect_kind(dataset)
+    except ValueError:
+        return False
+    return (kind == "builtin" and dataset.strip().lower() != "synthetic") or kind == "d4rl"
+
+
+def _planned(config: OfflineRLConfig, name: str, settings: dict[str, Any]) -> PlannedOfflineRun:
+    digest = hashlib.sha1(json.dumps(json_safe(config.to_dict()), sort_keys=True).encode()).hexdigest()[:8]
+    return PlannedOfflineRun(f"{settings['task']}/{name}_seed{config.seed}_{digest}", config, settings)
+
+
+def plan_offline_rl(
+    reward_sweep: str | os.PathLike[str],
+    *,
+    paper_scale: bool = False,
+    steps: int | None = None,
+    eval_every: int | None = None,
+    eval_episodes: int | None = None,
+    tasks: Sequence[str] | None = None,
+    seeds: Sequence[int] | None = None,
+    methods: Sequence[str] | None = None,
+    acquisitions: Sequence[str] | None = None,
+    iql: dict[str, Any] | None = None,
+) -> list[PlannedOfflineRun]:
+    """Every offline-RL run for the reward runs under ``reward_sweep`` (module docstring);
+    ``tasks`` (labels or dataset names), ``seeds``, ``methods``, ``acquisitions`` filter
+    the reward runs; ``steps`` … override the preset's scale.
+
+    Raises:
+        ConfigError: ``reward_sweep`` missing, or it holds no usable reward run.
+    """
+    root = Path(reward_sweep).expanduser()
+    if not root.is_dir():
+        raise ConfigError(f"--reward-sweep {root}: no such directory")
+    scale = offline_rl_preset(paper_scale=paper_scale)
+    kw = {"steps": steps or scale["steps"], "eval_every": eval_every or scale["eval_every"],
+          "eval_episodes": eval_episodes or scale["eval_episodes"], "iql": dict(iql or {})}
+    base = root / RESULTS_SUBDIR if (root / RESULTS_SUBDIR).is_dir() else root
+    runs: dict[str, PlannedOfflineRun] = {}
+    refs: dict[tuple[str, int, int], str] = {}
+    for d in iter_run_dirs(base, kind=REWARD_KIND):
+        cfg = read_run(d).config
+        task, method, acq = cfg.get("task", {}), cfg.get("method", {}).get("name"), cfg.get("acquisition", {}).get("name")
+        dataset, seed = str(task.get("dataset")), int(cfg.get("seed", 0))
+        label = task_label(dataset)
+        if not _usable(dataset) or (tasks and label not in tasks and dataset not in tasks) or (seeds and seed not in seeds) \
+                or (methods and method not in methods) or (acquisitions and acq not in acquisitions):
+            continue
+        ds_seed = int(task.get("dataset_seed", 0))
+        config = OfflineRLConfig(dataset=dataset, reward=str(d.resolve()), seed=seed, dataset_seed=ds_seed, **kw)
+        p = _planned(config, d.name, {"task": label, "dataset": dataset, "seed": seed, "reward": "learned", "method": method,
+                                      "acquisition": acq, "reward_run": str(d.relative_to(base))})
+        runs.setdefault(p.run_id, p)
+        refs[(dataset, ds_seed, seed)] = label
+    if not runs:
+        raise ConfigError(f"--reward-sweep {root}: no complete reward-learning run on a dataset offline RL can use "
+                          "(a built-in MuJoCo task or a D4RL .hdf5 file) matches")
+    for (dataset, ds_seed, seed), label in sorted(refs.items()):
+        for ref in scale["references"]:
+            config = OfflineRLConfig(dataset=dataset, reward=ref, seed=seed, dataset_seed=ds_seed, **kw)
+            p = _planned(config, ref, {"task": label, "dataset": dataset, "seed": seed, "reward": ref, "method": None,
+                                       "acquisition": None, "reward_run": None})
+            runs.setdefault(p.run_id, p)
+    return sorted(runs.values(), key=lambda p: (p.settings["seed"], p.settings["task"], p.settings["reward"] != "gt",
+                                                p.settings["reward"] != "zero", p.run_id))
+
+
+def execute_offline_rl(config_dict: dict[str, Any], out_dir: str, jax_cache: str | None = None) -> dict[str, Any]:
+    """Run one offline-RL config into ``out_dir`` (a sweep worker); failures come back
+    with their traceback instead of raising."""
+    t0 = time.perf_counter()
+    try:
+        if jax_cache:
+            import jax
+
+            jax.config.update("jax_compilation_cache_dir", jax_cache)
+        res = run_offline_rl(OfflineRLConfig.from_dict(config_dict), out_dir, resume=is_run_dir(out_dir))
+        return {"ok": True, "seconds": time.perf_counter() - t0, "normalized_score": res.final["normalized_score"],
+                "host": socket.gethostname()}
+    except Exception:
+        return {"ok": False, "seconds": time.perf_counter() - t0, "error": traceback.format_exc(), "host": socket.gethostname()}
+
+
+def run_offline_rl_sweep(reward_sweep: str | os.PathLike[str], out: str | os.PathLike[str], *,
+                         planned: list[PlannedOfflineRun] | None = None, paper_scale: bool = False, **kwargs: Any):
+    """Plan (unless ``planned`` is given) and run the offline-RL sweep into ``out``;
+    ``kwargs`` go to :func:`prefekf.experiments.sweeps.run_jobs` (backend, num_cpus, …).
+    Returns its :class:`~prefekf.experiments.sweeps.SweepResult`."""
+    planned = planned if planned is not None else plan_offline_rl(reward_sweep, paper_scale=paper_scale)
+    c = planned[0].config
+    settings = [p.settings for p in planned]
+    record = {"name": OFFLINE_RL_PRESET,
+              "grid": f"{len(planned)} IQL runs: {sum(s['reward'] == 'learned' for s in settings)} learned rewards + gt and zero "
+                      f"per task and seed · {c.steps} steps, evaluated every {c.eval_every} ({c.eval_episodes} episodes)",
+              "spec": {"preset": OFFLINE_RL_PRESET, "paper_scale": paper_scale, "reward_sweep": str(Path(reward_sweep).resolve()),
+                       "tasks": sorted({s["dataset"] for s in settings}), "seeds": sorted({s["seed"] for s in settings}),
+                       "methods": sorted({s["method"] for s in settings if s["method"]}),
+                       "acquisitions": sorted({s["acquisition"] for s in settings if s["acquisition"]}),
+                       "base": {"steps": c.steps, "eval_every": c.eval_every, "eval_episodes": c.eval_episodes, **c.iql}}}
+    return run_jobs(planned, out, record, execute=execute_offline_rl, **kwargs)
