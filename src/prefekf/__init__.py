@@ -14,6 +14,7 @@ from .experiments import LoadedRun, Result, RunDirError, load_run, run, write_ru
 from .loop import Steps, build_method, compile_steps, make_steps, run_loop
 from .metrics import accuracy, brier, ece, evaluate, log_likelihood, reliability
 from .models import LabelledPairs, RewardMLP
+from .offline_rl import load_reward
 from .posteriors import METHODS, PosteriorMethod, make_method
 from .queries import QueryError
 from .task import Task, prepare_task
@@ -24,6 +25,6 @@ __all__ = [
     "ACQUISITIONS", "AcquisitionConfig", "ConfigError", "DatasetError", "LabelledPairs", "LoadedRun", "METHODS", "MethodConfig",
     "ModelConfig", "PosteriorMethod", "QueryError", "Result", "RewardMLP", "RunConfig", "RunDirError", "RuntimeConfig", "Steps",
     "Task", "TaskConfig", "TrajectoryDataset", "accuracy", "brier", "build_method", "compile_steps", "disagreement", "ece",
-    "entropy", "evaluate", "infogain", "list_builtin", "load_dataset", "load_run", "log_likelihood", "make_method",
+    "entropy", "evaluate", "infogain", "list_builtin", "load_dataset", "load_reward", "load_run", "log_likelihood", "make_method",
     "make_steps", "prepare_task", "random_scores", "reliability", "run", "run_loop", "select", "write_run",
 ]
