@@ -86,6 +86,46 @@ def _load_state(path: Path, like):
     return jax.tree.unflatten(jax.tree.structure(like), leaves), meta
 
 
+def export_runs(results: list[Path], dest: Path) -> None:
+    """Write one offline-RL run directory per (source, seed) of the result files (JSON
+    written by this script, with their checkpoints next to them for the policies), so
+    that ``prefekf report DEST`` gives curves, tables, tests and rliable aggregates."""
+    from prefekf.experiments.rundir import RunWriter
+    from prefekf.experiments.sweeps.presets import task_label
+
+    for res_path in results:
+        res = json.loads(res_path.read_text())
+        ckpt = res_path.with_name(res_path.stem + ".ckpt.npz")
+        leaves = None
+        if ckpt.is_file():
+            with np.load(ckpt) as z:
+                leaves = [z[f"arr_{i}"] for i in range(len(z.files))]
+        for j, row in enumerate(res["rows"]):
+            label, seed = row["label"], row["seed"]
+            if label in ("gt", "zero"):
+                src = {"source": label}
+            else:
+                cfg = json.loads((Path(row["source"]) / "config.json").read_text())
+                src = {"source": "learned", "method": cfg["method"]["name"], "acquisition": cfg["acquisition"]["name"],
+                       "run_dir": row["source"]}
+            rows = [{k: c[k] for k in ("step", "return_mean", "return_std", "normalized_score")} for c in row["curve"]]
+            d = dest / "runs" / task_label(res["task"]) / f"{label}_seed{seed}"
+            config = {"dataset": res["task"], "reward": row["source"] if label not in ("gt", "zero") else label, "seed": seed,
+                      "steps": rows[-1]["step"], "benchmark": res_path.name}
+            summary = {"reward": src, "reward_transform": {"mean": row["mean"], "std": row["std"], "floor": row["floor"]},
+                       "machine": res["machine"], "steps_per_s_all_runs": res["steps_per_s_all_runs"], "runs_vmapped": res["runs"]}
+            arrays = {}
+            if leaves is not None:  # the actor MLP is the first leaves of IQLState: (W, b) per layer, then log_std
+                n_layers = 3
+                for i in range(n_layers):
+                    arrays[f"W{i}"], arrays[f"b{i}"] = leaves[2 * i][j], leaves[2 * i + 1][j]
+                arrays["obs_mean"], arrays["obs_std"] = leaves[-3][j], leaves[-2][j]  # IQLState's last fields: mean, std, step
+            with RunWriter.open(d, overwrite=True, kind="offline-rl") as w:
+                w.complete(config=config, rows=rows, columns=list(rows[0]), summary=summary, posterior=None,
+                           arrays={"policy.npz": arrays} if arrays else None, csv_columns=list(rows[0]))
+    print(f"exported run directories to {dest}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--task", default="halfcheetah-replay")
@@ -98,7 +138,12 @@ def main() -> None:
     ap.add_argument("--lr-decay", default="all", choices=["all", "actor", "none"])
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--export", type=Path, default=None, help="write offline-RL run directories from --results JSON files")
+    ap.add_argument("--results", type=Path, nargs="*", default=[])
     args = ap.parse_args()
+    if args.export is not None:
+        export_runs(args.results, args.export)
+        return
     if args.quick:
         args.steps, args.eval_every, args.episodes, args.seeds = 400, 200, 2, [0]
     out = args.out or HERE / "results" / f"offline-rl-{args.task}-{time.strftime('%Y%m%d-%H%M')}{'-quick' if args.quick else ''}.json"

@@ -76,7 +76,7 @@ def state_reward(fn: Callable[[np.ndarray], np.ndarray]) -> RewardFn:
     """Wrap ``f(s [n, Ds]) → [n]`` (e.g. a learned per-state reward) as ``R(s, a, s') = f(s)``.
 
     Its canonical form is ``γ (f(s') − mean_k f(S_k))``; :func:`canonicalize` computes it
-    with ``2N + M`` evaluations of ``f`` instead of ``(2N + M) M``.
+    with ``N + M`` evaluations of ``f`` instead of ``(3N + M) M``.
     """
     return _StateReward(fn)
 
@@ -172,10 +172,11 @@ def canonicalize(
     if S.shape[0] != A.shape[0] or S.shape[0] == 0:
         raise ValueError(f"state_samples and action_samples need the same M > 0 rows, got {S.shape[0]} and {A.shape[0]}")
     N = obs.shape[0]
+    if getattr(reward_fn, "state_only", False):  # r = m(s) = f(s) cancel: Ĉ = γ (f(s') − mean_k f(S_k)), N + M calls
+        f = np.asarray(reward_fn.fn(np.concatenate([next_obs, S], axis=0)), dtype=np.float64).reshape(-1)  # type: ignore[attr-defined]
+        return gamma * (f[:N] - f[N:].mean())
     pool = np.concatenate([obs, next_obs, S], axis=0)
-    if getattr(reward_fn, "state_only", False):
-        m = np.asarray(reward_fn.fn(pool), dtype=np.float64).reshape(-1)  # type: ignore[attr-defined]
-    elif isinstance(reward_fn, _SeparableReward):
+    if isinstance(reward_fn, _SeparableReward):
         m = np.asarray(reward_fn.f(pool), np.float64).reshape(-1) + float(np.mean(reward_fn.g(A))) + float(np.mean(reward_fn.h(S)))
     else:
         m = _mean_reward_over_samples(reward_fn, pool, A, S, max_rows)

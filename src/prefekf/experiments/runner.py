@@ -67,7 +67,7 @@ class RunState:
         return np.asarray(jax.vmap(self.model.reward, in_axes=(0, None))(thetas, x))
 
     def reward_function(self, key: jax.Array | None = None, n: int | None = None,
-                        chunk: int = 16384) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
+                        chunk: int = 8192) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
         """The learned reward as a function of raw observations ``[T, obs_dim]`` →
         ``(mean [T], std [T])`` over ``n`` posterior models (:func:`reward_function`)."""
         return reward_function(self.model, self.method, self.state, self.normalizer, self.config.seed, key=key, n=n,
@@ -91,35 +91,35 @@ class LoadedRun(RunState):
 
 def reward_function(model: RewardMLP, method: PosteriorMethod, state: Any, normalizer: Normalizer, seed: int, *,
                     key: jax.Array | None = None, n: int | None = None,
-                    chunk: int = 16384) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
+                    chunk: int = 8192) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
     """The learned reward as a function of raw observations ``[T, obs_dim]`` → ``(mean [T],
     std [T])`` (float32) over ``n`` posterior models (default the method's M), drawn
     **once** here so every call uses the same models; the run's feature normalisation is
     applied inside. ``key`` defaults to one fixed per run ``seed`` (used by nothing else),
     so a run and its directory loaded back give the same function. States go through in
-    chunks of ``chunk`` rows (one compiled shape: the last chunk is padded), models one at
-    a time (``lax.map``; a ``vmap`` over models would hold ``[n, chunk, width]`` activations).
+    chunks of ``chunk`` rows (one compiled shape for every call: short chunks are padded),
+    models one at a time (``lax.map``; a ``vmap`` over models would hold ``[n, chunk,
+    width]`` activations).
     """
     n = n or method.num_samples
     key = jax.random.fold_in(jax.random.key(seed), 0x5E7A) if key is None else key
     thetas = method.sample(key, state, n)
 
     @jax.jit
-    def stats(x: jax.Array) -> tuple[jax.Array, jax.Array]:
-        r = jax.lax.map(lambda th: model.reward(th, x), thetas)  # [n, c]
+    def stats(th: jax.Array, x: jax.Array) -> tuple[jax.Array, jax.Array]:  # thetas an argument: no [n, P] constant in the program
+        r = jax.lax.map(lambda t: model.reward(t, x), th)  # [n, c]
         return jnp.mean(r, axis=0), jnp.std(r, axis=0)
 
     def reward(observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         obs = np.asarray(observations, np.float32)
         if obs.ndim != 2 or obs.shape[1] != model.obs_dim:
             raise ValueError(f"observations have shape {obs.shape}; the run's reward takes [T, {model.obs_dim}]")
-        T = obs.shape[0]
-        size = max(1, min(chunk, T))
+        T, size = obs.shape[0], chunk
         mean, std = np.zeros(T, np.float32), np.zeros(T, np.float32)
         for i in range(0, T, size):
             x = normalizer(obs[i:i + size])
             c = x.shape[0]
-            m, s = stats(jnp.asarray(np.pad(x, ((0, size - c), (0, 0)))))
+            m, s = stats(thetas, jnp.asarray(np.pad(x, ((0, size - c), (0, 0)))))
             mean[i:i + c], std[i:i + c] = np.asarray(m)[:c], np.asarray(s)[:c]
         return mean, std
 
