@@ -102,7 +102,6 @@ def _child_quality(args: dict) -> dict:
 def _child_kernel(args: dict) -> dict:
     import jax
     import jax.numpy as jnp
-    import numpy as np
 
     import prefekf
     from prefekf.predictive import build_pair_index, make_pair_prob_fn

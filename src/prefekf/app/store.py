@@ -24,7 +24,6 @@ Rules:
 from __future__ import annotations
 
 import fcntl
-import json
 import os
 import sqlite3
 import threading

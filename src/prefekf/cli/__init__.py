@@ -6,6 +6,7 @@ import typer
 
 from .annotate import annotate, export_labels
 from .experiments import MultiValueCommand, datasets, report, sweep
+from .offline_rl import label, offline_rl
 from .run import run
 
 __all__ = ["app", "main"]
@@ -17,6 +18,8 @@ app.command()(report)
 app.command()(datasets)
 app.command()(annotate)
 app.command(name="export-labels")(export_labels)
+app.command()(label)
+app.command("offline-rl")(offline_rl)
 
 
 def main() -> None:
