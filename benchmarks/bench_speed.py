@@ -256,6 +256,9 @@ def main() -> None:
     subprocess.run([sys.executable, "-m", "prefekf.cli", "datasets", "halfcheetah-mixed"], check=True, capture_output=True)
     results = {"machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
                            "load_avg_start": os.getloadavg()}, "date": time.strftime("%Y-%m-%d %H:%M")}
+    out_dir = HERE / "results"
+    out_dir.mkdir(exist_ok=True)
+    path = out_dir / f"speed-{time.strftime('%Y%m%d-%H%M')}{'-quick' if a.quick else ''}.json"
     for part in parts:
         t0 = time.perf_counter()
         if part == "default":
@@ -271,11 +274,9 @@ def main() -> None:
         elif part == "kernel":
             results["kernel"] = _spawn("kernel", {"config": dict(budget=10, pool_size=5000, test_size=500) if a.quick else {}})
         print(f"[{part}: {time.perf_counter() - t0:.0f} s]", flush=True)
+        path.write_text(json.dumps(results, indent=2))  # after every part: a killed benchmark keeps what it measured
     results["machine"]["load_avg_end"] = os.getloadavg()
     _print(results)
-    out_dir = HERE / "results"
-    out_dir.mkdir(exist_ok=True)
-    path = out_dir / f"speed-{time.strftime('%Y%m%d-%H%M')}{'-quick' if a.quick else ''}.json"
     path.write_text(json.dumps(results, indent=2))
     print(f"\nwritten {path}")
 

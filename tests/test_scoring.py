@@ -18,7 +18,7 @@ def _run(**kw):
 
 @pytest.mark.parametrize("acquisition", ["infogain", "random"])
 def test_one_refresh_group_equals_exact_scoring(acquisition):
-    exact = _run(acquisition=acquisition)
+    exact = _run(acquisition=acquisition, scoring="exact")
     one = _run(acquisition=acquisition, scoring="amortised", refresh_groups=1)
     assert one.summary["timing"]["scoring"] == "amortised"
     assert [r["query_index"] for r in one.rows] == [r["query_index"] for r in exact.rows]
@@ -27,7 +27,7 @@ def test_one_refresh_group_equals_exact_scoring(acquisition):
 
 
 def test_rolling_refresh_starts_exact_then_costs_a_fraction_of_a_pass():
-    exact = _run()
+    exact = _run(scoring="exact")
     rolled = _run(scoring="amortised", refresh_groups=4)
     assert rolled.rows[0]["test_loglik"] == pytest.approx(exact.rows[0]["test_loglik"], abs=1e-6)
     assert rolled.rows[1]["query_index"] == exact.rows[1]["query_index"]  # chosen from the same first pass
@@ -35,8 +35,22 @@ def test_rolling_refresh_starts_exact_then_costs_a_fraction_of_a_pass():
     assert exact.summary["timing"]["scoring_passes"] == pytest.approx(7)
     ess = [r["scoring_ess"] for r in rolled.rows]
     assert ess[0] == pytest.approx(8.0) and all(1.0 <= e <= 8.0 + 1e-6 for e in ess)
-    with pytest.raises(prefekf.ConfigError, match="refresh_groups"):
-        _run(scoring="amortised", refresh_groups=3)  # must divide M = 8
+    from prefekf.experiments.runner import config_record
+
+    assert config_record(rolled.config, rolled.task, rolled.method)["resolved"]["refresh_groups"] == 4
+
+
+@pytest.mark.parametrize(("m", "wanted", "groups"), [(100, 4, 4), (8, 3, 2), (6, 4, 3), (7, 4, 1), (5, 4, 1), (8, 16, 8)])
+def test_refresh_groups_are_the_largest_divisor_of_m_not_above_the_setting(m, wanted, groups):
+    from prefekf.scoring import refresh_group_count
+
+    assert refresh_group_count(RunConfig(**{**BASE, "num_samples": m, "refresh_groups": wanted})) == groups
+
+
+def test_a_prime_number_of_samples_scores_with_fresh_draws_every_label():
+    exact, prime = _run(scoring="exact", num_samples=7), _run(num_samples=7)  # default amortised: 1 group of 7
+    assert [r["query_index"] for r in prime.rows] == [r["query_index"] for r in exact.rows]
+    assert prime.summary["timing"]["scoring_passes"] == pytest.approx(7)
 
 
 def test_methods_without_a_subspace_gaussian_score_exactly():

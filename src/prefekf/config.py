@@ -142,7 +142,7 @@ class AcquisitionConfig:
     name: str = setting("infogain", choices=_acquisitions, help="Acquisition score: infogain, disagreement, entropy or random.")
     selection: str = setting("argmax", choices=_selections, help="Pick the next query: argmax (the paper) or power (a draw ∝ score^power).")
     selection_power: float = setting(1.0, gt=0.0, help="Exponent of --selection power.")
-    scoring: str = setting("exact", choices=("exact", "amortised"),
+    scoring: str = setting("amortised", choices=("exact", "amortised"),
                            help="Pool scoring: exact (fresh posterior draws every label) or amortised (draws kept, "
                                 "one group redrawn per label, importance-weighted; PreferenceEKF only).")
     refresh_groups: int = setting(4, ge=1, help="Amortised scoring: draws are refreshed in this many groups (one per label).")
@@ -159,7 +159,7 @@ class RuntimeConfig:
 
     model_chunk: int = setting(10, ge=1, help="Models per group in the pool scorer.")
     state_chunk: int = setting(4096, ge=1, help="States per block in the pool scorer.")
-    precision: str = setting("float32", choices=("float32", "bfloat16", "auto"),
+    precision: str = setting("auto", choices=("float32", "bfloat16", "auto"),
                              help="Pool scorer's hidden-layer products: float32, bfloat16 inputs with float32 "
                                   "accumulation, or auto (bfloat16 where the CPU has AMX/AVX512-BF16).")
     compile_cache: bool = setting(True, help="Keep compiled programs in the user cache folder, so a second run does not recompile.")

@@ -38,7 +38,7 @@ from .metrics import evaluate, reliability
 from .models import RewardMLP
 from .posteriors import METHODS, PosteriorMethod
 from .queries import QueryError
-from .scoring import make_passes, resolved_scoring
+from .scoring import make_passes, refresh_group_count, resolved_scoring
 from .task import Task
 
 __all__ = [
@@ -242,7 +242,7 @@ def run_loop(
                 passes += 1.0
             else:
                 (idx, sc, p, cache, ess), pass_s = _timed(compiled.scoring_step, *pass_keys(keys, t), belief, asked, cache)
-                passes += 1.0 / config.acquisition.refresh_groups if amortised else 1.0
+                passes += 1.0 / refresh_group_count(config) if amortised else 1.0
             last = t == config.budget
             if scores_pool and not last:  # the pass is the acquisition; the test predictive came with it
                 return p, 0.0, (int(idx), float(sc), pass_s), float(ess)

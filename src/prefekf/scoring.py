@@ -32,14 +32,14 @@ import jax.numpy as jnp
 
 from . import amortised
 from .acquisition import ACQUISITIONS, make_selector, select
-from .config import ConfigError, RunConfig
+from .config import RunConfig
 from .models import RewardMLP
 from .posteriors import PosteriorMethod
 from .predictive import build_pair_index, make_pair_prob_fn
 from .queries import QuerySet
 from .task import Task
 
-__all__ = ["Passes", "make_passes", "resolved_scoring"]
+__all__ = ["Passes", "make_passes", "refresh_group_count", "resolved_scoring"]
 
 
 class Passes(NamedTuple):
@@ -58,6 +58,15 @@ class Passes(NamedTuple):
     step: Callable[..., Any]
     rebuild: Callable[..., Any]
     amortised: bool
+
+
+def refresh_group_count(config: RunConfig) -> int:
+    """The number of refresh groups amortised scoring uses: the largest divisor of M not
+    above ``acquisition.refresh_groups`` (groups must be equal for one compiled shape; M = 100
+    with the default 4 gives 4 groups of 25, M = 6 gives 3 of 2, a prime M gives 1, i.e. exact
+    scoring's fresh draws every label)."""
+    m, wanted = config.method.num_samples, config.acquisition.refresh_groups
+    return max(g for g in range(1, min(wanted, m) + 1) if m % g == 0)
 
 
 def resolved_scoring(config: RunConfig, method: PosteriorMethod) -> str:
@@ -102,9 +111,7 @@ def make_passes(config: RunConfig, task: Task, model: RewardMLP, method: Posteri
                       step=lambda ks, kc, b, a, cache: (*exact(ks, kc, b, a), cache, full),
                       rebuild=lambda saved, b: (), amortised=False)
 
-    groups = acq.refresh_groups
-    if groups < 1 or m % groups:
-        raise ConfigError(f"acquisition.refresh_groups={groups}: must divide the number of samples M={m}")
+    groups = refresh_group_count(config)
 
     def probs_of_z(belief):
         _, _, basis, shift = method.subspace_gaussian(belief)

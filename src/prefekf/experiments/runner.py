@@ -145,11 +145,13 @@ def _resolved(config: RunConfig, task: Task, method: PosteriorMethod) -> dict[st
     from .._fields import to_dict
 
     from ..kernels import resolve_precision
-    from ..scoring import resolved_scoring
+    from ..scoring import refresh_group_count, resolved_scoring
 
+    scoring = resolved_scoring(config, method)
     return {"pool_size": task.pool.size, "test_size": task.test.size, "num_samples": method.num_samples,
             "segment_length": task.max_len, "mode": task.mode, "model_beta": resolve_beta(config, task.max_len),
-            "method": to_dict(config.method.method_config()), "scoring": resolved_scoring(config, method),
+            "method": to_dict(config.method.method_config()), "scoring": scoring,
+            "refresh_groups": refresh_group_count(config) if scoring == "amortised" else None,
             "precision": resolve_precision(config.runtime.precision)}
 
 
