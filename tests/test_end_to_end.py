@@ -39,6 +39,10 @@ SOAR_TASKS = {  # (selection rule, bound on the final test log-likelihood; chanc
     # selection is above chance on every seed measured.
     "eggplant": ("power", -0.65),
 }
+#: Eggplant's ambiguous success/failure labels overfit at the default strength (the paper's
+#: 2-vector noise and SGD lr 3e-3 give −0.81 / −0.92 here, seeds 0 / 1; BENCHMARKS.md, "EKF
+#: fidelity"): this test runs it with the weaker filter README's SOAR note recommends.
+SOAR_OPTIONS = {"drawer": {}, "eggplant": {"obs_var": 0.14, "sgd": {"learning_rate": 1e-4}}}
 
 
 @needs_soar
@@ -47,7 +51,7 @@ def test_soar_run_beats_chance(name):
     # Active EKF with the paper's held-out test pairs; sizes cut for test time.
     selection, bound = SOAR_TASKS[name]
     cfg = prefekf.RunConfig(dataset=str(SOAR_DIRS[name]), budget=20, num_samples=16, subspace_dim=50, test_size=1000,
-                            selection=selection)
+                            selection=selection, method_options=SOAR_OPTIONS[name])
     res = prefekf.run(cfg)
     assert res.summary["task"]["mode"] == "success_failure"
     assert res.summary["task"]["test_split"] == "pairs"

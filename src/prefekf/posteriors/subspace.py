@@ -34,7 +34,8 @@ __all__ = ["SGDConfig", "Subspace", "sgd_iterates", "svd_subspace", "random_subs
 class SGDConfig:
     """SGD used to find θ* and the SVD directions (paper appendix defaults)."""
 
-    learning_rate: float = setting(1e-4, gt=0.0, help="SGD learning rate of the subspace warm-up.")
+    learning_rate: float = setting(3e-3, gt=0.0, help="SGD learning rate of the subspace warm-up (the authors' released "
+                                   "configuration; the paper's text says 1e-4 — chosen by tuning, BENCHMARKS.md).")
     momentum: float = setting(0.9, ge=0.0, lt=1.0, help="SGD momentum.")
     batch_size: int = setting(1, ge=1, help="SGD minibatch size.")
     num_steps: int = setting(420, ge=1, help="SGD steps on the warm-up pairs.")

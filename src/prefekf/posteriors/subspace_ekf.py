@@ -44,7 +44,9 @@ class EKFConfig:
     n_linearize: int = setting(5, ge=1, help="Iterated-EKF relinearisations per label.")
     prior_var: float = setting(0.07, gt=0.0, help="Prior variance W of the subspace coordinates.")
     process_var: float = setting(1e-4, ge=0.0, help="Process-noise variance U per label.")
-    obs_var: float = setting(0.07, gt=0.0, help="Measurement-noise variance V.")
+    obs_var: float = setting(0.07, gt=0.0, help="Measurement-noise variance V of each component of the paper's "
+                             "2-vector measurement (p, 1 - p); the filter's scalar update uses V/2 (equivalent). "
+                             "obs_var=0.14 reproduces prefekf before 2026-12-15 (scalar V = 0.07).")
     sgd: SGDConfig = setting(factory=SGDConfig, help="SGD of the subspace warm-up.")
 
     def __post_init__(self) -> None:
@@ -129,7 +131,9 @@ def make_ekf(model: RewardMLP, config: EKFConfig = EKFConfig(), *, beta: float =
 
         mean_pred, cov_pred = predict(state.mean, state.cov, config.process_var)
         p_before = h(mean_pred)
-        mean, cov, (s, h_post) = iterated_update(mean_pred, cov_pred, h, pair.y, config.obs_var, config.n_linearize)
+        # The paper's measurement is the 2-vector (p, 1 − p) with noise V·I (paper §4): its
+        # information 2HᵀH/V and its innovation term both equal a scalar update's with V/2.
+        mean, cov, (s, h_post) = iterated_update(mean_pred, cov_pred, h, pair.y, config.obs_var / 2, config.n_linearize)
         info = EKFInfo(predicted_prob=p_before, innovation=pair.y - h_post, innovation_var=s, cov_trace=jnp.trace(cov))
         return state._replace(mean=mean, cov=symmetrize(cov)), info
 
