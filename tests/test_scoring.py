@@ -44,7 +44,7 @@ def test_rolling_refresh_starts_exact_then_costs_a_fraction_of_a_pass():
 def test_refresh_groups_are_the_largest_divisor_of_m_not_above_the_setting(m, wanted, groups):
     from prefekf.scoring import refresh_group_count
 
-    assert refresh_group_count(RunConfig(**{**BASE, "num_samples": m, "refresh_groups": wanted})) == groups
+    assert refresh_group_count(RunConfig(**{**BASE, "refresh_groups": wanted}), m) == groups
 
 
 def test_a_prime_number_of_samples_scores_with_fresh_draws_every_label():
@@ -57,3 +57,12 @@ def test_methods_without_a_subspace_gaussian_score_exactly():
     res = prefekf.run(RunConfig(**{**{k: v for k, v in BASE.items() if k != "subspace_dim"}, "method": "dropout", "scoring": "amortised",
                                    "budget": 2, "method_options": {"update_steps": 5}}))
     assert res.summary["timing"]["scoring"] == "exact"
+
+
+def test_the_methods_default_m_sets_the_groups_when_no_m_is_given():
+    # num_samples unset in the config: M comes from the method (100 for the EKF)
+    res = prefekf.run(RunConfig(**{**{k: v for k, v in BASE.items() if k != "num_samples"}, "budget": 1}))
+    from prefekf.experiments.runner import config_record
+
+    assert config_record(res.config, res.task, res.method)["resolved"]["refresh_groups"] == 4
+    assert res.summary["timing"]["scoring_passes"] == pytest.approx(1 + 1 / 4)

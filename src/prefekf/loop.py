@@ -242,7 +242,7 @@ def run_loop(
                 passes += 1.0
             else:
                 (idx, sc, p, cache, ess), pass_s = _timed(compiled.scoring_step, *pass_keys(keys, t), belief, asked, cache)
-                passes += 1.0 / refresh_group_count(config) if amortised else 1.0
+                passes += 1.0 / refresh_group_count(config, method.num_samples) if amortised else 1.0
             last = t == config.budget
             if scores_pool and not last:  # the pass is the acquisition; the test predictive came with it
                 return p, 0.0, (int(idx), float(sc), pass_s), float(ess)

@@ -60,12 +60,12 @@ class Passes(NamedTuple):
     amortised: bool
 
 
-def refresh_group_count(config: RunConfig) -> int:
-    """The number of refresh groups amortised scoring uses: the largest divisor of M not
-    above ``acquisition.refresh_groups`` (groups must be equal for one compiled shape; M = 100
-    with the default 4 gives 4 groups of 25, M = 6 gives 3 of 2, a prime M gives 1, i.e. exact
-    scoring's fresh draws every label)."""
-    m, wanted = config.method.num_samples, config.acquisition.refresh_groups
+def refresh_group_count(config: RunConfig, num_samples: int) -> int:
+    """The number of refresh groups amortised scoring uses: the largest divisor of the
+    method's M not above ``acquisition.refresh_groups`` (groups must be equal for one
+    compiled shape; M = 100 with the default 4 gives 4 groups of 25, M = 6 gives 3 of 2, a
+    prime M gives 1, i.e. exact scoring's fresh draws every label)."""
+    m, wanted = num_samples, config.acquisition.refresh_groups
     return max(g for g in range(1, min(wanted, m) + 1) if m % g == 0)
 
 
@@ -111,7 +111,7 @@ def make_passes(config: RunConfig, task: Task, model: RewardMLP, method: Posteri
                       step=lambda ks, kc, b, a, cache: (*exact(ks, kc, b, a), cache, full),
                       rebuild=lambda saved, b: (), amortised=False)
 
-    groups = refresh_group_count(config)
+    groups = refresh_group_count(config, m)
 
     def probs_of_z(belief):
         _, _, basis, shift = method.subspace_gaussian(belief)

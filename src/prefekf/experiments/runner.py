@@ -151,7 +151,7 @@ def _resolved(config: RunConfig, task: Task, method: PosteriorMethod) -> dict[st
     return {"pool_size": task.pool.size, "test_size": task.test.size, "num_samples": method.num_samples,
             "segment_length": task.max_len, "mode": task.mode, "model_beta": resolve_beta(config, task.max_len),
             "method": to_dict(config.method.method_config()), "scoring": scoring,
-            "refresh_groups": refresh_group_count(config) if scoring == "amortised" else None,
+            "refresh_groups": refresh_group_count(config, method.num_samples) if scoring == "amortised" else None,
             "precision": resolve_precision(config.runtime.precision)}
 
 
