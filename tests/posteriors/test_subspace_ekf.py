@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from prefekf.linalg import joseph_update
-from prefekf.models import LabelledPairs, RewardMLP
+from prefekf.models import LabelledPairs, RewardMLP, pair_probs
 from prefekf.posteriors.subspace_ekf import EKFConfig, iterated_update, make_ekf, predict
 from prefekf.posteriors.subspace import SGDConfig, random_subspace, sgd_iterates, svd_subspace
 
@@ -183,29 +183,69 @@ def test_sampling_moments_and_update_determinism():
     np.testing.assert_allclose(np.cov(z.T), np.asarray(s1.cov), atol=0.01)
 
 
-def test_scalar_measurement_with_half_noise_equals_the_papers_two_vector_form():
-    """The paper's measurement (p, 1 − p) with noise V·I₂ conditions exactly like the
-    scalar p with noise V/2 (the README's stated parameterisation), checked with the
-    textbook float64 Kalman update on a linear p = g·z + c."""
-    rng = np.random.default_rng(3)
-    d, v = 5, 0.07
-    g, c, y = rng.standard_normal(d), 0.3, 1.0
-    mu = rng.standard_normal(d)
-    a = rng.standard_normal((d, d))
-    cov = a @ a.T + np.eye(d)
+def _numpy_iekf(mu, sigma, p_fn, g_fn, y, n_iter, v, two_vector):
+    """Textbook iterated EKF (Bell & Cathey 1993) with a Joseph-form covariance, in float64
+    NumPy. ``two_vector``: the paper's measurement y₂ = (y, 1 − y) with h₂(z) = (p, 1 − p),
+    H₂ = (g, −g) ``[2, d]`` and noise V·I₂ (paper appendix "EKF with Bradley-Terry
+    Likelihood", |y| = 2), written out with the 2×2 innovation covariance; otherwise the
+    scalar measurement y with noise v."""
+    d = len(mu)
+    z = mu.copy()
+    for _ in range(n_iter):
+        p, g = p_fn(z), g_fn(z)
+        if two_vector:
+            H, h, yy, R = np.stack([g, -g]), np.array([p, 1.0 - p]), np.array([y, 1.0 - y]), v * np.eye(2)
+        else:
+            H, h, yy, R = g[None, :], np.array([p]), np.array([y]), np.array([[v]])
+        S = H @ sigma @ H.T + R                      # [2, 2] (or [1, 1])
+        K = sigma @ H.T @ np.linalg.inv(S)           # [d, 2]
+        z = mu + K @ (yy - h - H @ (mu - z))
+    I_KH = np.eye(d) - K @ H
+    return z, I_KH @ sigma @ I_KH.T + K @ R @ K.T
 
-    def kalman(h_mat, resid, r):
-        s = h_mat @ cov @ h_mat.T + r
-        k = cov @ h_mat.T @ np.linalg.inv(s)
-        return mu + k @ resid, (np.eye(d) - k @ h_mat) @ cov
 
-    p = g @ mu + c
-    m2, c2 = kalman(np.stack([g, -g]), np.array([y - p, (1 - y) - (1 - p)]), v * np.eye(2))
-    m1, c1 = kalman(g[None, :], np.array([y - p]), np.array([[v / 2]]))
-    np.testing.assert_allclose(m1, m2, rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(c1, c2, rtol=1e-10, atol=1e-12)
-    # and our JAX update with obs_var = V/2 gives the same
-    mean, cov_j, _ = iterated_update(jnp.asarray(mu, jnp.float32), jnp.asarray(cov, jnp.float32),
-                                     lambda z: jnp.asarray(g, jnp.float32) @ z + c, jnp.float32(y), v / 2, 5)
-    np.testing.assert_allclose(np.asarray(mean), m1, rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose(np.asarray(cov_j), c1, rtol=1e-4, atol=1e-4)
+def _ekf_case(obs_var, label):
+    """A small EKF after init, in float64, one pair with a surprising ``label``, and the
+    measurement p(z) and ∇p(z) of that pair (float64 NumPy callables)."""
+    model = RewardMLP(obs_dim=3, hidden=(8,))
+    ekf = make_ekf(model, EKFConfig(subspace_dim=6, obs_var=obs_var, sgd=SGDConfig(num_steps=40, burnin=0)))
+    state = ekf.init(jax.random.key(0), _pairs(jax.random.key(0), 4), 0)
+    pair = jax.tree.map(lambda a: a[0], _pairs(jax.random.key(5), 1))
+    f64 = lambda a: jnp.asarray(np.asarray(a, np.float64))
+    state = state._replace(mean=f64(state.mean) + 0.1, cov=f64(state.cov), basis=f64(state.basis), offset=f64(state.offset))
+    pair = jax.tree.map(f64, pair)
+    batched = jax.tree.map(lambda a: a[None], pair)
+    p = lambda z: pair_probs(model, state.basis @ z + state.offset, batched, 1.0)[0]
+    p_fn = lambda z: float(p(jnp.asarray(z)))
+    g_fn = lambda z: np.asarray(jax.grad(p)(jnp.asarray(z)))
+    y = label(p_fn(np.asarray(state.mean)))
+    return ekf, state, pair._replace(y=jnp.asarray(y)), p_fn, g_fn, y
+
+
+@pytest.mark.parametrize("obs_var", [0.07, 0.3])
+def test_default_update_equals_the_papers_two_vector_update(obs_var):
+    """The default path (scalar measurement, V/2) equals the paper's 2-vector update
+    (p, 1 − p) with V·I₂, computed literally with its 2×2 innovation covariance: iterated
+    relinearisation (n = 5) and Joseph covariance, on the network's real BT measurement."""
+    with jax.enable_x64(True):
+        ekf, state, pair, p_fn, g_fn, y = _ekf_case(obs_var, lambda p0: 0.0 if p0 > 0.5 else 1.0)
+        new, _ = ekf.update(None, state, pair)
+        mu, sigma = np.asarray(state.mean), np.asarray(state.cov) + 1e-4 * np.eye(6)  # predict: Σ + U
+        z_ref, p_ref = _numpy_iekf(mu, sigma, p_fn, g_fn, y, 5, obs_var, two_vector=True)
+        np.testing.assert_allclose(np.asarray(new.mean), z_ref, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(new.cov), p_ref, rtol=1e-9, atol=1e-12)
+        # the old parameterisation (scalar V = obs_var) is a different, weaker update
+        z_old, _ = _numpy_iekf(mu, sigma, p_fn, g_fn, y, 5, obs_var, two_vector=False)
+        assert np.max(np.abs(z_old - z_ref)) > 1e-3 * np.max(np.abs(z_ref - mu))
+        assert np.linalg.norm(z_old - mu) < np.linalg.norm(z_ref - mu)
+
+
+def test_obs_var_014_reproduces_the_previous_scalar_007_update():
+    """Today's behaviour before the fix (scalar measurement with V = 0.07) is obs_var=0.14."""
+    with jax.enable_x64(True):
+        ekf, state, pair, p_fn, g_fn, y = _ekf_case(0.14, lambda p0: 0.0 if p0 > 0.5 else 1.0)
+        new, _ = ekf.update(None, state, pair)
+        mu, sigma = np.asarray(state.mean), np.asarray(state.cov) + 1e-4 * np.eye(6)
+        z_ref, p_ref = _numpy_iekf(mu, sigma, p_fn, g_fn, y, 5, 0.07, two_vector=False)
+        np.testing.assert_allclose(np.asarray(new.mean), z_ref, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(new.cov), p_ref, rtol=1e-9, atol=1e-12)

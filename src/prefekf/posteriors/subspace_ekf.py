@@ -4,11 +4,18 @@ Belief over subspace coordinates z ∈ R^d, θ(z) = A z + θ* (see :mod:`prefekf
 
 - prior        b_0 = N(0, W),                       W = 0.07·I
 - dynamics     z_i = z_{i−1} + u,  u ~ N(0, U),     U = 1e-4·I
-- measurement  y_i = h(z_i, Q_i) + v,  v ~ N(0, V), V = 0.07,
-               h(z, Q) = σ(β (R_θ(z)(τ_a) − R_θ(z)(τ_b)))  (scalar: the probability that
-               a ≻ b; the paper's 2-vector (p, 1 − p) carries the same information, and a
-               scalar keeps the innovation covariance 1×1, so V here is the variance of
-               that one component).
+- measurement  the paper's 2-vector y_i = (p, 1 − p) + v,  v ~ N(0, V·I₂),  V = 0.07
+               (paper appendix "EKF with Bradley-Terry Likelihood": |y| = 2; "On EKF
+               hyperparameters": V = 0.07·I), p = h(z_i, Q_i) = σ(β (R_θ(z)(τ_a) − R_θ(z)(τ_b))).
+
+The 2-vector update is carried out as the equivalent *scalar* update on p with variance
+V/2: with H₂ = (g, −g)ᵀ (g = ∇p) the information H₂ᵀ (V I₂)⁻¹ H₂ = 2 g gᵀ / V and the
+innovation term H₂ᵀ (V I₂)⁻¹ (y₂ − h₂) = 2 g (y − p) / V both equal those of one scalar
+measurement with variance V/2, so mean and covariance are identical and the innovation
+covariance stays 1×1. ``obs_var`` keeps the paper's meaning (the variance V of *each*
+component of the 2-vector). Before this was fixed the code used ``obs_var`` as the scalar
+variance, which is the paper's filter with ``obs_var = 0.14`` (half the weight per label);
+``-o obs_var=0.14`` reproduces that behaviour.
 
 Each label is one predict step and one iterated (Gauss–Newton, Bell & Cathey 1993)
 measurement update with n_linearize relinearisations, all starting from the *predicted*
@@ -44,7 +51,7 @@ class EKFConfig:
     n_linearize: int = setting(5, ge=1, help="Iterated-EKF relinearisations per label.")
     prior_var: float = setting(0.07, gt=0.0, help="Prior variance W of the subspace coordinates.")
     process_var: float = setting(1e-4, ge=0.0, help="Process-noise variance U per label.")
-    obs_var: float = setting(0.07, gt=0.0, help="Measurement-noise variance V.")
+    obs_var: float = setting(0.07, gt=0.0, help="Measurement-noise variance V of each component of the paper's 2-vector (p, 1 − p); the filter's scalar update uses V/2. obs_var=0.14 is the behaviour before the 2-vector fix.")
     sgd: SGDConfig = setting(factory=SGDConfig, help="SGD of the subspace warm-up.")
 
     def __post_init__(self) -> None:
@@ -61,7 +68,7 @@ class EKFState(NamedTuple):
 class EKFInfo(NamedTuple):
     predicted_prob: Array  # h(μ⁻) before the update
     innovation: Array      # y − h(z_final) after the last relinearisation
-    innovation_var: Array  # S = H Σ⁻ Hᵀ + V at the last linearisation point
+    innovation_var: Array  # S = H Σ⁻ Hᵀ + V/2 at the last linearisation point (scalar form)
     cov_trace: Array       # tr Σ after the update
 
 
@@ -78,7 +85,8 @@ def iterated_update(
     From the predicted belief (μ⁻ ``[d]``, Σ⁻ ``[d, d]``) and linearisation point z_0 = μ⁻,
     for k = 0 … n−1:
         H_k = ∇h(z_k)                                   ``[d]``
-        S_k = H_k Σ⁻ H_kᵀ + V                           scalar
+        S_k = H_k Σ⁻ H_kᵀ + V                           scalar (V = ``obs_var`` here is the
+                                                        variance of the scalar measurement)
         K_k = Σ⁻ H_kᵀ / S_k                             ``[d]``
         z_{k+1} = μ⁻ + K_k (y − h(z_k) − H_k (μ⁻ − z_k))
     Posterior: μ = z_n, Σ = (I − K H) Σ⁻ (I − K H)ᵀ + K V Kᵀ with the last (K, H).
@@ -120,6 +128,8 @@ def make_ekf(model: RewardMLP, config: EKFConfig = EKFConfig(), *, beta: float =
             offset=sub.offset,
         )
 
+    scalar_var = config.obs_var / 2.0  # the paper's 2-vector noise V·I₂ as one scalar measurement
+
     def update(key: Array, state: EKFState, pair: LabelledPairs) -> tuple[EKFState, EKFInfo]:
         del key  # the EKF update is deterministic
         batched = jax.tree.map(lambda a: a[None], pair)
@@ -129,7 +139,7 @@ def make_ekf(model: RewardMLP, config: EKFConfig = EKFConfig(), *, beta: float =
 
         mean_pred, cov_pred = predict(state.mean, state.cov, config.process_var)
         p_before = h(mean_pred)
-        mean, cov, (s, h_post) = iterated_update(mean_pred, cov_pred, h, pair.y, config.obs_var, config.n_linearize)
+        mean, cov, (s, h_post) = iterated_update(mean_pred, cov_pred, h, pair.y, scalar_var, config.n_linearize)
         info = EKFInfo(predicted_prob=p_before, innovation=pair.y - h_post, innovation_var=s, cov_trace=jnp.trace(cov))
         return state._replace(mean=mean, cov=symmetrize(cov)), info
 
