@@ -2,7 +2,7 @@
 
 Two constructions (paper §4 and appendix "Implementation details"), picked by name from :data:`SUBSPACES`:
 
-- ``"svd"``: run plain SGD (lr 1e-4, momentum 0.9, batch size 1) on the warm-up pairs
+- ``"svd"``: run plain SGD (lr 3e-3, momentum 0.9, batch size 1) on the warm-up pairs
   for 420 steps, drop the first 20 iterates and keep every other one (200 iterates);
   A = top-d right singular vectors of the (uncentred) iterate matrix, θ* = last iterate.
   The iterates are not centred: the span then contains θ* itself, so z can rescale the
@@ -12,6 +12,13 @@ Two constructions (paper §4 and appendix "Implementation details"), picked by n
 - ``"random"``: A = Gaussian matrix with unit-norm columns (Li et al. 2018);
   θ* = the SGD result when warm-up data exist, else the network's initialisation.
   This is the mode used when there is no warm-up data.
+
+Learning rate: the paper's appendix text says 1e-4, the authors' released configuration
+3e-3. At 1e-4 the iterates barely move (‖θ* − θ₀‖ ≈ 0.36 against ‖θ₀‖ ≈ 11 on
+walker2d-mixed) and only 10–20 of the 200 singular directions carry more than float32
+noise. 3e-3 won the tuning comparison of {1e-4, 1e-3, 3e-3, 1e-2} on tuning data
+(BENCHMARKS.md, "EKF fidelity (issue 9): tuning"), so it is the default;
+``-o sgd.learning_rate=1e-4`` gives the paper text's value.
 """
 
 from __future__ import annotations
@@ -32,9 +39,11 @@ __all__ = ["SGDConfig", "Subspace", "sgd_iterates", "svd_subspace", "random_subs
 
 @dataclass(frozen=True)
 class SGDConfig:
-    """SGD used to find θ* and the SVD directions (paper appendix defaults)."""
+    """SGD used to find θ* and the SVD directions (paper appendix defaults, except the
+    learning rate: 3e-3 as in the authors' released configuration, chosen on tuning data;
+    see the module docstring)."""
 
-    learning_rate: float = setting(1e-4, gt=0.0, help="SGD learning rate of the subspace warm-up.")
+    learning_rate: float = setting(3e-3, gt=0.0, help="SGD learning rate of the subspace warm-up (paper text 1e-4; 3e-3 chosen on tuning data, BENCHMARKS.md).")
     momentum: float = setting(0.9, ge=0.0, lt=1.0, help="SGD momentum.")
     batch_size: int = setting(1, ge=1, help="SGD minibatch size.")
     num_steps: int = setting(420, ge=1, help="SGD steps on the warm-up pairs.")
