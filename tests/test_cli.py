@@ -226,3 +226,40 @@ def test_progress_names_its_phases_and_no_third_party_warning_reaches_the_user(t
                          text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     assert "warning" not in res.stderr.lower() and "Traceback" not in res.stderr, res.stderr
+
+
+def test_ekf_fidelity_options_reach_the_run_and_config_json(tmp_path):
+    """Dotted method options (-o sgd.learning_rate=…), the subspace options and the input
+    normalisation flag go end to end: recorded in config.json (given and resolved) and
+    used by the run (the saved normaliser clips)."""
+    out = tmp_path / "run"
+    res = cli(["run", *S, "-o", "sgd.learning_rate=1e-2", "-o", "sgd.num_steps=60", "-o", "subspace_center=true",
+               "-o", "subspace_energy=0.99", "-o", "obs_var=0.14", "--normalize", "clip", "--normalize-clip", "1.5",
+               "--out", out])
+    assert res.exit_code == 0, res.output
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["method"]["options"]["sgd"] == {"learning_rate": 0.01, "num_steps": 60}
+    assert cfg["method"]["options"]["subspace_center"] is True and cfg["method"]["options"]["subspace_energy"] == 0.99
+    resolved = cfg["resolved"]["method"]
+    assert resolved["sgd"]["learning_rate"] == 0.01 and resolved["sgd"]["momentum"] == 0.9 and resolved["obs_var"] == 0.14
+    assert cfg["task"]["normalize"] == "clip" and cfg["task"]["normalize_clip"] == 1.5
+    run = prefekf.load_run(out)
+    assert run.config.method.method_config().sgd.learning_rate == 0.01 and run.normalizer.clip == 1.5
+    assert np.abs(run.normalizer(np.full((1, 4), 1e6, np.float32))).max() == 1.5
+    # the defaults are recorded too: the paper's V and the tuned learning rate
+    default = prefekf.RunConfig(dataset="synthetic").method.method_config()
+    assert default.obs_var == 0.07 and default.sgd.learning_rate == 3e-3 and not default.subspace_center
+
+
+def test_sweep_grid_over_a_nested_method_option():
+    """A sweep axis over a dotted option (method_options.sgd.learning_rate) sets the nested
+    field and keeps the option's other sub-fields."""
+    from prefekf.experiments.sweeps.plan import plan
+    from prefekf.experiments.sweeps.spec import SweepSpec
+
+    spec = SweepSpec(tasks=("synthetic",), seeds=(0,), methods=("ekf",), acquisitions=("infogain",), include_random=False,
+                     base={"budget": 2, "method_options": {"sgd": {"num_steps": 60}}},
+                     grid={"method_options.sgd.learning_rate": [1e-4, 3e-3]})
+    runs = plan(spec)
+    got = sorted((r.config.method.method_config().sgd.learning_rate, r.config.method.method_config().sgd.num_steps) for r in runs)
+    assert got == [(1e-4, 60), (3e-3, 60)]

@@ -82,6 +82,22 @@ def test_normalisation_with_held_out_pairs_uses_training_segments_only():
     np.testing.assert_array_equal(task2.normalizer.std, task.normalizer.std)
 
 
+def test_clipped_normalisation_bounds_the_features_and_keeps_the_statistics(synth):
+    """``task.normalize="clip"``: the z-score of the same statistics, clipped at ±k (k
+    small here so the synthetic data's tails are cut); the default is the plain z-score."""
+    plain = prepare_task(CFG, synth)
+    clipped = prepare_task(CFG.replace(**{"task.normalize": "clip", "task.normalize_clip": 1.5}), synth)
+    np.testing.assert_array_equal(clipped.normalizer.mean, plain.normalizer.mean)
+    np.testing.assert_array_equal(clipped.normalizer.std, plain.normalizer.std)
+    z = (synth.observations.astype(np.float64) - plain.normalizer.mean) / plain.normalizer.std
+    np.testing.assert_allclose(np.asarray(plain.states), z, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(clipped.states), np.clip(z, -1.5, 1.5), rtol=1e-5, atol=1e-5)
+    assert np.abs(z).max() > 1.6 and np.abs(np.asarray(clipped.states)).max() <= 1.5
+    np.testing.assert_array_equal(clipped.pool.a_start, plain.pool.a_start)  # only the features change
+    with pytest.raises(ValueError, match="normalize"):
+        CFG.replace(**{"task.normalize": "quantile"})
+
+
 def test_held_out_pairs_are_disjoint_from_pool_and_warmup(synth):
     task = prepare_task(CFG, synth)
     both = QuerySet.concatenate([task.warmup, task.pool])

@@ -67,6 +67,12 @@ def _splits():
     return TEST_SPLITS
 
 
+def _normalizations():
+    from .queries import NORMALIZATIONS
+
+    return NORMALIZATIONS
+
+
 def _oracle_norms():
     from .oracles import ORACLE_NORMS
 
@@ -86,6 +92,9 @@ class TaskConfig:
     warmup: int = setting(8, ge=0, help="Labelled warm-up pairs (0 allowed: random subspace).")
     test_split: str = setting("pairs", choices=_splits, help="Hold out test pairs (the paper) or whole trajectories: pairs or trajectories.")
     test_fraction: float = setting(0.2, gt=0.0, lt=1.0, help="Fraction of trajectories held out (--test-split trajectories).")
+    normalize: str = setting("zscore", choices=_normalizations,
+                             help="Input normalisation fitted on training states: zscore, or clip (z-score clipped at ±--normalize-clip).")
+    normalize_clip: float = setting(5.0, gt=0.0, help="Bound of --normalize clip, in training standard deviations.")
     oracle_beta: float = setting(7.0, gt=0.0, help="Synthetic annotator temperature β.")
     oracle_norm: str = setting("zscore", choices=_oracle_norms, help="Return normalisation before the annotator: zscore or minmax.")
 

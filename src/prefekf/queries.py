@@ -40,6 +40,7 @@ __all__ = [
     "SplitData",
     "split_trajectories",
     "fit_normalizer",
+    "NORMALIZATIONS",
     "fit_normalizer_rows",
     "covered_rows",
     "valid_segment_starts",
@@ -98,13 +99,24 @@ class QuerySet(NamedTuple):
 
 @dataclass(frozen=True)
 class Normalizer:
-    """Feature-wise affine normalisation x̃ = (x − mean) / std, fitted on training states."""
+    """Feature-wise normalisation fitted on training states: x̃ = (x − mean) / std, and
+    with ``clip`` set, x̃ clipped to [−clip, clip] (robust to rare outlying states: early
+    falls in walker2d-mixed reach 29σ; see :data:`NORMALIZATIONS`)."""
 
-    mean: np.ndarray  # [D]
-    std: np.ndarray   # [D]
+    mean: np.ndarray           # [D]
+    std: np.ndarray            # [D]
+    clip: float | None = None  # bound on |x̃|; None: plain z-score
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        return ((x - self.mean) / self.std).astype(np.float32)
+        out = (x - self.mean) / self.std
+        if self.clip is not None:
+            out = np.clip(out, -self.clip, self.clip)
+        return out.astype(np.float32)
+
+
+#: Input normalisations (``task.normalize``): ``zscore`` (default) or ``clip`` (the z-score
+#: clipped at ±``task.normalize_clip``).
+NORMALIZATIONS = ("zscore", "clip")
 
 
 class SplitData(NamedTuple):
@@ -133,10 +145,11 @@ def split_trajectories(dataset: TrajectoryDataset, test_fraction: float, rng: np
     return SplitData(np.sort(np.concatenate(train)), np.sort(np.concatenate(test)))
 
 
-def fit_normalizer(dataset: TrajectoryDataset, traj_idx: np.ndarray, eps: float = 1e-6) -> Normalizer:
-    """Mean/std over the states of the given (training) trajectories only."""
+def fit_normalizer(dataset: TrajectoryDataset, traj_idx: np.ndarray, eps: float = 1e-6, *, clip: float | None = None) -> Normalizer:
+    """Mean/std over the states of the given (training) trajectories only (``clip``: see
+    :class:`Normalizer`)."""
     rows = np.concatenate([np.arange(s, s + n) for s, n in zip(dataset.starts[traj_idx], dataset.lengths[traj_idx])])
-    return fit_normalizer_rows(dataset.observations, rows, eps)
+    return fit_normalizer_rows(dataset.observations, rows, eps, clip=clip)
 
 
 def covered_rows(num_states: int, sets: list["QuerySet"]) -> np.ndarray:
@@ -149,15 +162,15 @@ def covered_rows(num_states: int, sets: list["QuerySet"]) -> np.ndarray:
     return np.flatnonzero(np.cumsum(diff[:-1]) > 0)
 
 
-def fit_normalizer_rows(observations: np.ndarray, rows: np.ndarray, eps: float = 1e-6) -> Normalizer:
-    """Mean/std over ``observations[rows]`` (the training states)."""
+def fit_normalizer_rows(observations: np.ndarray, rows: np.ndarray, eps: float = 1e-6, *, clip: float | None = None) -> Normalizer:
+    """Mean/std over ``observations[rows]`` (the training states); ``clip`` bounds |x̃|."""
     if rows.size == 0:
         raise QueryError("no training states to fit the feature normalisation on")
     x = observations[rows].astype(np.float64)
     mean = x.mean(axis=0)
     std = x.std(axis=0)
     std = np.where(std < eps, 1.0, std)  # constant features: centre only
-    return Normalizer(mean.astype(np.float32), std.astype(np.float32))
+    return Normalizer(mean.astype(np.float32), std.astype(np.float32), None if clip is None else float(clip))
 
 
 def valid_segment_starts(dataset: TrajectoryDataset, traj_idx: np.ndarray, length: int) -> tuple[np.ndarray, np.ndarray]:

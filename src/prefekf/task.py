@@ -206,10 +206,11 @@ def prepare_task(config: RunConfig, dataset: TrajectoryDataset | None = None) ->
     warm, pool = both.take(np.arange(tc.warmup)), both.take(np.arange(tc.warmup, both.size))
     if config.budget > pool.size:
         raise QueryError(f"budget={config.budget} exceeds the pool of {pool.size} queries; lower budget or raise pool_size")
+    clip = tc.normalize_clip if tc.normalize == "clip" else None
     if by_traj:
-        normalizer = fit_normalizer(ds, train_traj)
+        normalizer = fit_normalizer(ds, train_traj, clip=clip)
     else:  # only states some training segment covers; a state only test pairs use stays out
-        normalizer = fit_normalizer_rows(ds.observations, covered_rows(ds.observations.shape[0], [warm, pool]))
+        normalizer = fit_normalizer_rows(ds.observations, covered_rows(ds.observations.shape[0], [warm, pool]), clip=clip)
         train_traj = np.unique(np.concatenate([both.a_traj, both.b_traj]))
         test_traj = np.unique(np.concatenate([test.a_traj, test.b_traj]))
     return Task(dataset=ds, mode=mode.name, max_len=mode.max_len, normalizer=normalizer, states=normalizer(ds.observations),

@@ -9,7 +9,7 @@ import pytest
 from prefekf.linalg import joseph_update
 from prefekf.models import LabelledPairs, RewardMLP, pair_probs
 from prefekf.posteriors.subspace_ekf import EKFConfig, iterated_update, make_ekf, predict
-from prefekf.posteriors.subspace import SGDConfig, random_subspace, sgd_iterates, svd_subspace
+from prefekf.posteriors.subspace import SGDConfig, energy_rank, random_subspace, sgd_iterates, svd_subspace
 
 
 def _rand_spd(rng, d, scale=1.0):
@@ -155,6 +155,55 @@ def test_svd_subspace_construction():
     # d beyond the number of iterates: completed with orthogonal random directions
     big = svd_subspace(jax.random.key(2), model, theta0, warm, 230, cfg)
     np.testing.assert_allclose(np.asarray(big.basis.T @ big.basis), np.eye(230), atol=2e-4)
+
+
+def test_centred_svd_subspace_is_the_iterates_principal_components():
+    """``center=True``: the basis spans the top principal directions of the kept iterates,
+    checked against a float64 NumPy SVD of the mean-subtracted iterates (projectors
+    compared, so signs do not matter); the uncentred basis differs."""
+    model = RewardMLP(obs_dim=3, hidden=(8,))
+    warm = _pairs(jax.random.key(0), 8)
+    theta0 = model.init(jax.random.key(1))
+    cfg = SGDConfig(num_steps=60, burnin=10, thin=2, learning_rate=3e-2)
+    it = np.asarray(sgd_iterates(jax.random.split(jax.random.key(2))[0], model, theta0, warm, cfg), np.float64)
+    kept = it[10::2]
+    centred = kept - kept.mean(0)
+    _, sv, vt = np.linalg.svd(centred, full_matrices=False)
+    k = 1 + int(np.argmax(sv[:6] / sv[1:7]))  # the largest gap among the leading directions
+    assert sv[k - 1] > 2 * sv[k]  # so the top-k span is well defined in float32
+    ref = vt[:k].T @ vt[:k]
+    sub = svd_subspace(jax.random.key(2), model, theta0, warm, k, cfg, center=True)
+    a = np.asarray(sub.basis, np.float64)
+    np.testing.assert_allclose(a @ a.T, ref, atol=5e-3)
+    np.testing.assert_allclose(np.asarray(sub.offset), it[-1], rtol=1e-6)  # θ* = last iterate either way
+    unc = np.asarray(svd_subspace(jax.random.key(2), model, theta0, warm, k, cfg).basis, np.float64)
+    assert np.abs(unc @ unc.T - ref).max() > 0.05
+    # the option reaches the filter: init(key) splits key into (network, subspace) keys
+    ekf = make_ekf(model, EKFConfig(subspace_dim=k, subspace_center=True, sgd=cfg))
+    k_net, k_sub = jax.random.split(jax.random.key(9))
+    direct = svd_subspace(k_sub, model, model.init(k_net), warm, k, cfg, center=True).basis
+    np.testing.assert_allclose(np.asarray(ekf.init(jax.random.key(9), warm, 0).basis), np.asarray(direct), atol=1e-6)
+
+
+def test_subspace_rank_by_energy():
+    """r = smallest count of leading squared singular values reaching the energy fraction
+    (hand values), and the basis keeps exactly r non-zero columns."""
+    sv = jnp.asarray([3.0, 2.0, 1.0])  # squares 9, 4, 1 of 14: cumulative 0.643, 0.929, 1
+    assert [int(energy_rank(sv, e)) for e in (0.5, 0.643, 0.65, 0.9, 0.93, 1.0)] == [1, 2, 2, 2, 3, 3]
+    model = RewardMLP(obs_dim=3, hidden=(8,))
+    warm = _pairs(jax.random.key(0), 8)
+    theta0 = model.init(jax.random.key(1))
+    cfg = SGDConfig(num_steps=60, burnin=10, learning_rate=3e-2)
+    kept = np.asarray(sgd_iterates(jax.random.split(jax.random.key(2))[0], model, theta0, warm, cfg), np.float64)[10::2]
+    s = np.linalg.svd(kept - kept.mean(0), compute_uv=False)
+    r_ref = int(np.searchsorted(np.cumsum(s**2) / np.sum(s**2), 0.99) + 1)
+    sub = svd_subspace(jax.random.key(2), model, theta0, warm, 12, cfg, center=True, energy=0.99)
+    norms = np.linalg.norm(np.asarray(sub.basis), axis=0)
+    assert 1 <= r_ref < 12
+    np.testing.assert_allclose(norms[:r_ref], 1.0, rtol=1e-4)
+    np.testing.assert_array_equal(norms[r_ref:], 0.0)
+    with pytest.raises(ValueError, match="subspace_energy"):
+        EKFConfig(subspace_energy=1.5)
 
 
 def test_random_subspace_and_no_warmup_mode():

@@ -119,6 +119,8 @@ def posterior_arrays(state: Any, model: RewardMLP, task: Task, capacity: int) ->
     arrays = {f"state_{i}": np.asarray(x) for i, x in enumerate(leaves)}
     arrays["normalizer_mean"] = task.normalizer.mean
     arrays["normalizer_std"] = task.normalizer.std
+    if task.normalizer.clip is not None:
+        arrays["normalizer_clip"] = np.asarray(task.normalizer.clip, np.float64)
     meta = {"obs_dim": model.obs_dim, "warmup": task.warmup.size, "max_len": task.max_len, "capacity": capacity, "num_leaves": len(leaves)}
     arrays["meta_json"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
     return arrays
@@ -302,7 +304,8 @@ def load_run(run_dir: str | os.PathLike) -> LoadedRun:
     try:
         meta = json.loads(bytes(arrays["meta_json"]).decode())
         leaves = [arrays[f"state_{i}"] for i in range(meta["num_leaves"])]
-        normalizer = Normalizer(arrays["normalizer_mean"], arrays["normalizer_std"])
+        clip = float(arrays["normalizer_clip"]) if "normalizer_clip" in arrays else None
+        normalizer = Normalizer(arrays["normalizer_mean"], arrays["normalizer_std"], clip)
     except (KeyError, ValueError, UnicodeDecodeError) as e:
         raise RunDirError(f"{p / 'posterior.npz'}: missing or unreadable field ({e})") from None
     model, method = build_method(config, meta["obs_dim"], meta["max_len"])

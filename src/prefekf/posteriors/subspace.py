@@ -4,11 +4,17 @@ Two constructions (paper §4 and appendix "Implementation details"), picked by n
 
 - ``"svd"``: run plain SGD (lr 3e-3, momentum 0.9, batch size 1) on the warm-up pairs
   for 420 steps, drop the first 20 iterates and keep every other one (200 iterates);
-  A = top-d right singular vectors of the (uncentred) iterate matrix, θ* = last iterate.
-  The iterates are not centred: the span then contains θ* itself, so z can rescale the
-  whole network, and 200 iterates give a full rank-200 basis for the default d = 200.
-  If d exceeds the number of iterates, the basis is completed with random directions
-  orthogonalised against it.
+  A = top-d right singular vectors of the iterate matrix, θ* = last iterate.
+  By default the iterates are not centred: the span then contains θ* itself, so z can
+  rescale the whole network, and 200 iterates give a full rank-200 basis for the default
+  d = 200. ``center=True`` subtracts the iterates' mean first (the principal components
+  of the SGD trajectory the paper speaks of; rank ≤ 199). If d exceeds the number of
+  iterates, the basis is completed with random directions orthogonalised against it.
+  ``energy=e`` (0 < e ≤ 1) keeps only the r leading directions whose squared singular
+  values reach the fraction e of the total (r ≤ d) and zeroes the other columns of A, so
+  shapes stay ``[P, d]`` (one compilation) and a zero column carries no signal. With
+  uncentred iterates the first direction (≈ θ*) holds nearly all the energy, so the
+  energy rule is meant for ``center=True``.
 - ``"random"``: A = Gaussian matrix with unit-norm columns (Li et al. 2018);
   θ* = the SGD result when warm-up data exist, else the network's initialisation.
   This is the mode used when there is no warm-up data.
@@ -34,7 +40,7 @@ from jax import Array
 from .._fields import ConfigError, check, setting
 from ..models import LabelledPairs, RewardMLP, bt_loss
 
-__all__ = ["SGDConfig", "Subspace", "sgd_iterates", "svd_subspace", "random_subspace", "SUBSPACES", "build_subspace"]
+__all__ = ["SGDConfig", "Subspace", "sgd_iterates", "energy_rank", "svd_subspace", "random_subspace", "SUBSPACES", "build_subspace"]
 
 
 @dataclass(frozen=True)
@@ -90,21 +96,36 @@ def _orthonormal_complement(key: Array, basis: Array, extra: int) -> Array:
     return q
 
 
-def svd_subspace(key: Array, model: RewardMLP, theta0: Array, warmup: LabelledPairs, dim: int, cfg: SGDConfig = SGDConfig(), beta: float = 1.0) -> Subspace:
+def energy_rank(sv: Array, energy: float) -> Array:
+    """Smallest r with Σ_{i<r} s_i² ≥ energy · Σ_i s_i² for singular values ``sv [n]``
+    (descending); int32 scalar in [1, n]."""
+    frac = jnp.cumsum(sv**2) / jnp.maximum(jnp.sum(sv**2), jnp.finfo(sv.dtype).tiny)
+    return jnp.minimum(jnp.sum(frac < energy * (1 - 1e-6)) + 1, sv.shape[0]).astype(jnp.int32)
+
+
+def svd_subspace(key: Array, model: RewardMLP, theta0: Array, warmup: LabelledPairs, dim: int, cfg: SGDConfig = SGDConfig(),
+                 beta: float = 1.0, *, center: bool = False, energy: float | None = None) -> Subspace:
     """SVD of SGD iterates (see module docstring)."""
     k_sgd, k_fill = jax.random.split(key)
     iterates = sgd_iterates(k_sgd, model, theta0, warmup, cfg, beta)
     kept = iterates[cfg.burnin :: cfg.thin]  # [200, P] with the defaults
-    _, _, vt = jnp.linalg.svd(kept, full_matrices=False)  # vt: [min(200, P), P]
+    if center:
+        kept = kept - jnp.mean(kept, axis=0)
+    _, sv, vt = jnp.linalg.svd(kept, full_matrices=False)  # vt: [min(200, P), P]
     n_dir = min(dim, vt.shape[0])
     basis = vt[:n_dir].T
     if dim > n_dir:
         basis = jnp.concatenate([basis, _orthonormal_complement(k_fill, basis, dim - n_dir)], axis=1)
+    if energy is not None:
+        rank = jnp.minimum(energy_rank(sv, energy), dim)
+        basis = basis * (jnp.arange(dim) < rank).astype(basis.dtype)
     return Subspace(basis=basis, offset=iterates[-1])
 
 
-def random_subspace(key: Array, model: RewardMLP, theta0: Array, warmup: LabelledPairs, dim: int, cfg: SGDConfig = SGDConfig(), beta: float = 1.0) -> Subspace:
-    """Gaussian projection with unit-norm columns; offset = SGD result (or θ0 without data)."""
+def random_subspace(key: Array, model: RewardMLP, theta0: Array, warmup: LabelledPairs, dim: int, cfg: SGDConfig = SGDConfig(),
+                    beta: float = 1.0, **_svd_only: object) -> Subspace:
+    """Gaussian projection with unit-norm columns; offset = SGD result (or θ0 without data).
+    (``center`` / ``energy`` concern the SVD construction and are ignored.)"""
     k_sgd, k_proj = jax.random.split(key)
     a = jax.random.normal(k_proj, (theta0.shape[0], dim), dtype=theta0.dtype)
     a = a / jnp.linalg.norm(a, axis=0, keepdims=True)
@@ -115,10 +136,11 @@ def random_subspace(key: Array, model: RewardMLP, theta0: Array, warmup: Labelle
 SUBSPACES: dict[str, Callable[..., Subspace]] = {"svd": svd_subspace, "random": random_subspace}
 
 
-def build_subspace(name: str, key: Array, model: RewardMLP, theta0: Array, warmup: LabelledPairs, dim: int, cfg: SGDConfig = SGDConfig(), beta: float = 1.0) -> Subspace:
+def build_subspace(name: str, key: Array, model: RewardMLP, theta0: Array, warmup: LabelledPairs, dim: int, cfg: SGDConfig = SGDConfig(),
+                   beta: float = 1.0, *, center: bool = False, energy: float | None = None) -> Subspace:
     """Pick a construction by name. With no warm-up pairs, SVD is impossible: random is used."""
     if name not in SUBSPACES:
         raise ValueError(f"subspace must be one of {sorted(SUBSPACES)}, got {name!r}")
     if warmup.y.shape[0] == 0:
         name = "random"
-    return SUBSPACES[name](key, model, theta0, warmup, dim, cfg, beta)
+    return SUBSPACES[name](key, model, theta0, warmup, dim, cfg, beta, center=center, energy=energy)

@@ -48,6 +48,9 @@ class EKFConfig:
     num_samples: int = setting(100, ge=1, help="Posterior samples per acquisition/prediction M.")
     subspace_dim: int = setting(200, ge=1, help="Subspace dimension d.")
     subspace: str = setting("svd", choices=lambda: sorted(SUBSPACES), help="Subspace construction: svd or random.")
+    subspace_center: bool = setting(False, help="SVD subspace: centre the SGD iterates first (principal components of the trajectory).")
+    subspace_energy: float | None = setting(None, gt=0.0, le=1.0, help="SVD subspace: keep only the leading directions holding this "
+                                            "fraction of the iterates' squared singular values (others zeroed); default all d.")
     n_linearize: int = setting(5, ge=1, help="Iterated-EKF relinearisations per label.")
     prior_var: float = setting(0.07, gt=0.0, help="Prior variance W of the subspace coordinates.")
     process_var: float = setting(1e-4, ge=0.0, help="Process-noise variance U per label.")
@@ -119,7 +122,8 @@ def make_ekf(model: RewardMLP, config: EKFConfig = EKFConfig(), *, beta: float =
         del capacity  # the filter keeps no data
         k_net, k_sub = jax.random.split(key)
         theta0 = model.init(k_net)
-        sub = build_subspace(config.subspace, k_sub, model, theta0, warmup, config.subspace_dim, config.sgd, beta)
+        sub = build_subspace(config.subspace, k_sub, model, theta0, warmup, config.subspace_dim, config.sgd, beta,
+                             center=config.subspace_center, energy=config.subspace_energy)
         d = config.subspace_dim
         return EKFState(
             mean=jnp.zeros((d,), theta0.dtype),

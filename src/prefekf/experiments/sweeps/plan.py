@@ -107,7 +107,15 @@ def _planned(spec: SweepSpec, dataset: str, seed: int, method: str, acq: str, ax
             settings[key] = value
             return True
         if opt in option_names:
-            opts[opt] = value
+            path = resolve_flat(key)[3:]  # a nested option (method_options.sgd.learning_rate)
+            if not path:
+                opts[opt] = value
+                return True
+            node = opts[opt] = dict(opts[opt]) if isinstance(opts.get(opt), dict) else {}
+            for p in path[:-1]:
+                node[p] = dict(node[p]) if isinstance(node.get(p), dict) else {}
+                node = node[p]
+            node[path[-1]] = value
             return True
         if strict:
             raise ConfigError(f"method_overrides.{method}: unknown option {opt!r} for method {method!r}; "
