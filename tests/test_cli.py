@@ -234,7 +234,8 @@ def test_ekf_fidelity_options_reach_the_run_and_config_json(tmp_path):
     used by the run (the saved normaliser clips)."""
     out = tmp_path / "run"
     res = cli(["run", *S, "-o", "sgd.learning_rate=1e-2", "-o", "sgd.num_steps=60", "-o", "subspace_center=true",
-               "-o", "subspace_energy=0.99", "-o", "obs_var=0.14", "--normalize", "clip", "--normalize-clip", "1.5",
+               "-o", "subspace_energy=0.99", "-o", "obs_var=0.14", "-o", "obs_noise=vb", "-o", "prior_var_mode=evidence",
+               "--normalize", "clip", "--normalize-clip", "1.5",
                "--out", out])
     assert res.exit_code == 0, res.output
     cfg = json.loads((out / "config.json").read_text())
@@ -243,7 +244,11 @@ def test_ekf_fidelity_options_reach_the_run_and_config_json(tmp_path):
     resolved = cfg["resolved"]["method"]
     assert resolved["sgd"]["learning_rate"] == 0.01 and resolved["sgd"]["momentum"] == 0.9 and resolved["obs_var"] == 0.14
     assert cfg["task"]["normalize"] == "clip" and cfg["task"]["normalize_clip"] == 1.5
+    assert resolved["obs_noise"] == "vb" and resolved["prior_var_mode"] == "evidence"
+    rows = json.loads((out / "metrics.json").read_text())["rows"]
+    assert all(np.isfinite(r["info_obs_var"]) and r["info_obs_var"] > 0 for r in rows[1:])  # V̂ per label
     run = prefekf.load_run(out)
+    assert hasattr(run.state, "noise_b")
     assert run.config.method.method_config().sgd.learning_rate == 0.01 and run.normalizer.clip == 1.5
     assert np.abs(run.normalizer(np.full((1, 4), 1e6, np.float32))).max() == 1.5
     # the defaults are recorded too: the paper's V and the tuned learning rate

@@ -253,15 +253,15 @@ def _numpy_iekf(mu, sigma, p_fn, g_fn, y, n_iter, v, two_vector):
     return z, I_KH @ sigma @ I_KH.T + K @ R @ K.T
 
 
-def _ekf_case(obs_var, label):
+def _ekf_case(obs_var, label, **options):
     """A small EKF after init, in float64, one pair with a surprising ``label``, and the
     measurement p(z) and ∇p(z) of that pair (float64 NumPy callables)."""
     model = RewardMLP(obs_dim=3, hidden=(8,))
-    ekf = make_ekf(model, EKFConfig(subspace_dim=6, obs_var=obs_var, sgd=SGDConfig(num_steps=40, burnin=0)))
+    ekf = make_ekf(model, EKFConfig(subspace_dim=6, obs_var=obs_var, sgd=SGDConfig(num_steps=40, burnin=0), **options))
     state = ekf.init(jax.random.key(0), _pairs(jax.random.key(0), 4), 0)
     pair = jax.tree.map(lambda a: a[0], _pairs(jax.random.key(5), 1))
     f64 = lambda a: jnp.asarray(np.asarray(a, np.float64))
-    state = state._replace(mean=f64(state.mean) + 0.1, cov=f64(state.cov), basis=f64(state.basis), offset=f64(state.offset))
+    state = jax.tree.map(f64, state)._replace(mean=f64(state.mean) + 0.1)
     pair = jax.tree.map(f64, pair)
     batched = jax.tree.map(lambda a: a[None], pair)
     p = lambda z: pair_probs(model, state.basis @ z + state.offset, batched, 1.0)[0]
@@ -298,3 +298,57 @@ def test_obs_var_014_reproduces_the_previous_scalar_007_update():
         z_ref, p_ref = _numpy_iekf(mu, sigma, p_fn, g_fn, y, 5, 0.07, two_vector=False)
         np.testing.assert_allclose(np.asarray(new.mean), z_ref, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(np.asarray(new.cov), p_ref, rtol=1e-9, atol=1e-12)
+
+
+def test_vb_noise_update_matches_a_numpy_reference():
+    """``obs_noise="vb"``: a = a⁻ + ½, and n_vb rounds of (iterated update with V̂, then
+    b = b⁻ + ½[(y − h(μ))² + HΣHᵀ], V̂ = b/a), from IG(a⁻, b⁻) with mean obs_var/2 —
+    written out in float64 NumPy (Särkkä & Nummenmaa 2009)."""
+    with jax.enable_x64(True):
+        ekf, state, pair, p_fn, g_fn, y = _ekf_case(0.07, lambda p0: 0.0 if p0 > 0.5 else 1.0, obs_noise="vb",
+                                                   obs_noise_count=8.0, vb_iters=3)
+        a0, b0 = float(state.noise_a), float(state.noise_b)
+        assert a0 == 4.0 and abs(b0 / a0 - 0.035) < 1e-8  # float32 init
+        new, info = ekf.update(None, state, pair)
+        mu, sigma = np.asarray(state.mean), np.asarray(state.cov) + 1e-4 * np.eye(6)
+        a, v = a0 + 0.5, b0 / a0
+        for _ in range(3):
+            z, P = _numpy_iekf(mu, sigma, p_fn, g_fn, y, 5, v, two_vector=False)
+            g = g_fn(z)
+            b = b0 + 0.5 * ((y - p_fn(z)) ** 2 + g @ P @ g)
+            v_used, v = v, b / a
+        np.testing.assert_allclose(np.asarray(new.mean), z, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(new.cov), P, rtol=1e-9, atol=1e-12)
+        assert float(new.noise_a) == a and abs(float(new.noise_b) - b) < 1e-12
+        assert abs(float(info.obs_var) - 2 * v_used) < 1e-12
+        assert b / a > b0 / a0  # a surprising label raises the noise estimate
+
+
+def test_warmup_evidence_against_scipy_and_the_chosen_prior_variance():
+    from scipy.stats import multivariate_normal
+
+    from prefekf.posteriors.subspace_ekf import EVIDENCE_GRID, warmup_log_evidence
+
+    rng = np.random.default_rng(4)
+    n, d = 7, 4
+    resid, jac = rng.normal(size=n) * 0.3, rng.normal(size=(n, d)) * 0.5
+    grid = np.geomspace(1e-3, 10, 9)
+    with jax.enable_x64(True):
+        got = np.asarray(warmup_log_evidence(jnp.asarray(resid), jnp.asarray(jac), jnp.asarray(grid), 0.035))
+    ref = [multivariate_normal(np.zeros(n), w * jac @ jac.T + 0.035 * np.eye(n)).logpdf(resid) for w in grid]
+    np.testing.assert_allclose(got, ref, rtol=1e-10)
+    # init with prior_var_mode="evidence": W = the grid point of highest evidence of the warm-up labels
+    model = RewardMLP(obs_dim=3, hidden=(8,))
+    warm = _pairs(jax.random.key(0), 6)
+    ekf = make_ekf(model, EKFConfig(subspace_dim=5, prior_var_mode="evidence", sgd=SGDConfig(num_steps=40, burnin=0)))
+    state = ekf.init(jax.random.key(1), warm, 0)
+    basis, offset = np.asarray(state.basis, np.float64), np.asarray(state.offset, np.float64)
+    with jax.enable_x64(True):
+        w64 = jax.tree.map(lambda a: jnp.asarray(np.asarray(a, np.float64)), warm)
+        h = lambda z: pair_probs(model, jnp.asarray(basis) @ z + jnp.asarray(offset), w64, 1.0)
+        r = np.asarray(w64.y - h(jnp.zeros(5)))
+        J = np.asarray(jax.jacrev(h)(jnp.zeros(5)))
+    lo, hi, num = EVIDENCE_GRID
+    cands = np.geomspace(lo, hi, num)
+    ev = [multivariate_normal(np.zeros(6), w * J @ J.T + 0.035 * np.eye(6)).logpdf(r) for w in cands]
+    np.testing.assert_allclose(np.asarray(state.cov), cands[int(np.argmax(ev))] * np.eye(5), rtol=1e-5)

@@ -21,6 +21,19 @@ Each label is one predict step and one iterated (Gauss–Newton, Bell & Cathey 1
 measurement update with n_linearize relinearisations, all starting from the *predicted*
 belief so the label is counted once. Covariance: Joseph form. Cost per label: O(d²)
 memory, O(n_linearize·(d² + cost of one gradient of h)) time; old data are never revisited.
+
+Options beyond the paper (off by default; not tuned, see BENCHMARKS.md):
+
+- ``obs_noise="vb"``: the scalar measurement variance is learnt online from the
+  innovations by variational Bayes, with an inverse-gamma belief IG(a, b) over it whose
+  prior mean is obs_var/2 with ``obs_noise_count`` pseudo-observations (Särkkä &
+  Nummenmaa 2009, static noise; :func:`vb_noise_update`). Meant for data whose label
+  noise is unknown (flipped synthetic labels vs ambiguous SOAR pairs).
+- ``prior_var_mode="evidence"``: W maximises the linearised (EKF) marginal likelihood of
+  the warm-up labels, log N(y; h(0), W·H Hᵀ + V/2·I), over the log grid
+  :data:`EVIDENCE_GRID` (:func:`warmup_log_evidence`). The warm-up pairs also fitted θ*,
+  so with a large SGD step they are already explained and the evidence tends to prefer
+  the grid's smallest W.
 """
 
 from __future__ import annotations
@@ -38,7 +51,13 @@ from ..models import LabelledPairs, RewardMLP, pair_probs
 from .subspace import SUBSPACES, SGDConfig, build_subspace
 from .base import PosteriorMethod
 
-__all__ = ["EKFConfig", "EKFState", "EKFInfo", "make_ekf", "predict", "iterated_update"]
+__all__ = ["EKFConfig", "EKFState", "EKFVBState", "EKFInfo", "EKFVBInfo", "make_ekf", "predict", "iterated_update",
+           "vb_noise_update", "warmup_log_evidence", "OBS_NOISE_MODES", "PRIOR_VAR_MODES", "EVIDENCE_GRID"]
+
+OBS_NOISE_MODES = ("fixed", "vb")
+PRIOR_VAR_MODES = ("fixed", "evidence")
+#: ``prior_var_mode="evidence"``: W candidates, geomspace(lo, hi, n).
+EVIDENCE_GRID = (1e-3, 10.0, 41)
 
 
 @dataclass(frozen=True)
@@ -55,6 +74,12 @@ class EKFConfig:
     prior_var: float = setting(0.07, gt=0.0, help="Prior variance W of the subspace coordinates.")
     process_var: float = setting(1e-4, ge=0.0, help="Process-noise variance U per label.")
     obs_var: float = setting(0.07, gt=0.0, help="Measurement-noise variance V of each component of the paper's 2-vector (p, 1 − p); the filter's scalar update uses V/2. obs_var=0.14 is the behaviour before the 2-vector fix.")
+    prior_var_mode: str = setting("fixed", choices=PRIOR_VAR_MODES, help="fixed (W = prior_var) or evidence (W maximising the "
+                                  "warm-up labels' linearised marginal likelihood over a log grid 1e-3…10).")
+    obs_noise: str = setting("fixed", choices=OBS_NOISE_MODES, help="fixed V, or vb: V learnt online from the innovations "
+                             "(variational Bayes, inverse-gamma prior with mean obs_var).")
+    obs_noise_count: float = setting(8.0, gt=0.0, help="obs_noise=vb: prior pseudo-observations of the noise belief.")
+    vb_iters: int = setting(3, ge=1, help="obs_noise=vb: fixed-point iterations per label.")
     sgd: SGDConfig = setting(factory=SGDConfig, help="SGD of the subspace warm-up.")
 
     def __post_init__(self) -> None:
@@ -68,11 +93,30 @@ class EKFState(NamedTuple):
     offset: Array  # [P]     θ*
 
 
+class EKFVBState(NamedTuple):
+    """``obs_noise="vb"``: :class:`EKFState` plus the noise belief IG(noise_a, noise_b)."""
+
+    mean: Array     # [d]
+    cov: Array      # [d, d]
+    basis: Array    # [P, d]
+    offset: Array   # [P]
+    noise_a: Array  # []  inverse-gamma shape of the scalar measurement variance
+    noise_b: Array  # []  inverse-gamma scale; estimate V̂ = b / a
+
+
 class EKFInfo(NamedTuple):
     predicted_prob: Array  # h(μ⁻) before the update
     innovation: Array      # y − h(z_final) after the last relinearisation
     innovation_var: Array  # S = H Σ⁻ Hᵀ + V/2 at the last linearisation point (scalar form)
     cov_trace: Array       # tr Σ after the update
+
+
+class EKFVBInfo(NamedTuple):
+    predicted_prob: Array
+    innovation: Array
+    innovation_var: Array
+    cov_trace: Array
+    obs_var: Array  # the paper's V this update used: 2 × the scalar-measurement estimate V̂
 
 
 def predict(mean: Array, cov: Array, process_var: float) -> tuple[Array, Array]:
@@ -113,28 +157,95 @@ def iterated_update(
     return z, cov, (s, h(z))
 
 
+def vb_noise_update(
+    mean_pred: Array, cov_pred: Array, h: Callable[[Array], Array], y: Array, a_pred: Array, b_pred: Array,
+    n_linearize: int, n_vb: int,
+) -> tuple[Array, Array, Array, Array, tuple[Array, Array]]:
+    """Iterated EKF update with the scalar measurement variance learnt by variational Bayes.
+
+    Mean-field q(z) q(V), q(V) = IG(a, b) (Särkkä & Nummenmaa 2009, static noise):
+        a = a⁻ + ½;  V̂_0 = b⁻ / a⁻;  for j = 1 … n_vb:
+            (μ_j, Σ_j) = iterated_update(μ⁻, Σ⁻, h, y, V̂_{j−1})
+            b_j = b⁻ + ½ [(y − h(μ_j))² + H Σ_j Hᵀ],  H = ∇h(μ_j)   (expected squared residual)
+            V̂_j = b_j / a
+    Returns (μ_{n_vb}, Σ_{n_vb}, a, b_{n_vb}, (S_last, V̂_{n_vb − 1})): the returned belief is
+    conditioned on V̂_{n_vb − 1}. Deterministic, O(n_vb · n_linearize · d²).
+    """
+    a = a_pred + 0.5
+
+    def step(carry, _):
+        v = carry[0]
+        mean, cov, (s, _) = iterated_update(mean_pred, cov_pred, h, y, v, n_linearize)
+        h_mu, jac = jax.value_and_grad(h)(mean)
+        b = b_pred + 0.5 * ((y - h_mu) ** 2 + jac @ cov @ jac)
+        return (b / a, mean, cov, s, v, b), None
+
+    v0 = b_pred / a_pred
+    init = (v0, mean_pred, cov_pred, jnp.zeros((), cov_pred.dtype), v0, b_pred)
+    (_, mean, cov, s, v_used, b), _ = jax.lax.scan(step, init, None, length=n_vb)
+    return mean, cov, a, b, (s, v_used)
+
+
+def warmup_log_evidence(resid: Array, jac: Array, prior_vars: Array, noise_var: float) -> Array:
+    """Linearised (EKF) log marginal likelihood of the warm-up labels for each W.
+
+    With h(z) ≈ h(0) + H z, z ~ N(0, W I), y = h(z) + N(0, v I) (v = ``noise_var``, the
+    scalar measurement variance):
+        log p(y | W) = log N(r; 0, C),  r = y − h(0) ``[n]``,  C = W H Hᵀ + v I ``[n, n]``,
+    H = ``jac`` ``[n, d]``; ``prior_vars [G]`` → ``[G]``.
+    """
+    n = resid.shape[0]
+    gram = jac @ jac.T
+
+    def one(w):
+        chol = jnp.linalg.cholesky(symmetrize(w * gram + noise_var * jnp.eye(n, dtype=gram.dtype)))
+        alpha = jax.scipy.linalg.solve_triangular(chol, resid, lower=True)
+        return -0.5 * alpha @ alpha - jnp.sum(jnp.log(jnp.diag(chol))) - 0.5 * n * jnp.log(2 * jnp.pi)
+
+    return jax.vmap(one)(prior_vars)
+
+
 def make_ekf(model: RewardMLP, config: EKFConfig = EKFConfig(), *, beta: float = 1.0) -> PosteriorMethod:
     """PreferenceEKF behind the posterior-method protocol."""
     if config.subspace_dim > model.num_params:
         raise ConfigError(f"method.options.subspace_dim={config.subspace_dim}: exceeds the reward MLP's {model.num_params} "
                           "parameters; lower it or widen the network (--hidden)")
-    def init(key: Array, warmup: LabelledPairs, capacity: int = 0) -> EKFState:
+    scalar_var = config.obs_var / 2.0  # the paper's 2-vector noise V·I₂ as one scalar measurement
+    vb = config.obs_noise == "vb"
+
+    def prior_var(basis: Array, offset: Array, warmup: LabelledPairs) -> Array:
+        """W: ``prior_var``, or the evidence maximiser over :data:`EVIDENCE_GRID`."""
+        w = jnp.asarray(config.prior_var, basis.dtype)
+        if config.prior_var_mode != "evidence" or warmup.y.shape[0] == 0:
+            return w
+        h = lambda z: pair_probs(model, basis @ z + offset, warmup, beta)  # [n]
+        z0 = jnp.zeros((basis.shape[1],), basis.dtype)
+        resid = (warmup.y - h(z0)) * warmup.w          # padding rows (w = 0) carry no signal
+        jac = jax.jacrev(h)(z0) * warmup.w[:, None]    # [n, d]
+        lo, hi, num = EVIDENCE_GRID
+        grid = jnp.geomspace(lo, hi, num).astype(basis.dtype)
+        return grid[jnp.argmax(warmup_log_evidence(resid, jac, grid, scalar_var))]
+
+    def init(key: Array, warmup: LabelledPairs, capacity: int = 0) -> EKFState | EKFVBState:
         del capacity  # the filter keeps no data
         k_net, k_sub = jax.random.split(key)
         theta0 = model.init(k_net)
         sub = build_subspace(config.subspace, k_sub, model, theta0, warmup, config.subspace_dim, config.sgd, beta,
                              center=config.subspace_center, energy=config.subspace_energy)
         d = config.subspace_dim
-        return EKFState(
+        basis = sub.basis.astype(theta0.dtype)
+        state = EKFState(
             mean=jnp.zeros((d,), theta0.dtype),
-            cov=config.prior_var * jnp.eye(d, dtype=theta0.dtype),
-            basis=sub.basis.astype(theta0.dtype),
+            cov=prior_var(basis, sub.offset, warmup) * jnp.eye(d, dtype=theta0.dtype),
+            basis=basis,
             offset=sub.offset,
         )
+        if not vb:
+            return state
+        a0 = jnp.asarray(config.obs_noise_count / 2.0, theta0.dtype)
+        return EKFVBState(*state, noise_a=a0, noise_b=a0 * scalar_var)
 
-    scalar_var = config.obs_var / 2.0  # the paper's 2-vector noise V·I₂ as one scalar measurement
-
-    def update(key: Array, state: EKFState, pair: LabelledPairs) -> tuple[EKFState, EKFInfo]:
+    def update(key: Array, state, pair: LabelledPairs):
         del key  # the EKF update is deterministic
         batched = jax.tree.map(lambda a: a[None], pair)
 
@@ -143,6 +254,12 @@ def make_ekf(model: RewardMLP, config: EKFConfig = EKFConfig(), *, beta: float =
 
         mean_pred, cov_pred = predict(state.mean, state.cov, config.process_var)
         p_before = h(mean_pred)
+        if vb:
+            mean, cov, a, b, (s, v) = vb_noise_update(mean_pred, cov_pred, h, pair.y, state.noise_a, state.noise_b,
+                                                      config.n_linearize, config.vb_iters)
+            info = EKFVBInfo(predicted_prob=p_before, innovation=pair.y - h(mean), innovation_var=s,
+                             cov_trace=jnp.trace(cov), obs_var=2.0 * v)
+            return state._replace(mean=mean, cov=symmetrize(cov), noise_a=a, noise_b=b), info
         mean, cov, (s, h_post) = iterated_update(mean_pred, cov_pred, h, pair.y, scalar_var, config.n_linearize)
         info = EKFInfo(predicted_prob=p_before, innovation=pair.y - h_post, innovation_var=s, cov_trace=jnp.trace(cov))
         return state._replace(mean=mean, cov=symmetrize(cov)), info
