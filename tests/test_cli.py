@@ -268,3 +268,16 @@ def test_sweep_grid_over_a_nested_method_option():
     runs = plan(spec)
     got = sorted((r.config.method.method_config().sgd.learning_rate, r.config.method.method_config().sgd.num_steps) for r in runs)
     assert got == [(1e-4, 60), (3e-3, 60)]
+
+
+def test_a_flag_inside_the_method_options_table_survives_option_flags(tmp_path):
+    """``--subspace-dim 20 -o n_linearize=3``: the flag (a leaf of method.options) is kept
+    whatever the order the settings arrive in (it used to be dropped for d = 200)."""
+    for kw in ({"subspace_dim": 20, "method_options": {"n_linearize": 3}}, {"method_options": {"n_linearize": 3}, "subspace_dim": 20}):
+        cfg = prefekf.RunConfig(dataset="synthetic", **kw)
+        assert cfg.method.options == {"n_linearize": 3, "subspace_dim": 20}
+        assert cfg.replace(**kw).method.options == {"n_linearize": 3, "subspace_dim": 20}
+    out = tmp_path / "r"
+    res = cli(["run", *S, "-o", "n_linearize=3", "--out", out])
+    assert res.exit_code == 0, res.output
+    assert json.loads((out / "config.json").read_text())["resolved"]["method"]["subspace_dim"] == 20

@@ -262,8 +262,10 @@ class RunConfig:
         given = {"task": task, "model": model, "method": method, "acquisition": acquisition, "runtime": runtime}
         tree: dict[str, Any] = {k: to_dict(v) for k, v in given.items() if v is not None}
         tree["budget"], tree["seed"] = budget, seed
-        for key, value in flat.items():
-            _set_path(tree, resolve_flat(key), value)
+        # Whole tables first (``method_options``), then the leaves inside them
+        # (``subspace_dim`` = method.options.subspace_dim), whatever the argument order.
+        for path, value in sorted(((resolve_flat(k), v) for k, v in flat.items()), key=lambda kv: len(kv[0])):
+            _set_path(tree, path, value)
         for name, cls in SECTIONS.items():
             object.__setattr__(self, name, build(cls, tree.get(name, {}), where=name))
         object.__setattr__(self, "budget", tree["budget"])
@@ -296,11 +298,14 @@ class RunConfig:
         """A copy with settings changed; keys are flat names or dotted paths
         (``replace(budget=10, **{"method.options.n_linearize": 3})``)."""
         tree = self.to_dict()
+        leaves = []
         for key, value in changes.items():
             if key in SECTIONS and not isinstance(value, Mapping) and dataclasses.is_dataclass(value):
                 tree[key] = to_dict(value)
                 continue
-            _set_path(tree, resolve_flat(key), value)
+            leaves.append((resolve_flat(key), value))
+        for path, value in sorted(leaves, key=lambda kv: len(kv[0])):  # tables before their leaves
+            _set_path(tree, path, value)
         return RunConfig.from_dict(tree)
 
     def get(self, key: str) -> Any:
