@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from prefekf.linalg import joseph_update
-from prefekf.models import LabelledPairs, RewardMLP
+from prefekf.models import LabelledPairs, RewardMLP, pair_probs
 from prefekf.posteriors.subspace_ekf import EKFConfig, iterated_update, make_ekf, predict
-from prefekf.posteriors.subspace import SGDConfig, random_subspace, sgd_iterates, svd_subspace
+from prefekf.posteriors.subspace import SGDConfig, energy_rank, random_subspace, sgd_iterates, svd_subspace
 
 
 def _rand_spd(rng, d, scale=1.0):
@@ -157,6 +157,55 @@ def test_svd_subspace_construction():
     np.testing.assert_allclose(np.asarray(big.basis.T @ big.basis), np.eye(230), atol=2e-4)
 
 
+def test_centred_svd_subspace_is_the_iterates_principal_components():
+    """``center=True``: the basis spans the top principal directions of the kept iterates,
+    checked against a float64 NumPy SVD of the mean-subtracted iterates (projectors
+    compared, so signs do not matter); the uncentred basis differs."""
+    model = RewardMLP(obs_dim=3, hidden=(8,))
+    warm = _pairs(jax.random.key(0), 8)
+    theta0 = model.init(jax.random.key(1))
+    cfg = SGDConfig(num_steps=60, burnin=10, thin=2, learning_rate=3e-2)
+    it = np.asarray(sgd_iterates(jax.random.split(jax.random.key(2))[0], model, theta0, warm, cfg), np.float64)
+    kept = it[10::2]
+    centred = kept - kept.mean(0)
+    _, sv, vt = np.linalg.svd(centred, full_matrices=False)
+    k = 1 + int(np.argmax(sv[:6] / sv[1:7]))  # the largest gap among the leading directions
+    assert sv[k - 1] > 2 * sv[k]  # so the top-k span is well defined in float32
+    ref = vt[:k].T @ vt[:k]
+    sub = svd_subspace(jax.random.key(2), model, theta0, warm, k, cfg, center=True)
+    a = np.asarray(sub.basis, np.float64)
+    np.testing.assert_allclose(a @ a.T, ref, atol=5e-3)
+    np.testing.assert_allclose(np.asarray(sub.offset), it[-1], rtol=1e-6)  # θ* = last iterate either way
+    unc = np.asarray(svd_subspace(jax.random.key(2), model, theta0, warm, k, cfg).basis, np.float64)
+    assert np.abs(unc @ unc.T - ref).max() > 0.05
+    # the option reaches the filter: init(key) splits key into (network, subspace) keys
+    ekf = make_ekf(model, EKFConfig(subspace_dim=k, subspace_center=True, sgd=cfg))
+    k_net, k_sub = jax.random.split(jax.random.key(9))
+    direct = svd_subspace(k_sub, model, model.init(k_net), warm, k, cfg, center=True).basis
+    np.testing.assert_allclose(np.asarray(ekf.init(jax.random.key(9), warm, 0).basis), np.asarray(direct), atol=1e-6)
+
+
+def test_subspace_rank_by_energy():
+    """r = smallest count of leading squared singular values reaching the energy fraction
+    (hand values), and the basis keeps exactly r non-zero columns."""
+    sv = jnp.asarray([3.0, 2.0, 1.0])  # squares 9, 4, 1 of 14: cumulative 0.643, 0.929, 1
+    assert [int(energy_rank(sv, e)) for e in (0.5, 0.643, 0.65, 0.9, 0.93, 1.0)] == [1, 2, 2, 2, 3, 3]
+    model = RewardMLP(obs_dim=3, hidden=(8,))
+    warm = _pairs(jax.random.key(0), 8)
+    theta0 = model.init(jax.random.key(1))
+    cfg = SGDConfig(num_steps=60, burnin=10, learning_rate=3e-2)
+    kept = np.asarray(sgd_iterates(jax.random.split(jax.random.key(2))[0], model, theta0, warm, cfg), np.float64)[10::2]
+    s = np.linalg.svd(kept - kept.mean(0), compute_uv=False)
+    r_ref = int(np.searchsorted(np.cumsum(s**2) / np.sum(s**2), 0.99) + 1)
+    sub = svd_subspace(jax.random.key(2), model, theta0, warm, 12, cfg, center=True, energy=0.99)
+    norms = np.linalg.norm(np.asarray(sub.basis), axis=0)
+    assert 1 <= r_ref < 12
+    np.testing.assert_allclose(norms[:r_ref], 1.0, rtol=1e-4)
+    np.testing.assert_array_equal(norms[r_ref:], 0.0)
+    with pytest.raises(ValueError, match="subspace_energy"):
+        EKFConfig(subspace_energy=1.5)
+
+
 def test_random_subspace_and_no_warmup_mode():
     model = RewardMLP(obs_dim=3, hidden=(16,))
     theta0 = model.init(jax.random.key(1))
@@ -183,29 +232,123 @@ def test_sampling_moments_and_update_determinism():
     np.testing.assert_allclose(np.cov(z.T), np.asarray(s1.cov), atol=0.01)
 
 
-def test_scalar_measurement_with_half_noise_equals_the_papers_two_vector_form():
-    """The paper's measurement (p, 1 − p) with noise V·I₂ conditions exactly like the
-    scalar p with noise V/2 (the README's stated parameterisation), checked with the
-    textbook float64 Kalman update on a linear p = g·z + c."""
-    rng = np.random.default_rng(3)
-    d, v = 5, 0.07
-    g, c, y = rng.standard_normal(d), 0.3, 1.0
-    mu = rng.standard_normal(d)
-    a = rng.standard_normal((d, d))
-    cov = a @ a.T + np.eye(d)
+def _numpy_iekf(mu, sigma, p_fn, g_fn, y, n_iter, v, two_vector):
+    """Textbook iterated EKF (Bell & Cathey 1993) with a Joseph-form covariance, in float64
+    NumPy. ``two_vector``: the paper's measurement y₂ = (y, 1 − y) with h₂(z) = (p, 1 − p),
+    H₂ = (g, −g) ``[2, d]`` and noise V·I₂ (paper appendix "EKF with Bradley-Terry
+    Likelihood", |y| = 2), written out with the 2×2 innovation covariance; otherwise the
+    scalar measurement y with noise v."""
+    d = len(mu)
+    z = mu.copy()
+    for _ in range(n_iter):
+        p, g = p_fn(z), g_fn(z)
+        if two_vector:
+            H, h, yy, R = np.stack([g, -g]), np.array([p, 1.0 - p]), np.array([y, 1.0 - y]), v * np.eye(2)
+        else:
+            H, h, yy, R = g[None, :], np.array([p]), np.array([y]), np.array([[v]])
+        S = H @ sigma @ H.T + R                      # [2, 2] (or [1, 1])
+        K = sigma @ H.T @ np.linalg.inv(S)           # [d, 2]
+        z = mu + K @ (yy - h - H @ (mu - z))
+    I_KH = np.eye(d) - K @ H
+    return z, I_KH @ sigma @ I_KH.T + K @ R @ K.T
 
-    def kalman(h_mat, resid, r):
-        s = h_mat @ cov @ h_mat.T + r
-        k = cov @ h_mat.T @ np.linalg.inv(s)
-        return mu + k @ resid, (np.eye(d) - k @ h_mat) @ cov
 
-    p = g @ mu + c
-    m2, c2 = kalman(np.stack([g, -g]), np.array([y - p, (1 - y) - (1 - p)]), v * np.eye(2))
-    m1, c1 = kalman(g[None, :], np.array([y - p]), np.array([[v / 2]]))
-    np.testing.assert_allclose(m1, m2, rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(c1, c2, rtol=1e-10, atol=1e-12)
-    # and our JAX update with obs_var = V/2 gives the same
-    mean, cov_j, _ = iterated_update(jnp.asarray(mu, jnp.float32), jnp.asarray(cov, jnp.float32),
-                                     lambda z: jnp.asarray(g, jnp.float32) @ z + c, jnp.float32(y), v / 2, 5)
-    np.testing.assert_allclose(np.asarray(mean), m1, rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose(np.asarray(cov_j), c1, rtol=1e-4, atol=1e-4)
+def _ekf_case(obs_var, label, **options):
+    """A small EKF after init, in float64, one pair with a surprising ``label``, and the
+    measurement p(z) and ∇p(z) of that pair (float64 NumPy callables)."""
+    model = RewardMLP(obs_dim=3, hidden=(8,))
+    ekf = make_ekf(model, EKFConfig(subspace_dim=6, obs_var=obs_var, sgd=SGDConfig(num_steps=40, burnin=0), **options))
+    state = ekf.init(jax.random.key(0), _pairs(jax.random.key(0), 4), 0)
+    pair = jax.tree.map(lambda a: a[0], _pairs(jax.random.key(5), 1))
+    f64 = lambda a: jnp.asarray(np.asarray(a, np.float64))
+    state = jax.tree.map(f64, state)._replace(mean=f64(state.mean) + 0.1)
+    pair = jax.tree.map(f64, pair)
+    batched = jax.tree.map(lambda a: a[None], pair)
+    p = lambda z: pair_probs(model, state.basis @ z + state.offset, batched, 1.0)[0]
+    p_fn = lambda z: float(p(jnp.asarray(z)))
+    g_fn = lambda z: np.asarray(jax.grad(p)(jnp.asarray(z)))
+    y = label(p_fn(np.asarray(state.mean)))
+    return ekf, state, pair._replace(y=jnp.asarray(y)), p_fn, g_fn, y
+
+
+@pytest.mark.parametrize("obs_var", [0.07, 0.3])
+def test_default_update_equals_the_papers_two_vector_update(obs_var):
+    """The default path (scalar measurement, V/2) equals the paper's 2-vector update
+    (p, 1 − p) with V·I₂, computed literally with its 2×2 innovation covariance: iterated
+    relinearisation (n = 5) and Joseph covariance, on the network's real BT measurement."""
+    with jax.enable_x64(True):
+        ekf, state, pair, p_fn, g_fn, y = _ekf_case(obs_var, lambda p0: 0.0 if p0 > 0.5 else 1.0)
+        new, _ = ekf.update(None, state, pair)
+        mu, sigma = np.asarray(state.mean), np.asarray(state.cov) + 1e-4 * np.eye(6)  # predict: Σ + U
+        z_ref, p_ref = _numpy_iekf(mu, sigma, p_fn, g_fn, y, 5, obs_var, two_vector=True)
+        np.testing.assert_allclose(np.asarray(new.mean), z_ref, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(new.cov), p_ref, rtol=1e-9, atol=1e-12)
+        # the old parameterisation (scalar V = obs_var) is a different, weaker update
+        z_old, _ = _numpy_iekf(mu, sigma, p_fn, g_fn, y, 5, obs_var, two_vector=False)
+        assert np.max(np.abs(z_old - z_ref)) > 1e-3 * np.max(np.abs(z_ref - mu))
+        assert np.linalg.norm(z_old - mu) < np.linalg.norm(z_ref - mu)
+
+
+def test_obs_var_014_reproduces_the_previous_scalar_007_update():
+    """Today's behaviour before the fix (scalar measurement with V = 0.07) is obs_var=0.14."""
+    with jax.enable_x64(True):
+        ekf, state, pair, p_fn, g_fn, y = _ekf_case(0.14, lambda p0: 0.0 if p0 > 0.5 else 1.0)
+        new, _ = ekf.update(None, state, pair)
+        mu, sigma = np.asarray(state.mean), np.asarray(state.cov) + 1e-4 * np.eye(6)
+        z_ref, p_ref = _numpy_iekf(mu, sigma, p_fn, g_fn, y, 5, 0.07, two_vector=False)
+        np.testing.assert_allclose(np.asarray(new.mean), z_ref, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(new.cov), p_ref, rtol=1e-9, atol=1e-12)
+
+
+def test_vb_noise_update_matches_a_numpy_reference():
+    """``obs_noise="vb"``: a = a⁻ + ½, and n_vb rounds of (iterated update with V̂, then
+    b = b⁻ + ½[(y − h(μ))² + HΣHᵀ], V̂ = b/a), from IG(a⁻, b⁻) with mean obs_var/2 —
+    written out in float64 NumPy (Särkkä & Nummenmaa 2009)."""
+    with jax.enable_x64(True):
+        ekf, state, pair, p_fn, g_fn, y = _ekf_case(0.07, lambda p0: 0.0 if p0 > 0.5 else 1.0, obs_noise="vb",
+                                                   obs_noise_count=8.0, vb_iters=3)
+        a0, b0 = float(state.noise_a), float(state.noise_b)
+        assert a0 == 4.0 and abs(b0 / a0 - 0.035) < 1e-8  # float32 init
+        new, info = ekf.update(None, state, pair)
+        mu, sigma = np.asarray(state.mean), np.asarray(state.cov) + 1e-4 * np.eye(6)
+        a, v = a0 + 0.5, b0 / a0
+        for _ in range(3):
+            z, P = _numpy_iekf(mu, sigma, p_fn, g_fn, y, 5, v, two_vector=False)
+            g = g_fn(z)
+            b = b0 + 0.5 * ((y - p_fn(z)) ** 2 + g @ P @ g)
+            v_used, v = v, b / a
+        np.testing.assert_allclose(np.asarray(new.mean), z, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(new.cov), P, rtol=1e-9, atol=1e-12)
+        assert float(new.noise_a) == a and abs(float(new.noise_b) - b) < 1e-12
+        assert abs(float(info.obs_var) - 2 * v_used) < 1e-12
+        assert b / a > b0 / a0  # a surprising label raises the noise estimate
+
+
+def test_warmup_evidence_against_scipy_and_the_chosen_prior_variance():
+    from scipy.stats import multivariate_normal
+
+    from prefekf.posteriors.subspace_ekf import EVIDENCE_GRID, warmup_log_evidence
+
+    rng = np.random.default_rng(4)
+    n, d = 7, 4
+    resid, jac = rng.normal(size=n) * 0.3, rng.normal(size=(n, d)) * 0.5
+    grid = np.geomspace(1e-3, 10, 9)
+    with jax.enable_x64(True):
+        got = np.asarray(warmup_log_evidence(jnp.asarray(resid), jnp.asarray(jac), jnp.asarray(grid), 0.035))
+    ref = [multivariate_normal(np.zeros(n), w * jac @ jac.T + 0.035 * np.eye(n)).logpdf(resid) for w in grid]
+    np.testing.assert_allclose(got, ref, rtol=1e-10)
+    # init with prior_var_mode="evidence": W = the grid point of highest evidence of the warm-up labels
+    model = RewardMLP(obs_dim=3, hidden=(8,))
+    warm = _pairs(jax.random.key(0), 6)
+    ekf = make_ekf(model, EKFConfig(subspace_dim=5, prior_var_mode="evidence", sgd=SGDConfig(num_steps=40, burnin=0)))
+    state = ekf.init(jax.random.key(1), warm, 0)
+    basis, offset = np.asarray(state.basis, np.float64), np.asarray(state.offset, np.float64)
+    with jax.enable_x64(True):
+        w64 = jax.tree.map(lambda a: jnp.asarray(np.asarray(a, np.float64)), warm)
+        h = lambda z: pair_probs(model, jnp.asarray(basis) @ z + jnp.asarray(offset), w64, 1.0)
+        r = np.asarray(w64.y - h(jnp.zeros(5)))
+        J = np.asarray(jax.jacrev(h)(jnp.zeros(5)))
+    lo, hi, num = EVIDENCE_GRID
+    cands = np.geomspace(lo, hi, num)
+    ev = [multivariate_normal(np.zeros(6), w * J @ J.T + 0.035 * np.eye(6)).logpdf(r) for w in cands]
+    np.testing.assert_allclose(np.asarray(state.cov), cands[int(np.argmax(ev))] * np.eye(5), rtol=1e-5)
