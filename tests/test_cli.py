@@ -10,25 +10,15 @@ import json
 import jax
 import numpy as np
 import pytest
-from typer.testing import CliRunner
 
 import prefekf
-from prefekf.cli import app
 from prefekf.experiments.rundir import RunWriter, run_status
+from testkit import cli, one_line_error
 
 S = ["--dataset", "synthetic", "--segment-length", "10", "--budget", "2", "--pool-size", "500", "--test-size", "100",
      "--num-samples", "8", "--subspace-dim", "20", "--quiet"]
 
 
-def cli(args):
-    return CliRunner().invoke(app, [str(a) for a in args], catch_exceptions=False)
-
-
-def one_line_error(res, needle, code=2):
-    text = res.output.strip()
-    assert res.exit_code == code, text
-    assert "Traceback" not in text and needle in text, text
-    assert text.startswith("error:") and len(text.splitlines()) <= 3, text  # one message (rich may wrap it)
 
 
 def test_run_writes_a_complete_run_directory_that_loads_back(tmp_path):

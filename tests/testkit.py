@@ -93,3 +93,20 @@ def built(name: str) -> Built:
     return Built(method, jax.jit(method.init, static_argnums=2), jax.jit(update), jax.jit(method.sample, static_argnums=2), traces)
 
 
+
+
+def cli(args):
+    """Invoke the ``prefekf`` command in-process; exceptions propagate (a traceback is a bug)."""
+    from typer.testing import CliRunner
+
+    from prefekf.cli import app
+
+    return CliRunner().invoke(app, [str(a) for a in args], catch_exceptions=False)
+
+
+def one_line_error(res, needle, code=2):
+    """The command refused with one ``error:`` line (rich may wrap it) naming ``needle``."""
+    text = res.output.strip()
+    assert res.exit_code == code, text
+    assert "Traceback" not in text and needle in text, text
+    assert text.startswith("error:") and len(text.splitlines()) <= 3, text

@@ -11,31 +11,21 @@ import h5py
 import jax
 import numpy as np
 import pytest
-from typer.testing import CliRunner
 
 import prefekf
-from prefekf.cli import app
 from prefekf.datasets import write_d4rl_hdf5
 from prefekf.datasets.mujoco_generated import generate_mujoco
 from prefekf.experiments.rundir import run_kind, run_status
 from prefekf.offline_rl import iql, read_file_attrs, reference_scores
 from prefekf.offline_rl.relabel import learned_rewards
 from prefekf.offline_rl.runner import OfflineRLConfig, run_offline_rl
+from testkit import cli, one_line_error
 
 #: Tiny IQL: 2 x 16 networks, 2 evaluations of 20 steps, 1 episode of <= 100 steps.
 TINY = ["--steps", "40", "--eval-every", "20", "--eval-episodes", "1", "-o", "hidden=[16,16]", "-o", "batch_size=32"]
 GEN = dict(search_iters=1, search_pop=4, search_horizon=30, max_episode_steps=100)
 
 
-def cli(args):
-    return CliRunner().invoke(app, [str(a) for a in args], catch_exceptions=False)
-
-
-def one_line_error(res, needle, code=2):
-    text = res.output.strip()
-    assert res.exit_code == code, text
-    assert "Traceback" not in text and needle in text, text
-    assert text.startswith("error:") and len(text.splitlines()) <= 3, text
 
 
 @pytest.fixture(scope="module")

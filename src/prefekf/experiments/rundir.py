@@ -11,12 +11,10 @@ A run directory holds::
                        commit point — with the rows, asked queries and timings)
     metrics.csv, summary.json, posterior.npz, metrics.png    once complete
 
-An **offline-RL run directory** (``prefekf offline-rl``) has the same marker with
-``"kind": "offline-rl"``, ``config.json``, ``metrics.json`` / ``metrics.csv`` (one row per
-evaluation), ``checkpoint/`` (the IQL state at the last evaluation), and once complete
-``summary.json`` and ``policy.npz`` instead of ``posterior.npz``. A marker without
-``kind`` is a reward-learning run (:data:`REWARD_KIND`); readers ask for a kind
-(:func:`run_kind`, :func:`iter_run_dirs`), and a run is resumed only as its own kind.
+An **offline-RL run** (``prefekf offline-rl``; marker ``"kind": "offline-rl"``) has one
+metrics row per evaluation, the IQL state at the last one as its checkpoint, and
+``policy.npz`` instead of ``posterior.npz``. No ``kind`` means a reward-learning run
+(:data:`REWARD_KIND`); readers ask for a kind, and a run resumes only as its own kind.
 
 Safety rules (:meth:`RunWriter.open`): a directory is a run directory only if it holds
 the marker (or, for runs written before the marker existed, every legacy run file).
@@ -32,6 +30,7 @@ temporary files are cleaned the next time the directory is opened.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import errno
 import fcntl
@@ -42,7 +41,7 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
@@ -109,8 +108,7 @@ def write_json(path: str | os.PathLike, obj: Any) -> None:
 
 
 def read_json(path: str | os.PathLike, *, expect: type | None = dict) -> Any:
-    """Read a JSON file; RunDirError naming the file if it is missing, unreadable or not of
-    type ``expect``."""
+    """Read a JSON file; RunDirError naming the file if missing, unreadable or not ``expect``."""
     p = Path(path)
     try:
         obj = json.loads(p.read_text())
@@ -238,8 +236,7 @@ def read_run(path: str | os.PathLike, *, require_complete: bool = True) -> RunFi
 
 
 def iter_run_dirs(root: str | os.PathLike, *, kind: str | None = REWARD_KIND) -> Iterable[Path]:
-    """Complete run directories of ``kind`` (None: any kind) under ``root`` (any depth;
-    hidden folders skipped)."""
+    """Complete run directories of ``kind`` (None: any) under ``root`` (any depth, not hidden)."""
     base = Path(root)
     for cfg in sorted(base.rglob("config.json")):
         rel = cfg.parent.relative_to(base)
@@ -368,6 +365,20 @@ class RunWriter:
         if status != "complete":
             writer._set_marker(status="running", budget=budget, step=marker.get("step"))
         return writer
+
+    @staticmethod
+    @contextlib.contextmanager
+    def guarding(writer: "RunWriter | None") -> Iterator[None]:
+        """Around a run's computation: an error marks an incomplete run failed; the lock is always released."""
+        try:
+            yield
+        except BaseException as e:
+            if writer is not None and writer.status != "complete" and not isinstance(e, RunDirError):
+                writer.fail(f"{type(e).__name__}: {e}")
+            raise
+        finally:
+            if writer is not None:
+                writer.close()
 
     def close(self) -> None:
         if self._lock_fd >= 0:

@@ -240,7 +240,7 @@ def run(
     t0 = time.perf_counter()
     phase = on_phase or (lambda _: None)
     writer = RunWriter.open(out_dir, overwrite=overwrite, resume=resume, budget=config.budget) if out_dir is not None else None
-    try:
+    with RunWriter.guarding(writer):
         if writer is not None and resume and (writer.path / "config.json").is_file():
             recorded = config_from_dict(read_run(writer.path, require_complete=False).config, where=str(writer.path / "config.json"))
             if recorded != config:
@@ -249,15 +249,7 @@ def run(
             raise RunDirError(f"{writer.path}: the run is already complete; nothing to do")
         if writer is not None and not resume:  # recorded first, so a run killed at any point can be resumed
             writer.write_config(config.to_dict())
-        result = _run(config, writer, t0, phase, on_step, on_ready)
-    except BaseException as e:
-        if writer is not None and writer.status != "complete" and not isinstance(e, RunDirError):
-            writer.fail(f"{type(e).__name__}: {e}")
-        raise
-    finally:
-        if writer is not None:
-            writer.close()
-    return result
+        return _run(config, writer, t0, phase, on_step, on_ready)
 
 
 def enable_compile_cache(folder: str | os.PathLike | None = None) -> Path | None:

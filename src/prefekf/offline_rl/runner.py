@@ -194,7 +194,7 @@ def run_offline_rl(
     phase = on_phase or (lambda _: None)
     writer = RunWriter.open(out_dir, overwrite=overwrite, resume=resume, budget=config.steps, kind=OFFLINE_RL_KIND) \
         if out_dir is not None else None
-    try:
+    with RunWriter.guarding(writer):
         if writer is not None and writer.status == "complete":
             raise RunDirError(f"{writer.path}: the run is already complete; nothing to do")
         if writer is not None and resume and (writer.path / "config.json").is_file():
@@ -204,13 +204,6 @@ def run_offline_rl(
         if writer is not None:
             writer.write_config(config.to_dict())
         return _run(config, writer, phase, on_eval)
-    except BaseException as e:
-        if writer is not None and writer.status != "complete" and not isinstance(e, RunDirError):
-            writer.fail(f"{type(e).__name__}: {e}")
-        raise
-    finally:
-        if writer is not None:
-            writer.close()
 
 
 def _run(config: OfflineRLConfig, writer: RunWriter | None, phase: Callable[[str], None],

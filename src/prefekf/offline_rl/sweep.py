@@ -22,9 +22,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import socket
-import time
-import traceback
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -32,6 +29,7 @@ from typing import Any, Sequence
 from ..config import ConfigError
 from ..experiments.rundir import REWARD_KIND, is_run_dir, iter_run_dirs, json_safe, read_run
 from ..experiments.sweeps import RESULTS_SUBDIR, run_jobs
+from ..experiments.sweeps.execute import worker_outcome
 from ..experiments.sweeps.presets import OFFLINE_RL_PRESET, offline_rl_preset, task_label
 from .runner import OfflineRLConfig, run_offline_rl
 
@@ -120,19 +118,13 @@ def plan_offline_rl(
 
 
 def execute_offline_rl(config_dict: dict[str, Any], out_dir: str, jax_cache: str | None = None) -> dict[str, Any]:
-    """Run one offline-RL config into ``out_dir`` (a sweep worker); failures come back
-    with their traceback instead of raising."""
-    t0 = time.perf_counter()
-    try:
-        if jax_cache:
-            import jax
-
-            jax.config.update("jax_compilation_cache_dir", jax_cache)
+    """Run one offline-RL config into ``out_dir`` (a sweep worker; failures come back with
+    their traceback, :func:`prefekf.experiments.sweeps.execute.worker_outcome`)."""
+    def job() -> dict[str, Any]:
         res = run_offline_rl(OfflineRLConfig.from_dict(config_dict), out_dir, resume=is_run_dir(out_dir))
-        return {"ok": True, "seconds": time.perf_counter() - t0, "normalized_score": res.final["normalized_score"],
-                "host": socket.gethostname()}
-    except Exception:
-        return {"ok": False, "seconds": time.perf_counter() - t0, "error": traceback.format_exc(), "host": socket.gethostname()}
+        return {"normalized_score": res.final["normalized_score"]}
+
+    return worker_outcome(job, jax_cache)
 
 
 def run_offline_rl_sweep(reward_sweep: str | os.PathLike[str], out: str | os.PathLike[str], *,

@@ -55,23 +55,30 @@ class SweepResult:
     ray_address: str | None = None
 
 
-def _execute(config_dict: dict[str, Any], out_dir: str, jax_cache: str | None = None) -> dict[str, Any]:
-    """Run one config into ``out_dir`` (in a worker or in-process); never raises an
-    ``Exception``: failures come back with their traceback."""
+def worker_outcome(job: Callable[[], dict[str, Any]], jax_cache: str | None = None) -> dict[str, Any]:
+    """Run ``job`` (one sweep run, in a worker or in-process) and report how it went:
+    ``{"ok", "seconds", "host", **job()}``, or ``"error"`` with the traceback — never
+    raises an ``Exception``, so one failed run does not stop a sweep."""
     t0 = time.perf_counter()
     try:
         if jax_cache:
             import jax
 
             jax.config.update("jax_compilation_cache_dir", jax_cache)
-        from ..runner import run
-
-        result = run(RunConfig.from_dict(config_dict), out_dir, resume=is_run_dir(out_dir))
-        return {"ok": True, "seconds": time.perf_counter() - t0, "test_loglik": result.final["test_loglik"],
-                "host": socket.gethostname()}
+        return {"ok": True, **job(), "seconds": time.perf_counter() - t0, "host": socket.gethostname()}
     except Exception:
         return {"ok": False, "seconds": time.perf_counter() - t0, "error": traceback.format_exc(),
                 "host": socket.gethostname()}
+
+
+def _execute(config_dict: dict[str, Any], out_dir: str, jax_cache: str | None = None) -> dict[str, Any]:
+    """Run one reward-learning config into ``out_dir`` (:func:`worker_outcome`)."""
+    def job() -> dict[str, Any]:
+        from ..runner import run
+
+        return {"test_loglik": run(RunConfig.from_dict(config_dict), out_dir, resume=is_run_dir(out_dir)).final["test_loglik"]}
+
+    return worker_outcome(job, jax_cache)
 
 
 def _prepare_dataset(dataset: str, seed: int) -> str | None:
