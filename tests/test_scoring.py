@@ -9,7 +9,11 @@ import pytest
 import prefekf
 from prefekf.config import RunConfig
 
-BASE = dict(dataset="synthetic", segment_length=10, pool_size=600, test_size=200, num_samples=8, subspace_dim=20, budget=6)
+# float32 scoring: these tests compare two ways of drawing the same models; bfloat16 rounding
+# of parameters computed in a different order would hide that under 1e-5 noise (the bf16
+# kernel has its own tests, tests/test_kernels.py)
+BASE = dict(dataset="synthetic", segment_length=10, pool_size=600, test_size=200, num_samples=8, subspace_dim=20, budget=6,
+            precision="float32")
 
 
 def _run(**kw):
@@ -22,14 +26,16 @@ def test_one_refresh_group_equals_exact_scoring(acquisition):
     one = _run(acquisition=acquisition, scoring="amortised", refresh_groups=1)
     assert one.summary["timing"]["scoring"] == "amortised"
     assert [r["query_index"] for r in one.rows] == [r["query_index"] for r in exact.rows]
-    np.testing.assert_allclose(one.metric("test_loglik"), exact.metric("test_loglik"), rtol=0, atol=1e-6)
+    # the same draws through two computation orders: equal up to float32 rounding (the
+    # warm-up SGD at lr 3e-3 gives parameters of a few units, so rounding reaches ~3e-5)
+    np.testing.assert_allclose(one.metric("test_loglik"), exact.metric("test_loglik"), rtol=0, atol=1e-4)
     assert all(r["scoring_ess"] == pytest.approx(8.0) for r in one.rows)
 
 
 def test_rolling_refresh_starts_exact_then_costs_a_fraction_of_a_pass():
     exact = _run(scoring="exact")
     rolled = _run(scoring="amortised", refresh_groups=4)
-    assert rolled.rows[0]["test_loglik"] == pytest.approx(exact.rows[0]["test_loglik"], abs=1e-6)
+    assert rolled.rows[0]["test_loglik"] == pytest.approx(exact.rows[0]["test_loglik"], abs=1e-4)
     assert rolled.rows[1]["query_index"] == exact.rows[1]["query_index"]  # chosen from the same first pass
     assert rolled.summary["timing"]["scoring_passes"] == pytest.approx(1 + 6 / 4)
     assert exact.summary["timing"]["scoring_passes"] == pytest.approx(7)
