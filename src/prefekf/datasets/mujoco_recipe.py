@@ -125,9 +125,13 @@ def _num_params(nj: int) -> int:
 @contextlib.contextmanager
 def mujoco_warnings_to_log() -> Iterator[None]:
     """Route MuJoCo's warnings (e.g. HalfCheetah's deprecated 'settotalmass', or
-    simulation-instability warnings) to logging instead of stderr / MUJOCO_LOG.TXT."""
-    import mujoco
-
+    simulation-instability warnings) to logging instead of stderr / MUJOCO_LOG.TXT;
+    a no-op without MuJoCo (rollouts in another gymnasium environment)."""
+    try:
+        import mujoco
+    except ImportError:
+        yield
+        return
     prev = mujoco.get_mju_user_warning()
     mujoco.set_mju_user_warning(lambda msg: log.debug("mujoco: %s", msg))
     try:

@@ -32,10 +32,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import errno
 import fcntl
-import json
-import math
 import os
 import shutil
 import time
@@ -44,6 +41,9 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Sequence
 
 import numpy as np
+
+from .files import (TMP_MARK, RunDirError, json_safe, load_arrays, os_error, read_json, replace_into, save_arrays,
+                    save_npy, write_json)
 
 __all__ = [
     "RunDirError", "RunWriter", "RunFiles", "Checkpoints", "check_target", "RUN_FORMAT_VERSION", "MARKER", "run_status", "is_complete", "is_run_dir",
@@ -61,85 +61,6 @@ LEGACY_FILES = FINAL_FILES
 REWARD_KIND = "reward"
 OFFLINE_RL_KIND = "offline-rl"
 _OWN = (MARKER, LOCK, CHECKPOINT, *FINAL_FILES, "policy.npz")
-_TMP = ".tmp-"
-
-
-class RunDirError(ValueError):
-    """A run directory cannot be used as asked; the message names the path and the way out."""
-
-
-def json_safe(x: Any) -> Any:
-    """JSON-ready copy: NaN/inf → None, NumPy scalars/arrays → Python, tuples → lists."""
-    if isinstance(x, dict):
-        return {str(k): json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [json_safe(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-        return None if not math.isfinite(float(x)) else float(x)
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    if isinstance(x, np.ndarray):
-        return json_safe(x.tolist())
-    return x
-
-
-def os_error(path: Path, e: OSError) -> RunDirError:
-    what = {errno.ENOSPC: "no space left on the device", errno.EACCES: "permission denied", errno.EROFS: "read-only file system",
-            errno.ENOTDIR: "a parent is not a directory", errno.EEXIST: "it exists"}.get(e.errno, e.strerror or str(e))
-    return RunDirError(f"{path}: cannot write ({what})")
-
-
-def _replace_into(path: Path, write: Callable[[Path], None]) -> None:
-    tmp = path.with_name(f".{path.name}{_TMP}{os.getpid()}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except OSError as e:
-        tmp.unlink(missing_ok=True)
-        raise os_error(path, e) from None
-
-
-def write_json(path: str | os.PathLike, obj: Any) -> None:
-    """Atomically write ``obj`` as JSON (NaN → null)."""
-    text = json.dumps(json_safe(obj), indent=2, allow_nan=False) + "\n"
-    _replace_into(Path(path), lambda t: t.write_text(text))
-
-
-def read_json(path: str | os.PathLike, *, expect: type | None = dict) -> Any:
-    """Read a JSON file; RunDirError naming the file if missing, unreadable or not ``expect``."""
-    p = Path(path)
-    try:
-        obj = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise RunDirError(f"{p}: missing") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise RunDirError(f"{p}: unreadable ({e})") from None
-    if expect is not None and not isinstance(obj, expect):
-        raise RunDirError(f"{p}: expected a JSON {expect.__name__}, got {type(obj).__name__}")
-    return obj
-
-
-def save_arrays(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> None:
-    """Atomically write an ``.npz`` of named arrays."""
-    def write(t: Path) -> None:
-        with open(t, "wb") as f:
-            np.savez(f, **arrays)
-
-    _replace_into(Path(path), write)
-
-
-def load_arrays(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """Every array of an ``.npz``; RunDirError naming the file if it is missing or damaged."""
-    p = Path(path)
-    try:
-        with np.load(p, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
-    except FileNotFoundError:
-        raise RunDirError(f"{p}: missing") from None
-    except Exception as e:  # zipfile.BadZipFile, ValueError, OSError on a truncated file
-        raise RunDirError(f"{p}: damaged or truncated ({type(e).__name__}: {e})") from None
 
 
 def run_status(path: str | os.PathLike) -> str | None:
@@ -189,7 +110,7 @@ def clean_leftovers(path: str | os.PathLike) -> list[Path]:
     removed: list[Path] = []
     for d in (p, p / CHECKPOINT):
         if d.is_dir():
-            for left in d.glob(f".*{_TMP}*"):
+            for left in d.glob(f".*{TMP_MARK}*"):
                 left.unlink(missing_ok=True)
                 removed.append(left)
     if p.parent.is_dir():
@@ -292,7 +213,7 @@ class Checkpoints:
                 names.append(known[1])
                 continue
             name = f"leaf{i}.step{step}.npy"
-            _replace_into(d / name, lambda t, a=np.asarray(leaf): _save_npy(t, a))
+            replace_into(d / name, lambda t, a=np.asarray(leaf): save_npy(t, a))
             self._leaf_ids[i] = (id(leaf), name)
             names.append(name)
         write_json(d / "meta.json", {**meta, "leaves": names})
@@ -432,7 +353,7 @@ class RunWriter:
         for name, arrs in (arrays or {}).items():
             save_arrays(self.path / name, arrs)
         if figure is not None:
-            _replace_into(self.path / "metrics.png", figure)
+            replace_into(self.path / "metrics.png", figure)
         self._set_marker(status="complete", step=int(rows[-1]["step"]) if rows else 0, error=None)
         self.marker.pop("error", None)
         write_json(self.path / MARKER, self.marker)
@@ -448,13 +369,8 @@ class RunWriter:
                 for r in rows:
                     w.writerow({k: "" if r.get(k) is None else r.get(k) for k in cols})
 
-        _replace_into(self.path / "metrics.csv", write_csv)
+        replace_into(self.path / "metrics.csv", write_csv)
 
     def read_checkpoint(self) -> tuple[dict[str, Any], list[np.ndarray]] | None:
         """``(meta, leaves)`` of the last committed checkpoint, or None if there is none."""
         return self._checkpoints.read()
-
-
-def _save_npy(path: Path, a: np.ndarray) -> None:
-    with open(path, "wb") as f:
-        np.save(f, a)

@@ -11,15 +11,13 @@ Normalised score (D4RL's convention): ``100 (R − R_random) / (R_best − R_ran
 
 from __future__ import annotations
 
-import contextlib
-import logging
-from typing import Callable, Iterator, NamedTuple
+from typing import Callable, NamedTuple
 
 import numpy as np
 
-__all__ = ["EvalResult", "episode_seeds", "evaluate_policy", "normalized_score"]
+from ..datasets.mujoco_recipe import mujoco_warnings_to_log
 
-log = logging.getLogger(__name__)
+__all__ = ["EvalResult", "episode_seeds", "evaluate_policy", "normalized_score"]
 
 PolicyFn = Callable[[np.ndarray], np.ndarray]
 
@@ -35,22 +33,6 @@ def episode_seeds(seed: int, num_episodes: int) -> np.ndarray:
     """Reset seeds of the ``num_episodes`` episodes, int64 ``[E]`` in [0, 2³¹)."""
     state = np.random.SeedSequence(int(seed)).generate_state(int(num_episodes), dtype=np.uint32)
     return (state.astype(np.int64) & 0x7FFFFFFF).astype(np.int64)
-
-
-@contextlib.contextmanager
-def mujoco_warnings_to_log() -> Iterator[None]:
-    """Route MuJoCo's warnings to logging instead of stderr / MUJOCO_LOG.TXT."""
-    try:
-        import mujoco
-    except ImportError:  # a non-MuJoCo environment
-        yield
-        return
-    prev = mujoco.get_mju_user_warning()
-    mujoco.set_mju_user_warning(lambda msg: log.debug("mujoco: %s", msg))
-    try:
-        yield
-    finally:
-        mujoco.set_mju_user_warning(prev)
 
 
 def evaluate_policy(
