@@ -30,7 +30,6 @@ with ``require_rewards=False``; its ``rewards`` are then ``None``.
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import logging
@@ -43,6 +42,7 @@ import numpy as np
 
 from .base import DatasetError, TrajectoryDataset
 from .cache import os_reason
+from .checksums import checksum_record, dataset_sha256, verify_checksums
 
 __all__ = ["CHECKSUM_ATTR", "dataset_sha256", "load_d4rl_hdf5", "write_d4rl_hdf5", "split_episodes"]
 
@@ -74,29 +74,6 @@ def split_episodes(ends: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return starts, lengths
 
 
-def dataset_sha256(arr: np.ndarray) -> str:
-    """SHA-256 (hex) of one array: ``dtype.str``, shape, then its C-order bytes, little-endian.
-
-    The header makes a reshaped or re-typed array with the same bytes hash differently.
-    """
-    a = np.asarray(arr)
-    if a.dtype.kind in "OUSV":
-        raise TypeError(f"cannot checksum an array of dtype {a.dtype}")
-    a = np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<"))
-    h = hashlib.sha256(f"{a.dtype.str}|{a.shape}|".encode())
-    h.update(a.reshape(-1).view(np.uint8))  # also for 0-d and empty arrays
-    return h.hexdigest()
-
-
-def _checksums(arrays: Mapping[str, np.ndarray], metadata_json: str) -> dict[str, Any]:
-    """The ``prefekf_checksums`` record of a file holding ``arrays`` and this metadata."""
-    return {
-        "algorithm": "sha256",
-        "datasets": {k: dataset_sha256(arrays[k]) for k in sorted(arrays)},
-        "metadata": hashlib.sha256(metadata_json.encode()).hexdigest(),
-    }
-
-
 def _read_verified(f: Any, where: str) -> dict[str, np.ndarray]:
     """Every dataset of an open file, after checking it against ``prefekf_checksums``.
 
@@ -121,18 +98,8 @@ def _read_verified(f: Any, where: str) -> dict[str, np.ndarray]:
     if odd:
         state = "is not in the checksum record (added after writing)" if odd[0] in names else "is missing"
         raise DatasetError(f"{where}: field '{odd[0]}' {state} (attribute '{CHECKSUM_ATTR}')")
-    arrays = {}
-    for k in sorted(names):
-        arrays[k] = _read_field(f, where, k)
-        try:
-            ok = dataset_sha256(arrays[k]) == expected[k]
-        except TypeError:
-            ok = False
-        if not ok:
-            raise DatasetError(f"{where}: field '{k}' does not match its checksum (the data changed after writing)")
-    md_json = _jsonable(f.attrs.get(METADATA_ATTR, ""))
-    if not isinstance(md_json, str) or hashlib.sha256(md_json.encode()).hexdigest() != rec.get("metadata"):
-        raise DatasetError(f"{where}: attribute '{METADATA_ATTR}' does not match its checksum (changed after writing)")
+    arrays = {k: _read_field(f, where, k) for k in sorted(names)}
+    verify_checksums(where, arrays, rec, _jsonable(f.attrs.get(METADATA_ATTR, "")), METADATA_ATTR)
     return arrays
 
 
@@ -343,7 +310,7 @@ def _hdf5_image(data: Mapping[str, np.ndarray], md: Mapping[str, Any], md_json: 
             comp = compression if arr.dtype != bool else None
             f.create_dataset(k, data=arr, compression=comp)
         f.attrs[METADATA_ATTR] = md_json
-        f.attrs[CHECKSUM_ATTR] = json.dumps(_checksums(data, md_json), sort_keys=True)
+        f.attrs[CHECKSUM_ATTR] = json.dumps(checksum_record(data, md_json), sort_keys=True)
         for k, v in md.items():
             if k in (METADATA_ATTR, CHECKSUM_ATTR):
                 continue
