@@ -272,3 +272,26 @@ def test_tiny_preset_on_local_ray_then_report(tmp_path, monkeypatch):
         runtime = list(csv.DictReader(f))
     assert len(runtime) == 4 and all(float(r["total_s_mean"]) > 0 for r in runtime)
     assert {float(r["ratio_to_ekf"]) for r in runtime if r["method"] == "ekf"} == {1.0}
+
+
+def test_ray_starts_runs_in_plan_order_when_some_wait_for_a_dataset(tmp_path, monkeypatch):
+    # A run that waits for its dataset's preparation used to queue behind every run that
+    # did not, so a sweep stopped midway held whole tasks rather than whole seeds.
+    from prefekf.datasets import generate_builtin
+    from prefekf.experiments.sweeps import execute as ex
+
+    monkeypatch.setenv("PREFEKF_CACHE_DIR", str(tmp_path / "cache"))
+    second = generate_builtin("synthetic", seed=1, cache_dir=tmp_path / "cache")  # a file: no preparation
+    planned = sweeps.plan(sweeps.SweepSpec(tasks=("synthetic", str(second)), seeds=(0, 1), methods=("ekf",), base=TINY))
+    monkeypatch.setattr(ex, "_generated_builtin_names", lambda: {"synthetic"})  # synthetic runs now wait for it
+
+    def record_start(config_dict, out_dir, jax_cache):
+        Path(out_dir).mkdir(parents=True)
+        (Path(out_dir) / "started_ns").write_text(str(time.time_ns()))
+        return {"ok": True}
+
+    res = ex.run_jobs(planned, tmp_path / "res", {"name": "order", "grid": "", "spec": {}}, execute=record_start,
+                      backend="ray", num_cpus=1, show_progress=False)
+    assert res.counts["done"] == len(planned) == 8
+    started = [int((tmp_path / "res" / "runs" / p.run_id / "started_ns").read_text()) for p in planned]
+    assert started == sorted(started), [p.run_id for p in planned]

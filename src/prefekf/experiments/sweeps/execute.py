@@ -333,7 +333,13 @@ def _run_ray(todo: list[Any], out: Path, tr: _Tracker, execute: Execute, *, addr
             key = _dataset_of(p.config)
             if key[0] in generated and key not in prep_refs:
                 prep_refs[key] = prep.remote(*key)
-            dep = prep_refs.get(key)
+        # Ray queues a task when its arguments are ready: runs waiting on a dataset would
+        # queue behind every run without one, and a sweep stopped midway would hold whole
+        # tasks instead of whole seeds. With every dataset ready first the runs start in
+        # plan order (seed-major; see :func:`.plan.plan`).
+        _wait_all(ray, list(prep_refs.values()), tr)
+        for p in todo:
+            dep = prep_refs.get(_dataset_of(p.config))
             ref = run_remote.remote(dep, execute, p.config.to_dict(), str(out / RESULTS_SUBDIR / p.run_id), jax_cache)
             pending[ref] = p
         while pending:
@@ -366,6 +372,13 @@ def _execute_after(_dependency: Any, execute: Execute, config_dict: dict[str, An
                    jax_cache: str | None) -> dict[str, Any]:
     """``execute`` once ``_dependency`` (a dataset preparation, or None) is done."""
     return execute(config_dict, out_dir, jax_cache)
+
+
+def _wait_all(ray: Any, refs: list[Any], tr: _Tracker) -> None:
+    """Block until every ref is ready, refreshing the progress display meanwhile."""
+    while refs:
+        tr.refresh()
+        _, refs = ray.wait(refs, num_returns=len(refs), timeout=1.0)
 
 
 def _generated_builtin_names() -> set[str]:
