@@ -226,3 +226,22 @@ def test_rolling_refresh_replaces_one_group_and_weights_by_the_mixture():
     assert int(new.step) == 2
     with pytest.raises(ValueError, match="groups"):
         init_rolling(jax.random.key(0), mean0, cov0, 10, 3, probs_of_z)
+
+
+def test_rolling_refresh_keeps_entropies_of_its_probabilities_for_infogain():
+    d, m, r = 3, 12, 4
+    rng = np.random.default_rng(15)
+    a = jnp.asarray(rng.normal(size=(d, 7)), jnp.float32)
+    probs_of_z = lambda z: jax.nn.sigmoid(z @ a).T  # [Q=7, n]
+    mean, cov = jnp.zeros(d), jnp.asarray(_spd(rng, d))
+    cache = init_rolling(jax.random.key(0), mean, cov, m, r, probs_of_z, with_entropies=True)
+    assert init_rolling(jax.random.key(0), mean, cov, m, r, probs_of_z).entropies is None
+    step = jax.jit(rolling_step, static_argnums=4)
+    for t in range(6):  # more steps than groups: every group refreshed at least once
+        mean = mean + 0.1
+        cache, w = step(jax.random.key(t + 1), cache, mean, 0.9 * cov, probs_of_z)
+        p = np.asarray(cache.probs, np.float64)
+        h = -(p * np.log2(p) + (1 - p) * np.log2(1 - p))  # bits, by hand
+        np.testing.assert_allclose(np.asarray(cache.entropies), h, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(weighted_infogain_from_entropies(cache.probs, cache.entropies, w)),
+                                   np.asarray(weighted_infogain(cache.probs, w)), atol=1e-6)

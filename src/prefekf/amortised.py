@@ -246,6 +246,9 @@ class RollingCache(NamedTuple):
         probs: ``[Q, M]`` their per-model probabilities.
         means: ``[R, d]``, covs ``[R, d, d]``: the belief each group was drawn from.
         step:  int32 scalar, refreshes done (the next one replaces group step mod R).
+        entropies: ``[Q, M]`` binary entropies H(P_m) of ``probs``, kept for weighted
+            InfoGain (:func:`weighted_infogain_from_entropies`: each label then computes
+            the logs of the refreshed group only), or None.
     """
 
     z: Array
@@ -253,15 +256,20 @@ class RollingCache(NamedTuple):
     means: Array
     covs: Array
     step: Array
+    entropies: Array | None = None
 
 
-def init_rolling(key: Array, mean: Array, cov: Array, m: int, groups: int, probs_of_z: Callable[[Array], Array]) -> RollingCache:
-    """All R groups drawn from N(μ, Σ) (one full pass); ``m`` divisible by ``groups``."""
+def init_rolling(key: Array, mean: Array, cov: Array, m: int, groups: int, probs_of_z: Callable[[Array], Array],
+                 with_entropies: bool = False) -> RollingCache:
+    """All R groups drawn from N(μ, Σ) (one full pass); ``m`` divisible by ``groups``;
+    ``with_entropies`` keeps H(P_m) next to the probabilities."""
     if groups < 1 or m % groups:
         raise ValueError(f"groups={groups} must be >= 1 and divide num_samples={m}")
     d = draw(key, mean, cov, m)
     tile = lambda a: jnp.broadcast_to(a, (groups, *a.shape))
-    return RollingCache(d.z, probs_of_z(d.z), tile(mean), tile(cov), jnp.zeros((), jnp.int32))
+    probs = probs_of_z(d.z)
+    return RollingCache(d.z, probs, tile(mean), tile(cov), jnp.zeros((), jnp.int32),
+                        binary_entropy(probs) if with_entropies else None)
 
 
 def rolling_step(
@@ -276,8 +284,12 @@ def rolling_step(
     j = cache.step % r
     fresh = draw(key, mean, cov, g)
     z = jax.lax.dynamic_update_slice_in_dim(cache.z, fresh.z, j * g, 0)
-    probs = jax.lax.dynamic_update_slice_in_dim(cache.probs, probs_of_z(fresh.z).astype(cache.probs.dtype), j * g, 1)
+    group_probs = probs_of_z(fresh.z).astype(cache.probs.dtype)  # [Q, M/R]
+    probs = jax.lax.dynamic_update_slice_in_dim(cache.probs, group_probs, j * g, 1)
+    entropies = None
+    if cache.entropies is not None:
+        entropies = jax.lax.dynamic_update_slice_in_dim(cache.entropies, binary_entropy(group_probs), j * g, 1)
     means = jax.lax.dynamic_update_index_in_dim(cache.means, mean, j, 0)
     covs = jax.lax.dynamic_update_index_in_dim(cache.covs, cov, j, 0)
     log_w = gaussian_logpdf(z, mean, cov) - mixture_log_density(z, means, covs, jnp.full((r,), float(g)))
-    return RollingCache(z, probs, means, covs, cache.step + 1), jax.nn.softmax(log_w)
+    return RollingCache(z, probs, means, covs, cache.step + 1, entropies), jax.nn.softmax(log_w)

@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 
 from . import amortised
-from .acquisition import ACQUISITIONS, make_selector, select
+from .acquisition import ACQUISITIONS, binary_entropy, make_selector, select
 from .config import RunConfig
 from .models import RewardMLP
 from .posteriors import PosteriorMethod
@@ -112,29 +112,37 @@ def make_passes(config: RunConfig, task: Task, model: RewardMLP, method: Posteri
                       rebuild=lambda saved, b: (), amortised=False)
 
     groups = refresh_group_count(config, m)
+    # InfoGain keeps the per-model entropies: between refreshes only the weights change
+    with_entropies = acq.name == "infogain"
 
     def probs_of_z(belief):
         _, _, basis, shift = method.subspace_gaussian(belief)
         return lambda z: pass_fn(z @ basis.T + shift)
 
-    def weighted(k_score, probs, weights, asked):
-        pool_probs = probs[:n_pool] if scores_pool else jnp.zeros((n_pool, 1))
-        idx, sc = select_from(k_score, weighted_score(k_score, pool_probs, weights), asked)
+    def weighted(k_score, cache, weights, asked):
+        probs = cache.probs
+        if with_entropies:
+            pool_scores = amortised.weighted_infogain_from_entropies(probs[:n_pool], cache.entropies[:n_pool], weights)
+        else:
+            pool_probs = probs[:n_pool] if scores_pool else jnp.zeros((n_pool, 1))
+            pool_scores = weighted_score(k_score, pool_probs, weights)
+        idx, sc = select_from(k_score, pool_scores, asked)
         return idx, sc, amortised.weighted_mean(probs[offset:], weights)
 
     def start(k_sample, k_score, belief, asked):
         mean, cov, _, _ = method.subspace_gaussian(belief)
-        cache = amortised.init_rolling(k_sample, mean, cov, m, groups, probs_of_z(belief))
+        cache = amortised.init_rolling(k_sample, mean, cov, m, groups, probs_of_z(belief), with_entropies)
         weights = jnp.full((m,), 1.0 / m, cache.probs.dtype)
-        return (*weighted(k_score, cache.probs, weights, asked), cache, amortised.effective_sample_size(weights))
+        return (*weighted(k_score, cache, weights, asked), cache, amortised.effective_sample_size(weights))
 
     def step(k_sample, k_score, belief, asked, cache):
         mean, cov, _, _ = method.subspace_gaussian(belief)
         cache, weights = amortised.rolling_step(k_sample, cache, mean, cov, probs_of_z(belief))
-        return (*weighted(k_score, cache.probs, weights, asked), cache, amortised.effective_sample_size(weights))
+        return (*weighted(k_score, cache, weights, asked), cache, amortised.effective_sample_size(weights))
 
     def rebuild(saved, belief):
         z, means, covs, count = saved
-        return amortised.RollingCache(z, probs_of_z(belief)(z), means, covs, count)
+        probs = probs_of_z(belief)(z)
+        return amortised.RollingCache(z, probs, means, covs, count, binary_entropy(probs) if with_entropies else None)
 
     return Passes(exact=exact, evaluate=evaluate, start=start, step=step, rebuild=rebuild, amortised=True)
