@@ -40,7 +40,9 @@ EGGPLANT = f"{SOAR}/scene_02_eggplant_wooden_bowl/put_the_purple_eggplant_in_the
 VARIANTS = {"exact/float32": dict(scoring="exact", precision="float32"),
             "amortised/float32": dict(scoring="amortised", precision="float32"),
             "amortised/auto": dict(scoring="amortised", precision="auto"),
-            "exact/auto": dict(scoring="exact", precision="auto")}
+            "exact/auto": dict(scoring="exact", precision="auto"),
+            # a tenth of the draws refreshed per label instead of a quarter
+            "amortised-r10/auto": dict(scoring="amortised", precision="auto", refresh_groups=10)}
 
 
 def _child_run(args: dict) -> dict:
@@ -175,10 +177,10 @@ def part_paired(quick: bool, seeds: list[int], variants: list[str]) -> dict:
     return out
 
 
-def part_quality(quick: bool, seeds: list[int]) -> dict:
+def part_quality(quick: bool, seeds: list[int], variants: list[str]) -> dict:
     base = dict(budget=10, pool_size=5000, test_size=500) if quick else {}
     return {v: [_spawn("quality", {"config": {**base, **VARIANTS[v], "seed": s}}) for s in seeds]
-            for v in ("amortised/float32", "amortised/auto")}
+            for v in variants if VARIANTS[v]["scoring"] == "amortised"}
 
 
 def part_ratios(quick: bool, scoring: dict) -> dict:
@@ -266,7 +268,7 @@ def main() -> None:
         elif part == "paired":
             results["paired"] = part_paired(a.quick, seeds, variants)
         elif part == "quality":
-            results["quality"] = part_quality(a.quick, seeds[:2])
+            results["quality"] = part_quality(a.quick, seeds[:2], variants)
         elif part == "ratios":
             results["ratios"] = part_ratios(a.quick, VARIANTS[a.ratio_scoring])
         elif part == "soar":

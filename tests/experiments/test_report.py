@@ -16,9 +16,10 @@ from prefekf.experiments.report import make_report
 from prefekf.experiments.rundir import RunDirError, RunWriter
 
 
-def fake_run(path, *, method="ekf", acquisition="infogain", seed=0, curve=(-0.69, -0.5, -0.4), total_s=10.0, **settings):
+def fake_run(path, *, method="ekf", acquisition="infogain", seed=0, curve=(-0.69, -0.5, -0.4), total_s=10.0, dataset="synthetic",
+             **settings):
     """A complete run directory with the given test log-likelihood curve."""
-    cfg = prefekf.RunConfig(dataset="synthetic", method=method, acquisition=acquisition, seed=seed, budget=len(curve) - 1,
+    cfg = prefekf.RunConfig(dataset=dataset, method=method, acquisition=acquisition, seed=seed, budget=len(curve) - 1,
                             **settings)
     rows = [{"step": t, "num_labels": 8 + t, "test_loglik": v, "test_acc": 0.5, "ece": 0.1, "brier": 0.25, "update_s": 0.01,
              "acquire_s": 0.1, "eval_s": 0.01} for t, v in enumerate(curve)]
@@ -58,6 +59,33 @@ def test_final_metrics_tests_and_runtime_match_hand_computed_values(tmp_path):
     text = (tmp_path / "report.md").read_text()
     assert "indicative (small n)" in text and "share the warm-up" in text
     assert "scaling_m.png" in text and not (tmp_path / "figures" / "scaling_m.png").exists()
+
+
+def test_per_task_tables_and_ekf_against_the_best_baseline_per_task(tmp_path):
+    # final values per (task, method, acquisition), two seeds each; step 0 = warm-up
+    finals = {("synthetic", "ekf"): (-0.30, -0.34), ("synthetic", "dropout"): (-0.40, -0.38), ("synthetic", "ensemble"): (-0.50, -0.60),
+              ("halfcheetah-mixed", "ekf"): (-0.50, -0.52), ("halfcheetah-mixed", "dropout"): (-0.45, -0.41),
+              ("halfcheetah-mixed", "ensemble"): (-0.48, -0.46)}
+    for (task, method), vals in finals.items():
+        for seed, v in enumerate(vals):
+            for acq, shift in (("infogain", 0.0), ("random", -0.05)):
+                fake_run(tmp_path / f"{task}-{method}-{acq}-{seed}", dataset=task, method=method, acquisition=acq, seed=seed,
+                         curve=(-0.6 - 0.01 * seed, -0.55, v + shift))
+    make_report(tmp_path, n_resamples=500)
+    rows = {(x["task"], x["method"], x["acquisition"]): x for x in read_csv(tmp_path / "tables" / "per_task_final.csv")}
+    assert len(rows) == 12
+    for (task, method), vals in finals.items():
+        got = rows[(task, method, "infogain")]
+        assert float(got["final_test_loglik_mean"]) == pytest.approx(np.mean(vals), abs=1e-6)
+        assert float(rows[(task, method, "random")]["final_test_loglik_mean"]) == pytest.approx(np.mean(vals) - 0.05, abs=1e-6)
+        assert float(got["warmup_test_loglik_mean"]) == pytest.approx(-0.605, abs=1e-6) and got["runs"] == "2"
+    best = {x["task"]: x for x in read_csv(tmp_path / "tables" / "ekf_vs_best_baseline.csv")}
+    assert best["synthetic"]["best_baseline"] == "dropout" and float(best["synthetic"]["margin"]) == pytest.approx(-0.32 + 0.39, abs=1e-6)
+    assert best["halfcheetah-mixed"]["best_baseline"] == "dropout"
+    assert float(best["halfcheetah-mixed"]["margin"]) == pytest.approx(-0.51 + 0.43, abs=1e-6)
+    text = (tmp_path / "report.md").read_text()
+    assert "| synthetic | -0.320 / -0.370 | -0.550 / -0.600 | -0.390 / -0.440 |" in text  # EKF, DeepEnsemble, Dropout columns
+    assert "| halfcheetah-mixed | infogain | -0.510 | Dropout | -0.430 | -0.080 |" in text
 
 
 def test_n_counts_finite_values_only(tmp_path):

@@ -11,6 +11,7 @@ Tests are one-sided bootstrap tests (:func:`prefekf.stats.one_sided_bootstrap_te
 
 from __future__ import annotations
 
+import math
 from collections import defaultdict
 from typing import Any, Callable, Iterable, Sequence
 
@@ -21,7 +22,7 @@ from .records import (METHOD_NAMES, GroupKey, RunRecord, comparable, factor_labe
                       stack_curves)
 
 __all__ = ["Estimator", "final_metrics", "curves", "tests", "runtime", "reliability", "series", "by_series", "auc_per_run",
-           "warmup_table", "SMALL_N"]
+           "warmup_table", "per_task_final", "ekf_vs_best_baseline", "SMALL_N"]
 
 #: Below this many runs per group, statistics are marked as indicative only.
 SMALL_N = 5
@@ -82,6 +83,42 @@ def warmup_table(groups: dict[GroupKey, list[RunRecord]], est: Estimator) -> lis
         rows.append({"method": m, "name": METHOD_NAMES.get(m, m), "n": int(c.n), "mean": float(c.mean), "ci_low": float(c.low),
                      "ci_high": float(c.high)})
     return rows
+
+
+def per_task_final(groups: dict[GroupKey, list[RunRecord]], est: Estimator) -> list[dict[str, Any]]:
+    """Per task and group: n, the step-0 (warm-up) and final test log-likelihood (mean and
+    95 % CI over seeds) and the normalised AUC."""
+    rows = []
+    for key, rs in groups.items():
+        for task in sorted({r.task for r in rs}):
+            sub = [r for r in rs if r.task == task]
+            rec = {"task": task, **_group_fields(key), "runs": len(sub)}
+            for name, vals in (("warmup_test_loglik", [r.curve()[0] for r in sub]), ("final_test_loglik", [r.final() for r in sub]),
+                               ("auc", auc_per_run(sub))):
+                c = est.ci(np.asarray(vals))
+                rec.update({f"{name}_mean": float(c.mean), f"{name}_ci_low": float(c.low), f"{name}_ci_high": float(c.high),
+                            f"{name}_n": int(c.n)})
+            rows.append(rec)
+    return rows
+
+
+def ekf_vs_best_baseline(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per task and active acquisition (from :func:`per_task_final` rows without extra
+    settings): active PreferenceEKF's mean final test log-likelihood against the best
+    baseline's with the same acquisition; ``margin`` > 0 when the EKF is ahead."""
+    out = []
+    active = [x for x in rows if x["acquisition"] != "random" and not x["settings"]]
+    for task, acq in sorted({(x["task"], x["acquisition"]) for x in active}):
+        here = [x for x in active if x["task"] == task and x["acquisition"] == acq]
+        ekf = [x for x in here if x["method"] == "ekf"]
+        base = [x for x in here if x["method"] != "ekf" and math.isfinite(x["final_test_loglik_mean"])]
+        if not ekf or not base:
+            continue
+        best = max(base, key=lambda x: x["final_test_loglik_mean"])
+        out.append({"task": task, "acquisition": acq, "ekf_final": ekf[0]["final_test_loglik_mean"], "ekf_n": ekf[0]["runs"],
+                    "best_baseline": best["method"], "best_final": best["final_test_loglik_mean"], "best_n": best["runs"],
+                    "margin": ekf[0]["final_test_loglik_mean"] - best["final_test_loglik_mean"]})
+    return out
 
 
 def curves(groups: dict[GroupKey, list[RunRecord]], metric: str, est: Estimator, *, by_task: bool = False) -> list[dict[str, Any]]:

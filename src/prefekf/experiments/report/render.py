@@ -27,6 +27,7 @@ from ..rundir import OFFLINE_RL_KIND, RunDirError, iter_run_dirs, os_error, read
 from . import aggregate as agg
 from .figures import Style, legend, plot_curves, plot_reliability, plot_runtime, plot_series
 from .offline_rl_section import offline_rl_header, offline_rl_section
+from .per_task_section import per_task
 from .records import METHOD_NAMES, GroupKey, RunRecord, factor_label, fmt_value, group_label, group_runs, load_results, method_rank
 
 __all__ = ["make_report", "SECTIONS"]
@@ -217,32 +218,6 @@ def loglik_curves(r: Report) -> str:
     return "\n".join(["## Test log-likelihood", "", "Active querying solid (disagreement dash-dot, entropy dotted), random querying "
                       "dashed; bands are 95 % bootstrap CIs.", "", "![test log-likelihood](figures/loglik_curves.png)", "",
                       f"Data: {_link('loglik_curves.csv')}."])
-
-
-def per_task(r: Report) -> str:
-    import matplotlib.pyplot as plt
-
-    tasks = sorted({x.task for x in r.runs})
-    ncol = min(3, len(tasks))
-    nrow = math.ceil(len(tasks) / ncol)
-    rows = agg.curves(r.groups, "test_loglik", r.est, by_task=True)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(5 * ncol, 3.6 * nrow), squeeze=False)
-    for ax, task in zip(axes.ravel(), tasks):
-        plot_curves(ax, rows, r.style, task=task)
-        ax.set_title(task, fontsize=9)
-        ax.set_xlabel("labels")
-        ax.set_ylabel("test log-lik")
-        ax.grid(alpha=0.3)
-    for ax in axes.ravel()[len(tasks):]:
-        ax.axis("off")
-    h, lab = axes.ravel()[0].get_legend_handles_labels()
-    fig.legend(h, lab, loc="lower center", fontsize=7, ncol=min(4, max(1, len(h))), bbox_to_anchor=(0.5, 0.0))
-    fig.tight_layout(rect=(0, 0.06 + 0.03 * math.ceil(len(h) / 4), 1, 1))
-    fig.savefig(r.fig / "loglik_per_task.png", dpi=110)
-    plt.close(fig)
-    write_csv(r.fig / "loglik_per_task.csv", rows)
-    return "\n".join(["## Per task", "", "Each task's runs pooled over seeds (mean, 95 % bootstrap CI).", "",
-                      "![per-task test log-likelihood](figures/loglik_per_task.png)", "", f"Data: {_link('loglik_per_task.csv')}."])
 
 
 def stats_table(r: Report) -> str:
