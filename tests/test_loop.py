@@ -54,7 +54,12 @@ def test_step_functions_compile_once_and_drive_one_answer_at_a_time(synth):
     steps = make_steps(cfg, task, model, method)
     key = jax.random.key(0)
     compiled, _, compile_s = compile_steps(steps, key, task.warmup_pairs(), task.pool_pair(0), task.pool.size)
-    assert set(compile_s) == {"init", "update", "evaluate", "acquire"}
+    # amortised scoring (the default) takes every predictive from the weighted draws, so
+    # the test-only pass is not compiled ahead; exact scoring needs it for the last step
+    assert set(compile_s) == {"init", "update", "acquire"}
+    exact_steps = make_steps(cfg.replace(scoring="exact"), task, model, method)
+    assert set(compile_steps(exact_steps, key, task.warmup_pairs(), task.pool_pair(0), task.pool.size)[2]) == {
+        "init", "update", "evaluate", "acquire"}
     belief = compiled.init(key, task.warmup_pairs())
     asked = np.zeros(task.pool.size, bool)
     for answer in (1.0, 0.5, 0.0):  # a person's answers, an "equal" among them

@@ -129,13 +129,16 @@ def compile_steps(steps: Steps, key: Any, warmup: Any, pair: Any, num_pool: int,
     belief = jax.eval_shape(steps.init, key, warmup)
     asked = jax.ShapeDtypeStruct((num_pool,), jnp.bool_)
     update_c = aot("update", steps.update, key, belief, pair)
-    eval_c = aot("evaluate", steps.evaluate, key, belief)
     start_c = aot("acquire", steps.scoring_start, key, key, belief, asked)
     cache = jax.eval_shape(steps.scoring_start, key, key, belief, asked)[3]
     if jax.tree.leaves(cache):  # amortised: the pass keeps a cache between labels
         step_c = aot("acquire", steps.scoring_step, key, key, belief, asked, cache, donate=(4,) if donate else ())
-    else:  # exact: every pass starts afresh
+        # every predictive, the last included, comes from the weighted draws: the
+        # test-only pass is compiled on first use, if a driver ever asks for it
+        eval_c = jax.jit(steps.evaluate)
+    else:  # exact: every pass starts afresh; the last step evaluates the test pairs only
         step_c = lambda k_sample, k_score, belief, asked, cache: start_c(k_sample, k_score, belief, asked)  # noqa: E731
+        eval_c = aot("evaluate", steps.evaluate, key, belief)
     # the stateless exact pass, for drivers that want it (compiled on first use)
     return CompiledSteps(init_c, update_c, jax.jit(steps.acquire_evaluate), eval_c, start_c, step_c), belief, compile_s
 
