@@ -54,7 +54,7 @@ def test_refresh_groups_are_the_largest_divisor_of_m_not_above_the_setting(m, wa
 
 
 def test_a_prime_number_of_samples_scores_with_fresh_draws_every_label():
-    exact, prime = _run(scoring="exact", num_samples=7), _run(num_samples=7)  # default amortised: 1 group of 7
+    exact, prime = _run(scoring="exact", num_samples=11), _run(num_samples=11)  # default amortised (10 groups): 1 group of 11
     assert [r["query_index"] for r in prime.rows] == [r["query_index"] for r in exact.rows]
     assert prime.summary["timing"]["scoring_passes"] == pytest.approx(7)
 
@@ -70,5 +70,5 @@ def test_the_methods_default_m_sets_the_groups_when_no_m_is_given():
     res = prefekf.run(RunConfig(**{**{k: v for k, v in BASE.items() if k != "num_samples"}, "budget": 1}))
     from prefekf.experiments.runner import config_record
 
-    assert config_record(res.config, res.task, res.method)["resolved"]["refresh_groups"] == 4
-    assert res.summary["timing"]["scoring_passes"] == pytest.approx(1 + 1 / 4)
+    assert config_record(res.config, res.task, res.method)["resolved"]["refresh_groups"] == 10
+    assert res.summary["timing"]["scoring_passes"] == pytest.approx(1 + 1 / 10)

@@ -154,7 +154,7 @@ class AcquisitionConfig:
     scoring: str = setting("amortised", choices=("exact", "amortised"),
                            help="Pool scoring: exact (fresh posterior draws every label) or amortised (draws kept, "
                                 "one group redrawn per label, importance-weighted; PreferenceEKF only).")
-    refresh_groups: int = setting(4, ge=1, help="Amortised scoring: draws are refreshed in this many groups (one per label).")
+    refresh_groups: int = setting(10, ge=1, help="Amortised scoring: draws are refreshed in this many groups (one per label).")
 
     def __post_init__(self) -> None:
         check(self, "acquisition")

@@ -63,8 +63,8 @@ class Passes(NamedTuple):
 def refresh_group_count(config: RunConfig, num_samples: int) -> int:
     """The number of refresh groups amortised scoring uses: the largest divisor of the
     method's M not above ``acquisition.refresh_groups`` (groups must be equal for one
-    compiled shape; M = 100 with the default 4 gives 4 groups of 25, M = 6 gives 3 of 2, a
-    prime M gives 1, i.e. exact scoring's fresh draws every label)."""
+    compiled shape; M = 100 with the default 10 gives 10 groups of 10, M = 6 gives 3 of 2, a
+    prime M above the setting gives 1, i.e. exact scoring's fresh draws every label)."""
     m, wanted = num_samples, config.acquisition.refresh_groups
     return max(g for g in range(1, min(wanted, m) + 1) if m % g == 0)
 
