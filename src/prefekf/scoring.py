@@ -99,11 +99,14 @@ def make_passes(config: RunConfig, task: Task, model: RewardMLP, method: Posteri
         # fold_in: the arg-max rule's key stream is unchanged by the selection key
         return choose(jax.random.fold_in(k_score, 1), pool_scores, asked)
 
+    # Scores are row-wise: score all P + T rows and slice the [P + T] result, never the
+    # [P + T, M] matrix (a row slice of it is a copy XLA does not fuse away: 4× the time
+    # of the matrix-vector products on the default task).
     def exact(k_sample, k_score, belief, asked):
         probs = pass_fn(method.sample(k_sample, belief, m))  # [P + T, M], or [T, M] for random querying
-        pool_probs = probs[:n_pool] if scores_pool else jnp.zeros((n_pool, 1))
-        idx, sc = select_from(k_score, score(k_score, pool_probs), asked)
-        return idx, sc, jnp.mean(probs[offset:], axis=-1)
+        pool_scores = score(k_score, probs)[:n_pool] if scores_pool else score(k_score, jnp.zeros((n_pool, 1)))
+        idx, sc = select_from(k_score, pool_scores, asked)
+        return idx, sc, jnp.mean(probs, axis=-1)[offset:]
 
     if resolved_scoring(config, method) == "exact":
         full = jnp.asarray(float(m))
@@ -122,12 +125,13 @@ def make_passes(config: RunConfig, task: Task, model: RewardMLP, method: Posteri
     def weighted(k_score, cache, weights, asked):
         probs = cache.probs
         if with_entropies:
-            pool_scores = amortised.weighted_infogain_from_entropies(probs[:n_pool], cache.entropies[:n_pool], weights)
+            pool_scores = amortised.weighted_infogain_from_entropies(probs, cache.entropies, weights)[:n_pool]
+        elif scores_pool:
+            pool_scores = weighted_score(k_score, probs, weights)[:n_pool]
         else:
-            pool_probs = probs[:n_pool] if scores_pool else jnp.zeros((n_pool, 1))
-            pool_scores = weighted_score(k_score, pool_probs, weights)
+            pool_scores = weighted_score(k_score, jnp.zeros((n_pool, 1)), weights)
         idx, sc = select_from(k_score, pool_scores, asked)
-        return idx, sc, amortised.weighted_mean(probs[offset:], weights)
+        return idx, sc, amortised.weighted_mean(probs, weights)[offset:]
 
     def start(k_sample, k_score, belief, asked):
         mean, cov, _, _ = method.subspace_gaussian(belief)
