@@ -145,8 +145,18 @@ def make_passes(config: RunConfig, task: Task, model: RewardMLP, method: Posteri
         return (*weighted(k_score, cache, weights, asked), cache, amortised.effective_sample_size(weights))
 
     def rebuild(saved, belief):
+        """The cache from its draws, bit-identical to the one the steps built: the first
+        pass scored all M draws at once, each later refresh one group of M/R, and a pass
+        over M/R models can round differently from the same models inside a pass over M
+        (other matrix shapes), so groups refreshed since are rescored on their own."""
         z, means, covs, count = saved
-        probs = probs_of_z(belief)(z)
+        fn, g = probs_of_z(belief), m // groups
+
+        def rescore_group(j, probs):
+            group = fn(jax.lax.dynamic_slice_in_dim(z, j * g, g, 0)).astype(probs.dtype)
+            return jax.lax.cond(j < count, lambda p: jax.lax.dynamic_update_slice_in_dim(p, group, j * g, 1), lambda p: p, probs)
+
+        probs = jax.lax.fori_loop(0, groups, rescore_group, fn(z))
         return amortised.RollingCache(z, probs, means, covs, count, binary_entropy(probs) if with_entropies else None)
 
     return Passes(exact=exact, evaluate=evaluate, start=start, step=step, rebuild=rebuild, amortised=True)
