@@ -41,8 +41,9 @@ VARIANTS = {"exact/float32": dict(scoring="exact", precision="float32"),
             "amortised/float32": dict(scoring="amortised", precision="float32"),
             "amortised/auto": dict(scoring="amortised", precision="auto"),
             "exact/auto": dict(scoring="exact", precision="auto"),
-            # a tenth of the draws refreshed per label instead of a quarter
-            "amortised-r10/auto": dict(scoring="amortised", precision="auto", refresh_groups=10)}
+            # the default before 2026-12-15 18:00: a quarter of the draws refreshed per label
+            # (results files of 17:46 and 17:53 name the new default "amortised-r10/auto")
+            "amortised-r4/auto": dict(scoring="amortised", precision="auto", refresh_groups=4)}
 
 
 def _child_run(args: dict) -> dict:

@@ -60,8 +60,10 @@ def run_config(dataset: str, dataset_seed: int, acq: str, seed: int, variant: di
 
     flat = {f"task.{k}": v for k, v in variant.items() if k in _TASK_KEYS}
     flat.update({f"method.options.{k}": v for k, v in variant.items() if k not in _TASK_KEYS})
+    # refresh_groups 4: the amortised-scoring default when stages A and B ran, kept so every
+    # stage compares like with like (the default became 10 later; BENCHMARKS.md, issue 11)
     return prefekf.RunConfig(dataset=dataset, dataset_seed=dataset_seed, method="ekf", acquisition=acq, budget=60,
-                             pool_size=20_000, test_size=1_000, warmup=8, test_split="pairs", seed=seed, **flat)
+                             pool_size=20_000, test_size=1_000, warmup=8, test_split="pairs", seed=seed, refresh_groups=4, **flat)
 
 
 def one_run(dataset: str, dataset_seed: int, acq: str, seed: int, variant: dict[str, Any]) -> dict[str, Any]:

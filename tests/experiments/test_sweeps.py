@@ -290,8 +290,15 @@ def test_ray_starts_runs_in_plan_order_when_some_wait_for_a_dataset(tmp_path, mo
         (Path(out_dir) / "started_ns").write_text(str(time.time_ns()))
         return {"ok": True}
 
+    seen = []  # sweep.json as each result arrives: written after every run
+
+    def on_result(p, res):
+        sweep = json.loads((tmp_path / "res" / "sweep.json").read_text())
+        seen.append((sweep["counts"]["done"], sweep["status"], dict((r["run_id"], r["status"]) for r in sweep["runs"])[p.run_id]))
+
     res = ex.run_jobs(planned, tmp_path / "res", {"name": "order", "grid": "", "spec": {}}, execute=record_start,
-                      backend="ray", num_cpus=1, show_progress=False)
+                      backend="ray", num_cpus=1, show_progress=False, on_result=on_result)
     assert res.counts["done"] == len(planned) == 8
+    assert seen == [(k, "interrupted or running", "done") for k in range(1, 9)]
     started = [int((tmp_path / "res" / "runs" / p.run_id / "started_ns").read_text()) for p in planned]
     assert started == sorted(started), [p.run_id for p in planned]

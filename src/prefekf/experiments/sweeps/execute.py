@@ -150,6 +150,9 @@ class _Tracker:
                                   "error": res.get("error", "unknown error"), "host": res.get("host"),
                                   "seconds": res.get("seconds")})
             write_json(self.out / "failures.json", self.failures)
+        # after every run, so a long sweep's progress can be followed (and the counts
+        # survive a killed driver)
+        self.write_sweep_json(finished=False)
         if self.on_result is not None:
             self.on_result(p, res)
         self.refresh()
