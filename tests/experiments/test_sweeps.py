@@ -155,6 +155,7 @@ def test_failed_run_is_recorded_not_fatal(tmp_path):
     assert len(failures) == 1 and "Traceback" in failures[0]["error"] and "segment_length" in failures[0]["error"]
     sweep = json.loads((tmp_path / "res" / "sweep.json").read_text())
     assert sweep["counts"]["failed"] == 1 and sweep["runs"][0]["status"] == "failed" and sweep["status"] == "finished"
+    assert sweep["spec"]["tasks"] == ["synthetic"] and sweep["spec"]["base"]["segment_length"] == 5000  # the grid, recorded
     assert not any(is_complete(p) for p in (tmp_path / "res" / "runs").rglob("*"))
     assert {run_status(p) for p in (tmp_path / "res" / "runs").glob("*/*")} == {"failed"}  # marked, kept
 

@@ -91,6 +91,7 @@ class SweepSpec:
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["grid"] = {k: [list(x) if isinstance(x, tuple) else x for x in v] for k, v in self.grid.items()}
+        return d
 
 
 def load_spec_file(path: str | os.PathLike) -> dict[str, Any]:
