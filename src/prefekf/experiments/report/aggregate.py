@@ -86,20 +86,10 @@ def warmup_table(groups: dict[GroupKey, list[RunRecord]], est: Estimator) -> lis
 
 
 def per_task_final(groups: dict[GroupKey, list[RunRecord]], est: Estimator) -> list[dict[str, Any]]:
-    """Per task and group: n, the step-0 (warm-up) and final test log-likelihood (mean and
-    95 % CI over seeds) and the normalised AUC."""
-    rows = []
-    for key, rs in groups.items():
-        for task in sorted({r.task for r in rs}):
-            sub = [r for r in rs if r.task == task]
-            rec = {"task": task, **_group_fields(key), "runs": len(sub)}
-            for name, vals in (("warmup_test_loglik", [r.curve()[0] for r in sub]), ("final_test_loglik", [r.final() for r in sub]),
-                               ("auc", auc_per_run(sub))):
-                c = est.ci(np.asarray(vals))
-                rec.update({f"{name}_mean": float(c.mean), f"{name}_ci_low": float(c.low), f"{name}_ci_high": float(c.high),
-                            f"{name}_n": int(c.n)})
-            rows.append(rec)
-    return rows
+    """:func:`final_metrics` per task and group (step-0 and final values, AUC, … over the
+    task's seeds), each row with its ``task``."""
+    return [{"task": task, **final_metrics({key: [r for r in rs if r.task == task]}, est)[0]}
+            for key, rs in groups.items() for task in sorted({r.task for r in rs})]
 
 
 def ekf_vs_best_baseline(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
