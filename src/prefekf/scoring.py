@@ -153,8 +153,11 @@ def make_passes(config: RunConfig, task: Task, model: RewardMLP, method: Posteri
         fn, g = probs_of_z(belief), m // groups
 
         def rescore_group(j, probs):
-            group = fn(jax.lax.dynamic_slice_in_dim(z, j * g, g, 0)).astype(probs.dtype)
-            return jax.lax.cond(j < count, lambda p: jax.lax.dynamic_update_slice_in_dim(p, group, j * g, 1), lambda p: p, probs)
+            def rescored(p):  # only groups refreshed since the first pass pay for a pass
+                group = fn(jax.lax.dynamic_slice_in_dim(z, j * g, g, 0)).astype(p.dtype)
+                return jax.lax.dynamic_update_slice_in_dim(p, group, j * g, 1)
+
+            return jax.lax.cond(j < count, rescored, lambda p: p, probs)
 
         probs = jax.lax.fori_loop(0, groups, rescore_group, fn(z))
         return amortised.RollingCache(z, probs, means, covs, count, binary_entropy(probs) if with_entropies else None)
