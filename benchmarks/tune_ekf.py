@@ -15,13 +15,15 @@ beside it):
        and the old defaults (lr 1e-4, obs_var 0.14 = the scalar V 0.07 used before the fix)
     B  centred vs uncentred SVD of the iterates (``subspace_center``)
     C  input normalisation: z-score vs z-score clipped at ±5σ (``--normalize clip``)
+    D  re-fitting the subspace on all labels every 20 labels (``refit_every=20``,
+       ``refit_steps=2000``) vs never, from the best setting of A–C (lr 3e-3)
 
 Every variant is written out in full (it does not depend on the library's defaults, which
 this search changed). Usage (resumable: finished runs are skipped; the results file is
 rewritten after every run; one run takes ~2–6 min on a 2-core CPU):
 
     python benchmarks/tune_ekf.py --report                     # the BENCHMARKS.md table, from the JSON
-    nice -n 10 python benchmarks/tune_ekf.py --run A B C       # run (or resume) stages
+    nice -n 10 python benchmarks/tune_ekf.py --run A B C D     # run (or resume) stages
 """
 
 from __future__ import annotations
@@ -143,6 +145,10 @@ def search(store: Store, stages: list[str]) -> None:
     if "C" in stages:
         store.ensure(f"{best}+clip", {**cur, "normalize": "clip", "normalize_clip": 5.0})
         pick(store, "C_normalize", [best, f"{best}+clip"])
+    if "D" in stages:  # C changed nothing measurable; D starts from the shipped defaults (lr 3e-3)
+        base = "lr0.003"
+        store.ensure(f"{base}+refit20", {**store.data["variants"].get(base, STAGE_A[base]), "refit_every": 20, "refit_steps": 2000})
+        pick(store, "D_refit", [base, f"{base}+refit20"])
 
 
 def report(store: Store) -> str:
@@ -178,7 +184,7 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--results", type=Path, default=RESULTS, help="results JSON (read, and written by --run)")
     ap.add_argument("--report", action="store_true", help="print the table from the results and exit")
-    ap.add_argument("--run", nargs="*", choices=("A", "B", "C"), help="run (or resume) these search stages")
+    ap.add_argument("--run", nargs="*", choices=("A", "B", "C", "D"), help="run (or resume) these search stages")
     args = ap.parse_args(argv)
     store = Store(args.results)
     if args.run:

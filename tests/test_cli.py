@@ -246,6 +246,21 @@ def test_ekf_fidelity_options_reach_the_run_and_config_json(tmp_path):
     assert default.obs_var == 0.07 and default.sgd.learning_rate == 3e-3 and not default.subspace_center
 
 
+def test_ekf_refit_option_runs_end_to_end_and_reloads(tmp_path):
+    """-o refit_every / refit_steps reach the EKF: recorded in config.json, the run scores
+    exactly (the belief changes basis at a re-fit), the label buffer is saved with the
+    posterior and the run reloads."""
+    out = tmp_path / "run"
+    res = cli(["run", *S, "--budget", "4", "-o", "refit_every=2", "-o", "refit_steps=60", "--out", out])
+    assert res.exit_code == 0, res.output
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["method"]["options"] == {"refit_every": 2, "refit_steps": 60, "subspace_dim": 20}
+    assert cfg["resolved"]["method"]["refit_every"] == 2 and cfg["resolved"]["scoring"] == "exact"
+    run = prefekf.load_run(out)
+    assert int(run.state.data.count) == 8 + 4 and int(run.state.since_refit) == 0  # warm-up 8 + 4 labels, 2 re-fits
+    assert np.isfinite(run.final["test_loglik"])
+
+
 def test_sweep_grid_over_a_nested_method_option():
     """A sweep axis over a dotted option (method_options.sgd.learning_rate) sets the nested
     field and keeps the option's other sub-fields."""

@@ -8,7 +8,7 @@ import pytest
 
 from prefekf.linalg import joseph_update
 from prefekf.models import LabelledPairs, RewardMLP, pair_probs
-from prefekf.posteriors.subspace_ekf import EKFConfig, iterated_update, make_ekf, predict
+from prefekf.posteriors.subspace_ekf import EKFConfig, EKFState, iterated_update, make_ekf, predict
 from prefekf.posteriors.subspace import SGDConfig, energy_rank, random_subspace, sgd_iterates, svd_subspace
 
 
@@ -352,3 +352,85 @@ def test_warmup_evidence_against_scipy_and_the_chosen_prior_variance():
     cands = np.geomspace(lo, hi, num)
     ev = [multivariate_normal(np.zeros(6), w * J @ J.T + 0.035 * np.eye(6)).logpdf(r) for w in cands]
     np.testing.assert_allclose(np.asarray(state.cov), cands[int(np.argmax(ev))] * np.eye(5), rtol=1e-5)
+
+
+def _refit_case(refit_every):
+    model = RewardMLP(obs_dim=3, hidden=(8,))
+    sgd = SGDConfig(num_steps=40, burnin=0)
+    base = dict(subspace_dim=5, sgd=sgd)
+    plain = make_ekf(model, EKFConfig(**base))
+    refit = make_ekf(model, EKFConfig(**base, refit_every=refit_every, refit_steps=60))
+    warm, new = _pairs(jax.random.key(0), 3), _pairs(jax.random.key(1), 4)
+    return model, plain, refit, warm, new
+
+
+def test_refit_reruns_the_warmup_on_every_label_held_and_filters_plainly_between():
+    """refit_every = 2: label 1 is the plain EKF update; label 2 replaces the belief by the
+    warm-up run afresh (same initial network, ``refit_sgd_config`` steps) on warm-up + both
+    labels — checked against ``svd_subspace`` on the unpadded pairs — with the prior
+    N(0, W·I); label 3 is the plain update from there."""
+    from prefekf.posteriors.subspace_ekf import refit_sgd_config
+
+    model, plain, refit, warm, new = _refit_case(2)
+    refit_update, plain_update = jax.jit(refit.update), jax.jit(plain.update)
+    s0, p0 = refit.init(jax.random.key(2), warm, 3 + 4), plain.init(jax.random.key(2), warm, 0)
+    for a, b in zip(s0[:4], p0):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))  # same warm-up as the plain EKF
+    assert int(s0.data.count) == 3 and float(s0.data.pairs.w.sum()) == 3
+    row = lambda i: jax.tree.map(lambda a: a[i], new)
+    s1, i1 = refit_update(jax.random.key(10), s0, row(0))
+    q1, j1 = plain_update(jax.random.key(10), p0, row(0))
+    for a, b in zip(s1[:4], q1):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(float(i1.innovation), float(j1.innovation), rtol=1e-6)
+    assert int(s1.since_refit) == 1 and int(s1.data.count) == 4
+
+    s2, _ = refit_update(jax.random.key(11), s1, row(1))
+    held = jax.tree.map(lambda *a: jnp.concatenate(a), warm, jax.tree.map(lambda a: a[:2], new))
+    sgd = refit_sgd_config(SGDConfig(num_steps=40, burnin=0), 60)
+    assert (sgd.num_steps, sgd.burnin, sgd.thin) == (60, 0, 3)  # the warm-up keeps 20 iterates (40 steps, thin 2)
+    ref = svd_subspace(jax.random.key(11), model, s0.theta0, held, 5, sgd, 1.0)
+    np.testing.assert_allclose(np.asarray(s2.offset), np.asarray(ref.offset), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.abs(np.asarray(s2.basis)), np.abs(np.asarray(ref.basis)), rtol=1e-4, atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(s2.mean), np.zeros(5))
+    np.testing.assert_allclose(np.asarray(s2.cov), 0.07 * np.eye(5))
+    assert int(s2.since_refit) == 0 and int(s2.data.count) == 5
+    assert not np.allclose(np.asarray(s2.offset), np.asarray(s1.offset))
+
+    s3, _ = refit_update(jax.random.key(12), s2, row(2))
+    q3, _ = plain_update(jax.random.key(12), EKFState(*s2[:4]), row(2))
+    for a, b in zip(s3[:4], q3):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
+
+
+def test_refit_compiles_once_is_deterministic_and_scores_exactly():
+    """Under jit the re-fitting update traces once for both branches, gives the same state
+    for the same keys, and the method has no subspace Gaussian (the loop scores exactly);
+    combined with obs_noise='vb' it is refused."""
+    from prefekf._fields import ConfigError
+
+    _, _, refit, warm, new = _refit_case(3)
+    traces = []
+
+    def upd(k, s, p):
+        traces.append(None)
+        return refit.update(k, s, p)
+
+    init, update = jax.jit(refit.init, static_argnums=2), jax.jit(upd)
+
+    def run():
+        s = init(jax.random.key(4), warm, 7)
+        for i in range(4):
+            s, info = update(jax.random.fold_in(jax.random.key(5), i), s, jax.tree.map(lambda a: a[i], new))
+            assert all(bool(jnp.isfinite(leaf)) for leaf in info)
+        return s
+
+    a, b = run(), run()
+    assert len(traces) == 1
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert int(a.since_refit) == 1 and int(a.data.count) == 7
+    assert all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in jax.tree.leaves(a) if jnp.issubdtype(leaf.dtype, jnp.floating))
+    assert refit.subspace_gaussian is None and refit.sample(jax.random.key(0), a, 3).shape == (3, a.offset.shape[0])
+    with pytest.raises(ConfigError, match="refit_every"):
+        EKFConfig(refit_every=5, obs_noise="vb")

@@ -34,6 +34,16 @@ Options beyond the paper (off by default; not tuned, see BENCHMARKS.md):
   :data:`EVIDENCE_GRID` (:func:`warmup_log_evidence`). The warm-up pairs also fitted θ*,
   so with a large SGD step they are already explained and the evidence tends to prefer
   the grid's smallest W.
+- ``refit_every=k``: every k labels the warm-up is re-run on *all* labels held (warm-up
+  + queried, kept in a fixed-capacity buffer): ``refit_steps`` SGD steps from the same
+  initial network give a new θ* and basis, and the belief restarts at the prior N(0, W)
+  around them, as after the warm-up (the labels are in θ*; they are not filtered again).
+  Between re-fits the filter is the plain EKF. Motivation: with the subspace fixed by 8
+  warm-up pairs the EKF falls behind retraining baselines as labels accumulate, and a
+  warm-up re-run on all 68 labels of a finished run closes most of that gap
+  (BENCHMARKS.md, "PreferenceEKF vs the baselines at B = 60"). The belief changes basis at
+  a re-fit, so draws cached by amortised scoring would be meaningless: these runs score
+  exactly (``subspace_gaussian`` is None).
 """
 
 from __future__ import annotations
@@ -50,8 +60,9 @@ from ..linalg import joseph_update, sample_mvn, symmetrize
 from ..models import LabelledPairs, RewardMLP, pair_probs
 from .subspace import SUBSPACES, SGDConfig, build_subspace
 from .base import PosteriorMethod
+from .retraining import PairBuffer, append_pair, make_buffer
 
-__all__ = ["EKFConfig", "EKFState", "EKFVBState", "EKFInfo", "EKFVBInfo", "make_ekf", "predict", "iterated_update",
+__all__ = ["EKFConfig", "EKFState", "EKFVBState", "EKFRefitState", "EKFInfo", "refit_sgd_config", "EKFVBInfo", "make_ekf", "predict", "iterated_update",
            "vb_noise_update", "warmup_log_evidence", "OBS_NOISE_MODES", "PRIOR_VAR_MODES", "EVIDENCE_GRID"]
 
 OBS_NOISE_MODES = ("fixed", "vb")
@@ -80,10 +91,17 @@ class EKFConfig:
                              "(variational Bayes, inverse-gamma prior with mean obs_var).")
     obs_noise_count: float = setting(8.0, gt=0.0, help="obs_noise=vb: prior pseudo-observations of the noise belief.")
     vb_iters: int = setting(3, ge=1, help="obs_noise=vb: fixed-point iterations per label.")
+    refit_every: int = setting(0, ge=0, help="Re-run the SGD warm-up on all labels held every k labels (new θ* and "
+                               "subspace, belief reset to the prior there); 0 = never (the paper). Scores exactly.")
+    refit_steps: int = setting(2000, ge=2, help="refit_every > 0: SGD steps of each re-fit (iterates thinned to as many "
+                               "as the warm-up keeps).")
     sgd: SGDConfig = setting(factory=SGDConfig, help="SGD of the subspace warm-up.")
 
     def __post_init__(self) -> None:
         check(self, "method.options")
+        if self.refit_every and self.obs_noise == "vb":
+            raise ConfigError("method.options.refit_every: not supported together with obs_noise='vb' (the noise "
+                              "belief would have to restart too); use one of them")
 
 
 class EKFState(NamedTuple):
@@ -102,6 +120,27 @@ class EKFVBState(NamedTuple):
     offset: Array   # [P]
     noise_a: Array  # []  inverse-gamma shape of the scalar measurement variance
     noise_b: Array  # []  inverse-gamma scale; estimate V̂ = b / a
+
+
+class EKFRefitState(NamedTuple):
+    """``refit_every > 0``: :class:`EKFState` plus every label held and the warm-up's start."""
+
+    mean: Array         # [d]
+    cov: Array          # [d, d]
+    basis: Array        # [P, d]
+    offset: Array       # [P]
+    data: PairBuffer    # warm-up + queried pairs, capacity rows
+    theta0: Array       # [P]  the network initialisation every (re-)fit starts from
+    since_refit: Array  # []   int32, labels since the warm-up or the last re-fit
+
+
+def refit_sgd_config(sgd: SGDConfig, steps: int) -> SGDConfig:
+    """The warm-up's SGD with ``steps`` steps, thinned so that it keeps as many iterates
+    as the warm-up does (200 with the defaults: 2000 steps → burn-in 20, thin 9)."""
+    kept = len(range(sgd.burnin, sgd.num_steps, sgd.thin))
+    burnin = min(sgd.burnin, steps - 1)
+    return SGDConfig(learning_rate=sgd.learning_rate, momentum=sgd.momentum, batch_size=sgd.batch_size, num_steps=steps,
+                     burnin=burnin, thin=max(1, (steps - burnin) // kept))
 
 
 class EKFInfo(NamedTuple):
@@ -226,27 +265,67 @@ def make_ekf(model: RewardMLP, config: EKFConfig = EKFConfig(), *, beta: float =
         grid = jnp.geomspace(lo, hi, num).astype(basis.dtype)
         return grid[jnp.argmax(warmup_log_evidence(resid, jac, grid, scalar_var))]
 
-    def init(key: Array, warmup: LabelledPairs, capacity: int = 0) -> EKFState | EKFVBState:
-        del capacity  # the filter keeps no data
-        k_net, k_sub = jax.random.split(key)
-        theta0 = model.init(k_net)
-        sub = build_subspace(config.subspace, k_sub, model, theta0, warmup, config.subspace_dim, config.sgd, beta,
+    refit = config.refit_every > 0
+    refit_sgd = refit_sgd_config(config.sgd, config.refit_steps) if refit else None
+
+    def fitted_belief(key: Array, theta0: Array, pairs: LabelledPairs, sgd: SGDConfig) -> EKFState:
+        """SGD on ``pairs`` (rows with w > 0) → subspace; belief N(0, W) around θ*."""
+        sub = build_subspace(config.subspace, key, model, theta0, pairs, config.subspace_dim, sgd, beta,
                              center=config.subspace_center, energy=config.subspace_energy)
         d = config.subspace_dim
         basis = sub.basis.astype(theta0.dtype)
-        state = EKFState(
+        return EKFState(
             mean=jnp.zeros((d,), theta0.dtype),
-            cov=prior_var(basis, sub.offset, warmup) * jnp.eye(d, dtype=theta0.dtype),
+            cov=prior_var(basis, sub.offset, pairs) * jnp.eye(d, dtype=theta0.dtype),
             basis=basis,
             offset=sub.offset,
         )
+
+    def init(key: Array, warmup: LabelledPairs, capacity: int = 0) -> EKFState | EKFVBState | EKFRefitState:
+        k_net, k_sub = jax.random.split(key)
+        theta0 = model.init(k_net)
+        state = fitted_belief(k_sub, theta0, warmup, config.sgd)
+        if refit:  # keeps every label for the re-fits; otherwise the filter keeps no data
+            buffer = make_buffer(warmup, max(capacity, int(warmup.y.shape[0])))
+            return EKFRefitState(*state, data=buffer, theta0=theta0, since_refit=jnp.zeros((), jnp.int32))
         if not vb:
             return state
         a0 = jnp.asarray(config.obs_noise_count / 2.0, theta0.dtype)
         return EKFVBState(*state, noise_a=a0, noise_b=a0 * scalar_var)
 
     def update(key: Array, state, pair: LabelledPairs):
-        del key  # the EKF update is deterministic
+        if refit:
+            return refit_update(key, state, pair)
+        if not vb:
+            return update_plain(state, pair)  # deterministic: the key is unused
+        batched = jax.tree.map(lambda a: a[None], pair)
+
+        def h(z):
+            return pair_probs(model, state.basis @ z + state.offset, batched, beta)[0]
+
+        mean_pred, cov_pred = predict(state.mean, state.cov, config.process_var)
+        mean, cov, a, b, (s, v) = vb_noise_update(mean_pred, cov_pred, h, pair.y, state.noise_a, state.noise_b,
+                                                  config.n_linearize, config.vb_iters)
+        info = EKFVBInfo(predicted_prob=h(mean_pred), innovation=pair.y - h(mean), innovation_var=s,
+                         cov_trace=jnp.trace(cov), obs_var=2.0 * v)
+        return state._replace(mean=mean, cov=symmetrize(cov), noise_a=a, noise_b=b), info
+
+    def refit_update(key: Array, state: EKFRefitState, pair: LabelledPairs) -> tuple[EKFRefitState, EKFInfo]:
+        """Filter the label, store it; on every ``refit_every``-th label re-run the warm-up
+        on all labels held (one compiled program: ``lax.cond`` runs one branch)."""
+        filtered, info = update_plain(EKFState(state.mean, state.cov, state.basis, state.offset), pair)
+        data = append_pair(state.data, pair)
+        since = state.since_refit + 1
+
+        def refitted(_):
+            return fitted_belief(key, state.theta0, data.pairs, refit_sgd)
+
+        belief = jax.lax.cond(since >= config.refit_every, refitted, lambda _: filtered, None)
+        since = jnp.where(since >= config.refit_every, 0, since).astype(jnp.int32)
+        return EKFRefitState(*belief, data=data, theta0=state.theta0, since_refit=since), info
+
+    def update_plain(state, pair: LabelledPairs):
+        """One predict + iterated update with the fixed V/2 (any state with EKFState's fields)."""
         batched = jax.tree.map(lambda a: a[None], pair)
 
         def h(z):
@@ -254,12 +333,6 @@ def make_ekf(model: RewardMLP, config: EKFConfig = EKFConfig(), *, beta: float =
 
         mean_pred, cov_pred = predict(state.mean, state.cov, config.process_var)
         p_before = h(mean_pred)
-        if vb:
-            mean, cov, a, b, (s, v) = vb_noise_update(mean_pred, cov_pred, h, pair.y, state.noise_a, state.noise_b,
-                                                      config.n_linearize, config.vb_iters)
-            info = EKFVBInfo(predicted_prob=p_before, innovation=pair.y - h(mean), innovation_var=s,
-                             cov_trace=jnp.trace(cov), obs_var=2.0 * v)
-            return state._replace(mean=mean, cov=symmetrize(cov), noise_a=a, noise_b=b), info
         mean, cov, (s, h_post) = iterated_update(mean_pred, cov_pred, h, pair.y, scalar_var, config.n_linearize)
         info = EKFInfo(predicted_prob=p_before, innovation=pair.y - h_post, innovation_var=s, cov_trace=jnp.trace(cov))
         return state._replace(mean=mean, cov=symmetrize(cov)), info
@@ -268,5 +341,6 @@ def make_ekf(model: RewardMLP, config: EKFConfig = EKFConfig(), *, beta: float =
         z = sample_mvn(key, state.mean, state.cov, n)  # [n, d]
         return z @ state.basis.T + state.offset
 
+    gaussian = None if refit else (lambda state: (state.mean, state.cov, state.basis, state.offset))
     return PosteriorMethod(name="ekf", init=init, update=update, sample=sample, num_samples=config.num_samples,
-                           subspace_gaussian=lambda state: (state.mean, state.cov, state.basis, state.offset))
+                           subspace_gaussian=gaussian)
