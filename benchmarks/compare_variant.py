@@ -1,0 +1,96 @@
+"""A PreferenceEKF variant's sweep against a full comparison sweep (issue 9).
+
+    python benchmarks/compare_variant.py --main RESULTS_DIR --variant VARIANT_DIR \
+        --label refit20 [--seeds 0 1 2] [--out FILE.json]
+
+Both folders are ``prefekf sweep`` outputs over the same tasks and seeds (the variant
+sweep runs only ``ekf`` with extra method options). Per task: the mean over seeds of the
+final test log-likelihood of every method of the main sweep and of the variant, active
+and random; then the pooled (tasks × seeds) one-sided bootstrap tests of the active
+variant against each active method of the main sweep (final value and normalised AUC,
+:func:`prefekf.stats.one_sided_bootstrap_test`, :func:`prefekf.stats.normalized_auc`).
+Only (task, seed) cells the variant has finished count, for every method alike.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from prefekf.stats import normalized_auc, one_sided_bootstrap_test
+
+
+def _runs(folder: Path) -> dict[tuple[str, str, str, int], Path]:
+    """(task, method, acquisition, seed) → finished run directory."""
+    out = {}
+    for r in sorted((folder / "runs").glob("*/*/")):
+        if (r / "summary.json").is_file():
+            c = json.loads((r / "config.json").read_text())
+            out[(r.parent.name, c["method"]["name"], c["acquisition"]["name"], int(c["seed"]))] = r
+    return out
+
+
+def _scores(run: Path) -> tuple[float, float]:
+    """(final test log-lik, normalised AUC of the test log-lik curve)."""
+    with (run / "metrics.csv").open() as f:
+        rows = [r for r in csv.DictReader(f) if r["test_loglik"] not in ("", "nan")]
+    curve = np.array([float(r["test_loglik"]) for r in rows])
+    final = json.loads((run / "summary.json").read_text())["final"]["test_loglik"]
+    return float(final), float(normalized_auc(curve[None, :])[0])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--main", type=Path, required=True)
+    ap.add_argument("--variant", type=Path, required=True)
+    ap.add_argument("--label", default="variant")
+    ap.add_argument("--seeds", type=int, nargs="+", default=None)
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args()
+    main_runs, var_runs = _runs(args.main), _runs(args.variant)
+    cells = sorted({(t, s) for (t, m, a, s) in var_runs if m == "ekf" and (args.seeds is None or s in args.seeds)})
+    methods = sorted({m for (_, m, _, _) in main_runs})
+    label = f"ekf+{args.label}"
+    vals: dict[tuple[str, str, str], list[tuple[float, float]]] = defaultdict(list)
+    for task, seed in cells:
+        for acq in ("infogain", "random"):
+            v = var_runs.get((task, "ekf", acq, seed))
+            if v is None or any((task, m, acq, seed) not in main_runs for m in methods):
+                continue
+            vals[(task, label, acq)].append(_scores(v))
+            for m in methods:
+                vals[(task, m, acq)].append(_scores(main_runs[(task, m, acq, seed)]))
+    tasks = sorted({t for t, _ in cells})
+    cols = [label, *methods]
+    print(f"Final test log-likelihood, mean over seeds (active / random); cells: {len(cells)} (task, seed)\n")
+    print("| task | " + " | ".join(cols) + " | seeds |\n|" + "---|" * (len(cols) + 2))
+    table = []
+    for t in tasks:
+        row = {"task": t}
+        for c in cols:
+            row[c] = [float(np.mean([x[0] for x in vals[(t, c, a)]])) if vals[(t, c, a)] else None for a in ("infogain", "random")]
+        n = len(vals[(t, label, "infogain")])
+        table.append({**row, "seeds": n})
+        fmt = lambda p: " / ".join("–" if x is None else f"{x:.3f}" for x in p)  # noqa: E731
+        print(f"| {t} | " + " | ".join(fmt(row[c]) for c in cols) + f" | {n} |")
+    print("\nPooled one-sided bootstrap tests, active variant > active method (final; AUC):\n")
+    print("| vs | Δ final | p | Δ AUC | p | n |\n|---|---|---|---|---|---|")
+    tests = []
+    pooled = lambda c, i: np.array([x[i] for t in tasks for x in vals[(t, c, "infogain")]])  # noqa: E731
+    for m in methods:
+        f = one_sided_bootstrap_test(pooled(label, 0), pooled(m, 0))
+        a = one_sided_bootstrap_test(pooled(label, 1), pooled(m, 1))
+        tests.append({"vs": m, "final": f._asdict(), "auc": a._asdict()})
+        print(f"| {m} | {f.mean_diff:+.3f} | {f.p_value:.3f} | {a.mean_diff:+.3f} | {a.p_value:.3f} | {f.n_a} |")
+    if args.out is not None:
+        args.out.write_text(json.dumps({"main": str(args.main), "variant": str(args.variant), "label": label,
+                                        "table": table, "tests": tests}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
