@@ -16,7 +16,8 @@ beside it):
     B  centred vs uncentred SVD of the iterates (``subspace_center``)
     C  input normalisation: z-score vs z-score clipped at ±5σ (``--normalize clip``)
     D  re-fitting the subspace on all labels every 20 labels (``refit_every=20``,
-       ``refit_steps=2000``) vs never, from the best setting of A–C (lr 3e-3)
+       ``refit_steps=2000``) vs never, from the best setting of A–C (lr 3e-3), with exact
+       and with amortised scoring
 
 Every variant is written out in full (it does not depend on the library's defaults, which
 this search changed). Usage (resumable: finished runs are skipped; the results file is
@@ -54,6 +55,7 @@ PAPER_V = {"obs_var": 0.07}
 STAGE_A = {"old": {"obs_var": 0.14, "sgd.learning_rate": 1e-4},
            **{f"lr{lr:g}": {**PAPER_V, "sgd.learning_rate": lr} for lr in (1e-4, 1e-3, 3e-3, 1e-2)}}
 _TASK_KEYS = ("normalize", "normalize_clip")
+_ACQ_KEYS = ("scoring",)
 
 
 def run_config(dataset: str, dataset_seed: int, acq: str, seed: int, variant: dict[str, Any]):
@@ -61,7 +63,8 @@ def run_config(dataset: str, dataset_seed: int, acq: str, seed: int, variant: di
     import prefekf
 
     flat = {f"task.{k}": v for k, v in variant.items() if k in _TASK_KEYS}
-    flat.update({f"method.options.{k}": v for k, v in variant.items() if k not in _TASK_KEYS})
+    flat.update({f"acquisition.{k}": v for k, v in variant.items() if k in _ACQ_KEYS})
+    flat.update({f"method.options.{k}": v for k, v in variant.items() if k not in _TASK_KEYS + _ACQ_KEYS})
     # refresh_groups 4: the amortised-scoring default when stages A and B ran, kept so every
     # stage compares like with like (the default became 10 later; BENCHMARKS.md, issue 11)
     return prefekf.RunConfig(dataset=dataset, dataset_seed=dataset_seed, method="ekf", acquisition=acq, budget=60,
@@ -147,8 +150,11 @@ def search(store: Store, stages: list[str]) -> None:
         pick(store, "C_normalize", [best, f"{best}+clip"])
     if "D" in stages:  # C changed nothing measurable; D starts from the shipped defaults (lr 3e-3)
         base = "lr0.003"
-        store.ensure(f"{base}+refit20", {**store.data["variants"].get(base, STAGE_A[base]), "refit_every": 20, "refit_steps": 2000})
-        pick(store, "D_refit", [base, f"{base}+refit20"])
+        refit = {**store.data["variants"].get(base, STAGE_A[base]), "refit_every": 20, "refit_steps": 2000}
+        # first run with exact scoring (before amortised scoring could follow a re-fit), then amortised
+        store.ensure(f"{base}+refit20", {**refit, "scoring": "exact"})
+        store.ensure(f"{base}+refit20+amortised", {**refit, "scoring": "amortised"})
+        pick(store, "D_refit", [base, f"{base}+refit20", f"{base}+refit20+amortised"])
 
 
 def report(store: Store) -> str:

@@ -247,15 +247,17 @@ def test_ekf_fidelity_options_reach_the_run_and_config_json(tmp_path):
 
 
 def test_ekf_refit_option_runs_end_to_end_and_reloads(tmp_path):
-    """-o refit_every / refit_steps reach the EKF: recorded in config.json, the run scores
-    exactly (the belief changes basis at a re-fit), the label buffer is saved with the
-    posterior and the run reloads."""
+    """-o refit_every / refit_steps reach the EKF: recorded in config.json, amortised
+    scoring redraws its models after each re-fit (a full pass each: 1 + 2 + 2 × 1/8 passes
+    over 4 labels, M = 8 in 8 groups), the label buffer is saved with the posterior and the run reloads."""
     out = tmp_path / "run"
     res = cli(["run", *S, "--budget", "4", "-o", "refit_every=2", "-o", "refit_steps=60", "--out", out])
     assert res.exit_code == 0, res.output
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["method"]["options"] == {"refit_every": 2, "refit_steps": 60, "subspace_dim": 20}
-    assert cfg["resolved"]["method"]["refit_every"] == 2 and cfg["resolved"]["scoring"] == "exact"
+    assert cfg["resolved"]["method"]["refit_every"] == 2 and cfg["resolved"]["scoring"] == "amortised"
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["timing"]["scoring_passes"] == pytest.approx(3.25)
     run = prefekf.load_run(out)
     assert int(run.state.data.count) == 8 + 4 and int(run.state.since_refit) == 0  # warm-up 8 + 4 labels, 2 re-fits
     assert np.isfinite(run.final["test_loglik"])

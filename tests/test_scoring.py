@@ -72,3 +72,21 @@ def test_the_methods_default_m_sets_the_groups_when_no_m_is_given():
 
     assert config_record(res.config, res.task, res.method)["resolved"]["refresh_groups"] == 10
     assert res.summary["timing"]["scoring_passes"] == pytest.approx(1 + 1 / 10)
+
+
+def test_a_refit_makes_amortised_scoring_redraw_every_model():
+    """PreferenceEKF re-fitting every 2 labels changes its subspace: the pass after each
+    re-fit redraws all M models from the new belief (uniform weights, ESS = M, a full pass
+    counted), exactly the first pass of exact scoring on that belief — so with one refresh
+    group the two scorings still choose the same queries."""
+    refit = {"method.options.refit_every": 2, "method.options.refit_steps": 40}
+    rolled = _run(scoring="amortised", refresh_groups=4, **refit)
+    ess = [r["scoring_ess"] for r in rolled.rows]
+    assert [e == pytest.approx(8.0) for e in ess] == [True, False, True, False, True, False, True]
+    assert rolled.summary["timing"]["scoring_passes"] == pytest.approx(4 + 3 / 4)  # start + 3 redraws + 3 refreshes
+    exact, one = _run(scoring="exact", **refit), _run(scoring="amortised", refresh_groups=1, **refit)
+    assert [r["query_index"] for r in one.rows] == [r["query_index"] for r in exact.rows]
+    np.testing.assert_allclose(one.metric("test_loglik"), exact.metric("test_loglik"), rtol=0, atol=1e-4)
+    # without the redraw the stale models of the old subspace would be weighted instead
+    plain = _run(scoring="amortised", refresh_groups=4)
+    assert [r["scoring_ess"] == pytest.approx(8.0) for r in plain.rows][2] is False

@@ -249,6 +249,8 @@ class RollingCache(NamedTuple):
         entropies: ``[Q, M]`` binary entropies H(P_m) of ``probs``, kept for weighted
             InfoGain (:func:`weighted_infogain_from_entropies`: each label then computes
             the logs of the refreshed group only), or None.
+        offset: ``[P]`` the subspace offset θ* the draws were scored with, kept when the
+            method can change its subspace (then a new offset means a full redraw), or None.
     """
 
     z: Array
@@ -257,6 +259,7 @@ class RollingCache(NamedTuple):
     covs: Array
     step: Array
     entropies: Array | None = None
+    offset: Array | None = None
 
 
 def init_rolling(key: Array, mean: Array, cov: Array, m: int, groups: int, probs_of_z: Callable[[Array], Array],
@@ -292,4 +295,4 @@ def rolling_step(
     means = jax.lax.dynamic_update_index_in_dim(cache.means, mean, j, 0)
     covs = jax.lax.dynamic_update_index_in_dim(cache.covs, cov, j, 0)
     log_w = gaussian_logpdf(z, mean, cov) - mixture_log_density(z, means, covs, jnp.full((r,), float(g)))
-    return RollingCache(z, probs, means, covs, cache.step + 1, entropies), jax.nn.softmax(log_w)
+    return RollingCache(z, probs, means, covs, cache.step + 1, entropies, cache.offset), jax.nn.softmax(log_w)

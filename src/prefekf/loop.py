@@ -190,8 +190,10 @@ def _timed(fn: Callable, *args):
 
 def _saved_part(cache: Any) -> Any:
     """The part of an amortised scoring cache a checkpoint keeps (host copies, taken before
-    the cache is donated to the next pass): draws, their beliefs, the refresh counter."""
-    return tuple(np.asarray(a) for a in (cache.z, cache.means, cache.covs, cache.step))
+    the cache is donated to the next pass): draws, their beliefs, the refresh counter, and
+    with a re-basing method the offset the draws were scored with."""
+    kept = (cache.z, cache.means, cache.covs, cache.step) + ((cache.offset,) if cache.offset is not None else ())
+    return tuple(np.asarray(a) for a in kept)
 
 
 def _info_row(info: Any, keys: list[str]) -> dict[str, float]:
@@ -245,7 +247,9 @@ def run_loop(
                 passes += 1.0
             else:
                 (idx, sc, p, cache, ess), pass_s = _timed(compiled.scoring_step, *pass_keys(keys, t), belief, asked, cache)
-                passes += 1.0 / refresh_group_count(config, method.num_samples) if amortised else 1.0
+                # a rolling refresh scores one group; a redraw after a re-fit (counter back at 0) all
+                partial = amortised and int(cache.step) > 0
+                passes += 1.0 / refresh_group_count(config, method.num_samples) if partial else 1.0
             last = t == config.budget
             if scores_pool and not last:  # the pass is the acquisition; the test predictive came with it
                 return p, 0.0, (int(idx), float(sc), pass_s), float(ess)

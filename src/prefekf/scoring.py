@@ -133,23 +133,46 @@ def make_passes(config: RunConfig, task: Task, model: RewardMLP, method: Posteri
         idx, sc = select_from(k_score, pool_scores, asked)
         return idx, sc, amortised.weighted_mean(probs, weights)[offset:]
 
-    def start(k_sample, k_score, belief, asked):
-        mean, cov, _, _ = method.subspace_gaussian(belief)
+    # A method that can replace its subspace (PreferenceEKF re-fitting) makes every cached
+    # model stale at once: the cache remembers the offset its models were scored with and
+    # redraws all M from the current belief (one full pass) when it changes.
+    rebases = method.rebases
+
+    def fresh(k_sample, belief):
+        mean, cov, _, shift = method.subspace_gaussian(belief)
         cache = amortised.init_rolling(k_sample, mean, cov, m, groups, probs_of_z(belief), with_entropies)
-        weights = jnp.full((m,), 1.0 / m, cache.probs.dtype)
+        return cache._replace(offset=shift) if rebases else cache, jnp.full((m,), 1.0 / m, cache.probs.dtype)
+
+    def start(k_sample, k_score, belief, asked):
+        cache, weights = fresh(k_sample, belief)
         return (*weighted(k_score, cache, weights, asked), cache, amortised.effective_sample_size(weights))
 
     def step(k_sample, k_score, belief, asked, cache):
-        mean, cov, _, _ = method.subspace_gaussian(belief)
-        cache, weights = amortised.rolling_step(k_sample, cache, mean, cov, probs_of_z(belief))
+        mean, cov, _, shift = method.subspace_gaussian(belief)
+
+        def roll(c):
+            return amortised.rolling_step(k_sample, c, mean, cov, probs_of_z(belief))
+
+        if rebases:
+            w_dtype = jax.eval_shape(roll, cache)[1].dtype
+
+            def redraw(_):
+                new, w = fresh(k_sample, belief)
+                return new, w.astype(w_dtype)
+
+            cache, weights = jax.lax.cond(jnp.any(cache.offset != shift), redraw, roll, cache)
+        else:
+            cache, weights = roll(cache)
         return (*weighted(k_score, cache, weights, asked), cache, amortised.effective_sample_size(weights))
 
     def rebuild(saved, belief):
         """The cache from its draws, bit-identical to the one the steps built: the first
         pass scored all M draws at once, each later refresh one group of M/R, and a pass
         over M/R models can round differently from the same models inside a pass over M
-        (other matrix shapes), so groups refreshed since are rescored on their own."""
-        z, means, covs, count = saved
+        (other matrix shapes), so groups refreshed since are rescored on their own. With a
+        re-basing method the saved offset comes back too, so that a re-fit in the update
+        before the resumed pass still triggers the full redraw."""
+        z, means, covs, count, *offset = saved
         fn, g = probs_of_z(belief), m // groups
 
         def rescore_group(j, probs):
@@ -160,6 +183,7 @@ def make_passes(config: RunConfig, task: Task, model: RewardMLP, method: Posteri
             return jax.lax.cond(j < count, rescored, lambda p: p, probs)
 
         probs = jax.lax.fori_loop(0, groups, rescore_group, fn(z))
-        return amortised.RollingCache(z, probs, means, covs, count, binary_entropy(probs) if with_entropies else None)
+        return amortised.RollingCache(z, probs, means, covs, count, binary_entropy(probs) if with_entropies else None,
+                                      offset[0] if offset else None)
 
     return Passes(exact=exact, evaluate=evaluate, start=start, step=step, rebuild=rebuild, amortised=True)

@@ -62,15 +62,18 @@ def test_sigkill_at_any_point_resumes_to_the_same_final_metrics(tmp_path):
         assert summary["asked"] == read_run(ref).summary["asked"]
 
 
-@pytest.mark.parametrize(("scoring", "groups"), [("exact", 4), ("amortised", 4), ("amortised", 8)])
-def test_resume_in_process_equals_uninterrupted(tmp_path, scoring, groups):
+@pytest.mark.parametrize(("scoring", "groups", "refit"), [("exact", 4, 0), ("amortised", 4, 0), ("amortised", 8, 0),
+                                                          ("amortised", 4, 2)])
+def test_resume_in_process_equals_uninterrupted(tmp_path, scoring, groups, refit):
     """The checkpoint after step k restores the exact state (with amortised scoring, the
     scoring cache too): continuing from it gives the same rows as running through (the
     in-process twin of the SIGKILL test). Eight groups of one draw: a refreshed group was
     scored by a one-model pass, which rounds differently from the first pass over all M,
-    so the rebuilt cache must rescore it on its own."""
+    so the rebuilt cache must rescore it on its own. Re-fitting every 2 labels: the cut
+    falls right after a re-fit, so the resumed pass must still see the subspace change."""
+    opts = {"method.options.refit_every": refit, "method.options.refit_steps": 40} if refit else {}
     cfg = prefekf.RunConfig(dataset="synthetic", segment_length=10, budget=4, pool_size=300, test_size=100, num_samples=8,
-                            subspace_dim=10, scoring=scoring, refresh_groups=groups)
+                            subspace_dim=10, scoring=scoring, refresh_groups=groups, **opts)
     full = prefekf.run(cfg, tmp_path / "full")
 
     class Stop(Exception):

@@ -405,11 +405,11 @@ def test_refit_reruns_the_warmup_on_every_label_held_and_filters_plainly_between
 
 def test_refit_compiles_once_is_deterministic_and_scores_exactly():
     """Under jit the re-fitting update traces once for both branches, gives the same state
-    for the same keys, and the method has no subspace Gaussian (the loop scores exactly);
-    combined with obs_noise='vb' it is refused."""
+    for the same keys, and the method says it re-bases (amortised scoring then redraws
+    after a re-fit); combined with obs_noise='vb' it is refused."""
     from prefekf._fields import ConfigError
 
-    _, _, refit, warm, new = _refit_case(3)
+    _, plain, refit, warm, new = _refit_case(3)
     traces = []
 
     def upd(k, s, p):
@@ -431,6 +431,8 @@ def test_refit_compiles_once_is_deterministic_and_scores_exactly():
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert int(a.since_refit) == 1 and int(a.data.count) == 7
     assert all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in jax.tree.leaves(a) if jnp.issubdtype(leaf.dtype, jnp.floating))
-    assert refit.subspace_gaussian is None and refit.sample(jax.random.key(0), a, 3).shape == (3, a.offset.shape[0])
+    assert refit.rebases and not plain.rebases and refit.sample(jax.random.key(0), a, 3).shape == (3, a.offset.shape[0])
+    mean, cov, basis, offset = refit.subspace_gaussian(a)
+    assert basis is a.basis and offset is a.offset
     with pytest.raises(ConfigError, match="refit_every"):
         EKFConfig(refit_every=5, obs_noise="vb")

@@ -47,7 +47,9 @@ class PosteriorMethod(NamedTuple):
     the registry name. ``subspace_gaussian(state) -> (mean [d], cov [d, d], basis [P, d],
     offset [P])`` is set by methods whose posterior is a Gaussian over subspace coordinates
     (θ = basis z + offset; PreferenceEKF), which lets the loop reuse draws between labels
-    (:mod:`prefekf.scoring`); None for the others.
+    (:mod:`prefekf.scoring`); None for the others. ``rebases``: True when ``update`` can
+    replace that basis and offset (PreferenceEKF with ``refit_every``); amortised scoring
+    then redraws all its models whenever the offset changes.
     """
 
     name: str
@@ -56,3 +58,4 @@ class PosteriorMethod(NamedTuple):
     sample: SampleFn
     num_samples: int
     subspace_gaussian: Callable[[Any], tuple[Any, Any, Any, Any]] | None = None
+    rebases: bool = False

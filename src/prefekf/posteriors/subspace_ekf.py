@@ -42,8 +42,8 @@ Options beyond the paper (off by default; not tuned, see BENCHMARKS.md):
   warm-up pairs the EKF falls behind retraining baselines as labels accumulate, and a
   warm-up re-run on all 68 labels of a finished run closes most of that gap
   (BENCHMARKS.md, "PreferenceEKF vs the baselines at B = 60"). The belief changes basis at
-  a re-fit, so draws cached by amortised scoring would be meaningless: these runs score
-  exactly (``subspace_gaussian`` is None).
+  a re-fit, which invalidates the models amortised scoring caches: the method says so
+  (``rebases``) and the scoring redraws all M models after each re-fit (one full pass).
 """
 
 from __future__ import annotations
@@ -92,7 +92,7 @@ class EKFConfig:
     obs_noise_count: float = setting(8.0, gt=0.0, help="obs_noise=vb: prior pseudo-observations of the noise belief.")
     vb_iters: int = setting(3, ge=1, help="obs_noise=vb: fixed-point iterations per label.")
     refit_every: int = setting(0, ge=0, help="Re-run the SGD warm-up on all labels held every k labels (new θ* and "
-                               "subspace, belief reset to the prior there); 0 = never (the paper). Scores exactly.")
+                               "subspace, belief reset to the prior there); 0 = never (the paper).")
     refit_steps: int = setting(2000, ge=2, help="refit_every > 0: SGD steps of each re-fit (iterates thinned to as many "
                                "as the warm-up keeps).")
     sgd: SGDConfig = setting(factory=SGDConfig, help="SGD of the subspace warm-up.")
@@ -341,6 +341,5 @@ def make_ekf(model: RewardMLP, config: EKFConfig = EKFConfig(), *, beta: float =
         z = sample_mvn(key, state.mean, state.cov, n)  # [n, d]
         return z @ state.basis.T + state.offset
 
-    gaussian = None if refit else (lambda state: (state.mean, state.cov, state.basis, state.offset))
     return PosteriorMethod(name="ekf", init=init, update=update, sample=sample, num_samples=config.num_samples,
-                           subspace_gaussian=gaussian)
+                           subspace_gaussian=lambda state: (state.mean, state.cov, state.basis, state.offset), rebases=refit)
