@@ -22,7 +22,7 @@ measurement update with n_linearize relinearisations, all starting from the *pre
 belief so the label is counted once. Covariance: Joseph form. Cost per label: O(d²)
 memory, O(n_linearize·(d² + cost of one gradient of h)) time; old data are never revisited.
 
-Options beyond the paper (off by default; not tuned, see BENCHMARKS.md):
+Options beyond the paper (off by default; measurements in BENCHMARKS.md):
 
 - ``obs_noise="vb"``: the scalar measurement variance is learnt online from the
   innovations by variational Bayes, with an inverse-gamma belief IG(a, b) over it whose
