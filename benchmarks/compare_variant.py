@@ -15,33 +15,25 @@ Only (task, seed) cells the variant has finished count, for every method alike.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
+from prefekf.experiments.report import RunRecord, load_results
 from prefekf.stats import normalized_auc, one_sided_bootstrap_test
 
 
-def _runs(folder: Path) -> dict[tuple[str, str, str, int], Path]:
-    """(task, method, acquisition, seed) → finished run directory."""
-    out = {}
-    for r in sorted((folder / "runs").glob("*/*/")):
-        if (r / "summary.json").is_file():
-            c = json.loads((r / "config.json").read_text())
-            out[(r.parent.name, c["method"]["name"], c["acquisition"]["name"], int(c["seed"]))] = r
-    return out
+def _runs(folder: Path) -> dict[tuple[str, str, str, int], RunRecord]:
+    """(task, method, acquisition, seed) → the complete run of a sweep folder."""
+    return {(r.task, r.method, r.acquisition, r.seed): r for r in load_results(folder)}
 
 
-def _scores(run: Path) -> tuple[float, float]:
+def _scores(run: RunRecord) -> tuple[float, float]:
     """(final test log-lik, normalised AUC of the test log-lik curve)."""
-    with (run / "metrics.csv").open() as f:
-        rows = [r for r in csv.DictReader(f) if r["test_loglik"] not in ("", "nan")]
-    curve = np.array([float(r["test_loglik"]) for r in rows])
-    final = json.loads((run / "summary.json").read_text())["final"]["test_loglik"]
-    return float(final), float(normalized_auc(curve[None, :])[0])
+    curve = run.curve("test_loglik")
+    return run.final("test_loglik"), float(normalized_auc(curve[np.isfinite(curve)][None, :])[0])
 
 
 def main() -> None:

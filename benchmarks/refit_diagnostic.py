@@ -18,7 +18,6 @@ fixed and only the subspace differs.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import time
 from collections import defaultdict
@@ -28,25 +27,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from prefekf.config import config_from_dict
 from prefekf.datasets import load_dataset
+from prefekf.experiments.report import RunRecord, load_results
 from prefekf.loop import build_method, make_steps, pass_keys, step_keys
 from prefekf.metrics import evaluate
 from prefekf.models import LabelledPairs
 from prefekf.task import prepare_task
 
 
-def _rows(run: Path) -> list[dict[str, str]]:
-    with (run / "metrics.csv").open() as f:
-        return list(csv.DictReader(f))
-
-
-def _refit_loglik(run: Path, ks: list[int], datasets: dict, overrides: dict) -> dict[int, float]:
-    cfg_dict = json.loads((run / "config.json").read_text())
-    cfg_dict.pop("resolved", None)
-    config = config_from_dict(cfg_dict, where=str(run / "config.json"))
-    if overrides:  # only the re-fit changes; the run's own value and its asked pairs stay as recorded
-        config = config.replace(**overrides)
+def _refit_loglik(run: RunRecord, ks: list[int], datasets: dict, overrides: dict) -> dict[int, float]:
+    # only the re-fit changes; the run's own value and its asked pairs stay as recorded
+    config = run.config.replace(**overrides) if overrides else run.config
     key_ds = (config.task.dataset, config.task.dataset_seed)
     if key_ds not in datasets:
         datasets[key_ds] = load_dataset(config.task.dataset, seed=config.task.dataset_seed)
@@ -54,17 +45,21 @@ def _refit_loglik(run: Path, ks: list[int], datasets: dict, overrides: dict) -> 
     model, method = build_method(config, task.states.shape[-1], task.max_len)
     steps = make_steps(config, task, model, method)
     k_init, keys = step_keys(config)
-    asked = [int(r["query_index"]) for r in _rows(run)[1:]]
+    asked = [int(r["query_index"]) for r in run.rows[1:]]
+    warm = task.pairs(task.warmup, task.warmup_y)
     out = {}
     for k in ks:
         idx = np.asarray(asked[:k], np.int64)
         extra = task.pairs(task.pool.take(idx), task.pool_y[idx])
-        warm = task.pairs(task.warmup, task.warmup_y)
         both = LabelledPairs(*[jnp.asarray(np.concatenate([a, b])) for a, b in zip(warm, extra)])
         belief = jax.jit(steps.init)(k_init, both)
         p = jax.jit(steps.evaluate)(pass_keys(keys, k)[0], belief)
         out[k] = float(evaluate(np.asarray(p, np.float64), task.test_y)["test_loglik"])
     return out
+
+
+def _curve(run: RunRecord) -> dict[int, float]:
+    return {int(r["step"]): float(r["test_loglik"]) for r in run.rows}
 
 
 def main() -> None:
@@ -84,13 +79,9 @@ def main() -> None:
             overrides[k] = json.loads(v)
         except json.JSONDecodeError:
             overrides[k] = v
-    runs = sorted((args.results / "runs").glob("*/*/"))
     by = defaultdict(dict)  # (task, seed) -> {"method/acq": run}
-    for r in runs:
-        if not (r / "summary.json").is_file():
-            continue
-        c = json.loads((r / "config.json").read_text())
-        by[(r.parent.name, c["seed"])][f"{c['method']['name']}/{c['acquisition']['name']}"] = r
+    for r in load_results(args.results):
+        by[(r.task, r.seed)][f"{r.method}/{r.acquisition}"] = r
     datasets: dict = {}
     table = []
     t0 = time.time()
@@ -102,9 +93,9 @@ def main() -> None:
             if run is None:
                 continue
             refit = _refit_loglik(run, args.steps, datasets, overrides)
-            own = {int(r["step"]): float(r["test_loglik"]) for r in _rows(run)}
+            own = _curve(run)
             drop_run = found.get(f"dropout/{acq}")
-            drop = {int(r["step"]): float(r["test_loglik"]) for r in _rows(drop_run)} if drop_run else {}
+            drop = _curve(drop_run) if drop_run else {}
             for k in args.steps:
                 table.append({"task": task, "seed": seed, "acquisition": acq, "step": k, "ekf": own.get(k),
                               "ekf_refit": refit[k], "dropout": drop.get(k)})
