@@ -293,16 +293,17 @@ def make_ekf(model: RewardMLP, config: EKFConfig = EKFConfig(), *, beta: float =
         a0 = jnp.asarray(config.obs_noise_count / 2.0, theta0.dtype)
         return EKFVBState(*state, noise_a=a0, noise_b=a0 * scalar_var)
 
+    def measurement(state, pair: LabelledPairs) -> Callable[[Array], Array]:
+        """h(z) = p(a ≻ b | θ = A z + θ*) for one unbatched pair, in the state's subspace."""
+        batched = jax.tree.map(lambda a: a[None], pair)
+        return lambda z: pair_probs(model, state.basis @ z + state.offset, batched, beta)[0]
+
     def update(key: Array, state, pair: LabelledPairs):
         if refit:
             return refit_update(key, state, pair)
         if not vb:
             return update_plain(state, pair)  # deterministic: the key is unused
-        batched = jax.tree.map(lambda a: a[None], pair)
-
-        def h(z):
-            return pair_probs(model, state.basis @ z + state.offset, batched, beta)[0]
-
+        h = measurement(state, pair)
         mean_pred, cov_pred = predict(state.mean, state.cov, config.process_var)
         mean, cov, a, b, (s, v) = vb_noise_update(mean_pred, cov_pred, h, pair.y, state.noise_a, state.noise_b,
                                                   config.n_linearize, config.vb_iters)
@@ -326,11 +327,7 @@ def make_ekf(model: RewardMLP, config: EKFConfig = EKFConfig(), *, beta: float =
 
     def update_plain(state, pair: LabelledPairs):
         """One predict + iterated update with the fixed V/2 (any state with EKFState's fields)."""
-        batched = jax.tree.map(lambda a: a[None], pair)
-
-        def h(z):
-            return pair_probs(model, state.basis @ z + state.offset, batched, beta)[0]
-
+        h = measurement(state, pair)
         mean_pred, cov_pred = predict(state.mean, state.cov, config.process_var)
         p_before = h(mean_pred)
         mean, cov, (s, h_post) = iterated_update(mean_pred, cov_pred, h, pair.y, scalar_var, config.n_linearize)
