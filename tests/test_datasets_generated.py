@@ -180,3 +180,36 @@ def test_unusable_cache_refused_before_generating(tmp_path: Path, counter: list[
         mg.load_generated("halfcheetah-mixed", cache_dir=tmp_path / "c", **kw)
     assert (target / "keep").is_dir()
     assert counter == []  # nothing was computed
+
+
+def test_reference_build_record_and_comparison(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The package records the reference build of every generated task (dataset seeds 0
+    and 1, every field a generated file holds); a cached file is compared with it by its
+    checksum record, naming the fields that differ."""
+    import json
+
+    from prefekf.datasets import list_builtin
+    from prefekf.datasets import reference_builds as rb
+
+    recorded = rb._recorded()
+    assert recorded["recipe_version"] == mg.RECIPE_VERSION
+    path = mg.generate_mujoco("hopper-mixed", seed=0, num_states=400, cache_dir=tmp_path, **SMALL)
+    with h5py.File(path, "r") as f:
+        fields = json.loads(f.attrs["prefekf_checksums"])["datasets"]
+    for name in mg.GENERATED_TASKS:
+        for seed in (0, 1):
+            ref = rb.reference_checksums(name, seed)
+            assert ref is not None and set(ref) == set(fields), (name, seed)
+    assert rb.reference_checksums("hopper-mixed", 7) is None
+    assert rb.compare_with_reference(path, "hopper-mixed", 7)["reference"] is None
+
+    fake = {"tasks": {"hopper-mixed": {"0": dict(fields)}}, "recipe_version": mg.RECIPE_VERSION}
+    monkeypatch.setattr(rb, "_recorded", lambda: fake)
+    assert rb.compare_with_reference(path, "hopper-mixed", 0) == {"reference": True, "differs": [], "note": "the reference build"}
+    fake["tasks"]["hopper-mixed"]["0"]["observations"] = "0" * 64
+    check = rb.compare_with_reference(path, "hopper-mixed", 0)
+    assert check["reference"] is False and check["differs"] == ["observations"]
+    # `prefekf datasets` (list_builtin) reports it for a cached default-size file only
+    monkeypatch.setattr(mg, "DEFAULT_NUM_STATES", 400)
+    rows = {r["name"]: r for r in list_builtin(cache_dir=tmp_path)}
+    assert "reference" not in rows["walker2d-mixed"]

@@ -1,11 +1,16 @@
-"""The ``halfcheetah-replay`` recipe (medium-replay style): composition, noise, policy ids,
-determinism, its cache identity, and that adding it left the mixed recipe's arrays as
-they were (golden hashes computed with the recipe before the replay mix existed)."""
+"""The generation recipes: pinned arrays of every built-in MuJoCo task (small settings),
+the same arrays whatever SIMD kernels NumPy dispatches on this CPU, and the
+``halfcheetah-replay`` recipe (medium-replay style): composition, noise, policy ids,
+determinism and its cache identity."""
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
+import os
+import subprocess
+import sys
 
 import h5py
 import numpy as np
@@ -13,9 +18,13 @@ import pytest
 
 from prefekf.datasets import BUILTIN_TASKS, list_builtin
 from prefekf.datasets import mujoco_generated as mg
-from prefekf.datasets.mujoco_recipe import MIXES, generate_arrays, recipe_identity
+from prefekf.datasets.mujoco_recipe import MIXES, RECIPE_VERSION, generate_arrays, recipe_identity
 
 SMALL = dict(search_iters=3, search_pop=4, search_horizon=30, max_episode_steps=100)
+PINNED = dict(search_iters=2, search_pop=4, search_horizon=30, max_episode_steps=60)
+#: sha256 prefixes of the arrays of generate_arrays(name, 0, 400, PINNED settings), recipe version 2
+DIGESTS = {"halfcheetah-mixed": "8b6984a1c0a4c7fb", "hopper-mixed": "0cc0876dcde89129", "walker2d-mixed": "1661dea5ed94fff9",
+           "halfcheetah-replay": "b48e7af97e81d26a"}
 
 
 def _digest(arrays):
@@ -26,12 +35,31 @@ def _digest(arrays):
     return h.hexdigest()[:16]
 
 
-@pytest.mark.parametrize("name,digest", [("halfcheetah-mixed", "1b405e1b81e35b22"), ("hopper-mixed", "0cc0876dcde89129")])
-def test_mixed_recipes_arrays_are_unchanged(name, digest):
-    recipe = dataclasses.replace(mg.GENERATED_TASKS[name], search_iters=2, search_pop=4, search_horizon=30, max_episode_steps=60)
-    arrays, md = generate_arrays(name, 0, 400, recipe)
-    assert _digest(arrays) == digest
-    assert "mix" not in recipe_identity(name, 0, 400, recipe)  # cached mixed files keep their identity
+def _pinned_digest(name: str) -> str:
+    recipe = dataclasses.replace(mg.GENERATED_TASKS[name], **PINNED)
+    return _digest(generate_arrays(name, 0, 400, recipe)[0])
+
+
+@pytest.mark.parametrize("name", sorted(DIGESTS))
+def test_recipe_arrays_are_unchanged(name):
+    assert _pinned_digest(name) == DIGESTS[name]
+    recipe = dataclasses.replace(mg.GENERATED_TASKS[name], **PINNED)
+    assert ("mix" in recipe_identity(name, 0, 400, recipe)) == (recipe.mix != "mixed")  # mixed files keep their identity
+
+
+def test_arrays_do_not_depend_on_numpys_simd_kernels():
+    """The generator's own arithmetic must not change with the CPU: NumPy picks float64
+    sin/tanh/exp kernels at run time (AVX2, AVX-512, SVML), so the same run with every
+    dispatch target this CPU supports switched off must give the same arrays."""
+    from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+
+    found = [f for f in __cpu_dispatch__ if __cpu_features__.get(f)]
+    code = ("import json, sys; sys.path.insert(0, sys.argv[1]); import test_datasets_replay as t; "
+            "print(json.dumps({n: t._pinned_digest(n) for n in ('halfcheetah-mixed', 'walker2d-mixed')}))")
+    env = {**os.environ, "NPY_DISABLE_CPU_FEATURES": " ".join(found)}
+    r = subprocess.run([sys.executable, "-c", code, os.path.dirname(__file__)], env=env, capture_output=True, text=True, check=True)
+    baseline_only = json.loads(r.stdout.strip().splitlines()[-1])
+    assert baseline_only == {n: DIGESTS[n] for n in baseline_only}, f"with NPY_DISABLE_CPU_FEATURES={' '.join(found)!r}"
 
 
 def test_replay_composition_noise_policies_and_determinism(tmp_path):
@@ -54,4 +82,4 @@ def test_replay_composition_noise_policies_and_determinism(tmp_path):
     again, _ = generate_arrays("halfcheetah-replay", 0, 2000, dataclasses.replace(mg.GENERATED_TASKS["halfcheetah-replay"], **SMALL))
     for k, v in arrays.items():
         np.testing.assert_array_equal(np.asarray(again[k]).astype(v.dtype), v, err_msg=k)
-    assert path.name.startswith("halfcheetah-replay-seed0-n2000-r1-")  # its own cache file, never a mixed task's
+    assert path.name.startswith(f"halfcheetah-replay-seed0-n2000-r{RECIPE_VERSION}-")  # its own cache file, never a mixed task's

@@ -242,10 +242,14 @@ def datasets(
                           f"returns {s['return_min']:.1f} … {s['return_max']:.1f} → {path or '(in memory)'}", highlight=False)
             return
         t = Table(title=f"built-in tasks (seed {seed})")
-        for c in ("name", "description", "cached"):
+        for c in ("name", "description", "cached", "reference build"):
             t.add_column(c)
         for b in list_builtin(seed=seed):
-            t.add_row(b["name"], b.get("description", ""), {True: "yes", False: "no", None: "in memory"}[b.get("cached")])
+            ref = b.get("reference")
+            shown = "—" if ref is None else {True: "yes", False: "no: " + ", ".join(ref["differs"]), None: ref["note"]}[ref["reference"]]
+            t.add_row(b["name"], b.get("description", ""), {True: "yes", False: "no", None: "in memory"}[b.get("cached")], shown)
         out.print(t)
+        console.print("reference build: whether the cached file holds the arrays the published results (BENCHMARKS.md, "
+                      "docs/results) used; another MuJoCo build or CPU can simulate differently", highlight=False)
     except user_errors() as e:
         fail(e, debug)

@@ -8,7 +8,7 @@ noise and only 10 % of the best controller — on which behaviour cloning is poo
 offline RL with the true reward separates clearly from zero-reward IQL; the recipe (version
 :data:`RECIPE_VERSION`) is documented in :mod:`prefekf.datasets.mujoco_recipe`. Files are
 cached under :func:`cache_root` ``/ "datasets"`` in the D4RL schema, with names like
-``hopper-mixed-seed0-n50000-r1.hdf5`` (plus a hash of non-default options) and reused.
+``hopper-mixed-seed0-n50000-r2.hdf5`` (plus a hash of non-default options) and reused.
 
 **Cache integrity.** Every file carries a SHA-256 checksum of each of its datasets and
 of its metadata, written with it (attribute ``prefekf_checksums``, see

@@ -58,6 +58,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import time
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator
@@ -70,7 +71,7 @@ __all__ = ["MIXES", "RECIPE_VERSION", "GenRecipe", "GaitController", "generate_a
 
 log = logging.getLogger(__name__)
 
-RECIPE_VERSION = 1
+RECIPE_VERSION = 2
 _GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0
 _SHARES = (("random", 0.05), ("iterate", 0.30), ("mixture", 0.65))
 _REPLAY_SHARES = (("random", 0.05), ("candidate", 0.85), ("best", 0.10))
@@ -95,7 +96,15 @@ class GenRecipe:
 
 
 class GaitController:
-    """The PD + sinusoid gait controller of the module docstring, for one ``theta``."""
+    """The PD + sinusoid gait controller of the module docstring, for one ``theta``.
+
+    Its transcendental functions are the C library's scalar ones (:mod:`math`), never
+    NumPy's: ``np.sin``/``np.tanh``/``np.exp`` on float64 pick a SIMD kernel at run time
+    (AVX2, AVX-512 or SVML) whose last bit differs between CPUs, so the same seed gave other
+    actions on an AMD EPYC than on a Xeon. Additions, products and ``clip`` are IEEE-exact
+    in any kernel; ``tests/test_datasets_replay.py`` checks the arrays do not change when
+    NumPy's SIMD dispatch is switched off.
+    """
 
     def __init__(self, theta: np.ndarray, nj: int, dt: float) -> None:
         th = np.asarray(theta, dtype=np.float64)
@@ -104,17 +113,19 @@ class GaitController:
         self.phi = th[2 * nj : 3 * nj] * np.pi
         self.c = th[3 * nj : 4 * nj]
         self.d = th[4 * nj : 5 * nj]
-        self.omega = 2.0 * np.pi * (1.0 + np.tanh(th[5 * nj])) * dt
-        self.kp = 2.0 * np.exp(0.5 * th[5 * nj + 1])
-        self.kd = 0.1 * np.exp(0.5 * th[5 * nj + 2])
-        self.pref = 0.3 * th[5 * nj + 3]
+        self.omega = 2.0 * math.pi * (1.0 + math.tanh(float(th[5 * nj]))) * dt
+        self.kp = 2.0 * math.exp(0.5 * float(th[5 * nj + 1]))
+        self.kd = 0.1 * math.exp(0.5 * float(th[5 * nj + 2]))
+        self.pref = 0.3 * float(th[5 * nj + 3])
         self.nj = nj
 
     def __call__(self, o: np.ndarray, t: int) -> np.ndarray:
         nj = self.nj
         q = o[2 : 2 + nj]
         qd = o[5 + nj : 5 + 2 * nj]
-        tgt = self.b + self.A * np.sin(self.omega * t + self.phi) + self.c * (o[1] - self.pref) + self.d * o[4 + nj]
+        phase = self.omega * t + self.phi
+        wave = np.array([math.sin(x) for x in phase.tolist()])
+        tgt = self.b + self.A * wave + self.c * (o[1] - self.pref) + self.d * o[4 + nj]
         return np.clip(self.kp * (tgt - q) - self.kd * qd, -1.0, 1.0)
 
 
@@ -219,7 +230,7 @@ def _cem_search(
         cands = mu + sd * rng.standard_normal((recipe.search_pop, P))
         all_cands.append(cands)
         rets = np.array([evaluate(th) for th in cands])
-        elite = cands[np.argsort(rets)[-n_elite:]]
+        elite = cands[np.argsort(rets, kind="stable")[-n_elite:]]  # stable: ties never depend on the sort kernel
         mu, sd = elite.mean(axis=0), elite.std(axis=0) + 0.05
         cand_scores.append(float(rets.max()))
     mean_scores.append(evaluate(mu))

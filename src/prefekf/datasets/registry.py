@@ -25,6 +25,7 @@ from .base import DatasetError, TrajectoryDataset
 from .cache import cache_root, check_cache_file
 from .d4rl_hdf5 import load_d4rl_hdf5, write_d4rl_hdf5
 from .minari_dataset import is_minari_dir, load_minari
+from .reference_builds import compare_with_reference
 from .mujoco_generated import DEFAULT_NUM_STATES, GENERATED_TASKS, cached_path, generate_mujoco, load_generated
 from .soar import is_soar_dir, load_soar
 from .synthetic import _synthetic_arrays, make_synthetic
@@ -61,13 +62,17 @@ def builtin_cached(name: str, *, seed: int = 0, cache_dir: str | os.PathLike[str
 def list_builtin(*, seed: int = 0, cache_dir: str | os.PathLike[str] | None = None) -> list[dict[str, Any]]:
     """One dict per built-in task: ``name``, ``description``, ``kind``, ``default``,
     ``cached`` (:func:`builtin_cached`: None for the synthetic task, made in memory), and
-    for generated tasks ``env_id`` and ``num_states``."""
+    for generated tasks ``env_id``, ``num_states`` and, once cached, ``reference``
+    (:func:`~prefekf.datasets.reference_builds.compare_with_reference`: whether the local
+    file is the build the published results used)."""
     out = []
     for name, desc in BUILTIN_TASKS.items():
         row: dict[str, Any] = {"name": name, "description": desc, "default": name == DEFAULT_TASK,
                                "cached": builtin_cached(name, seed=seed, cache_dir=cache_dir)}
         if name in GENERATED_TASKS:
             row.update(kind="generated", env_id=GENERATED_TASKS[name].env_id, num_states=DEFAULT_NUM_STATES)
+            if row["cached"]:
+                row["reference"] = compare_with_reference(cached_path(name, seed=seed, cache_dir=cache_dir), name, seed)
         else:
             row.update(kind="synthetic")
         out.append(row)
