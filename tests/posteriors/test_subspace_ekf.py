@@ -436,3 +436,101 @@ def test_refit_compiles_once_is_deterministic_and_scores_exactly():
     assert basis is a.basis and offset is a.offset
     with pytest.raises(ConfigError, match="refit_every"):
         EKFConfig(refit_every=5, obs_noise="vb")
+
+
+def _numpy_moment_iekf(mu, sigma, phi, y, n_iter, floor=1e-3, scale=1.0, steps=(1.0, 0.5, 0.25, 0.125, 0.0625)):
+    """Newton iterations on J(z) = ½(z − μ)ᵀΣ⁻¹(z − μ) − log p(y | σ(φ·z)) written as the
+    iterated EKF with V_k = max(p_k(1 − p_k), floor)·scale and step halving (the first
+    step length that does not increase J), in float64 NumPy with an explicit Σ⁻¹."""
+    sig = lambda t: 1.0 / (1.0 + np.exp(-t))
+    prec = np.linalg.inv(sigma)
+
+    def J(z):
+        p = np.clip(sig(phi @ z), 1e-7, 1 - 1e-7)
+        return 0.5 * (z - mu) @ prec @ (z - mu) - (y * np.log(p) + (1 - y) * np.log1p(-p))
+
+    z = mu.copy()
+    for _ in range(n_iter):
+        hz = sig(phi @ z)
+        v = max(hz * (1 - hz), floor) * scale
+        H = hz * (1 - hz) * phi
+        K = sigma @ H / (H @ sigma @ H + v)
+        cand = mu + K * (y - hz - H @ (mu - z))
+        tries = [z + a * (cand - z) for a in steps]
+        good = [t for t in tries if J(t) <= J(z)]
+        z = good[0] if good else tries[-1]
+    A = np.eye(len(mu)) - np.outer(K, H)
+    return z, A @ sigma @ A.T + v * np.outer(K, K), v
+
+
+@pytest.mark.parametrize("n_iter", [1, 3, 8])
+def test_moment_matched_update_matches_a_float64_reference(n_iter):
+    from prefekf.posteriors.subspace_ekf import moment_update
+
+    rng = np.random.default_rng(7)
+    d = 6
+    with jax.enable_x64(True):
+        mu, sigma = 0.2 * rng.normal(size=d), _rand_spd(rng, d, 0.6)
+        phi = 1.5 * rng.normal(size=d)
+        y = 1.0 if phi @ mu < 0 else 0.0
+        mean, cov, (_, _, v) = moment_update(jnp.asarray(mu), jnp.asarray(sigma), lambda z: jax.nn.sigmoid(jnp.asarray(phi) @ z),
+                                             jnp.asarray(y), n_iter, 1e-3, 1.0)
+        z_ref, p_ref, v_ref = _numpy_moment_iekf(mu, sigma, phi, y, n_iter)
+        np.testing.assert_allclose(np.asarray(mean), z_ref, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(cov), p_ref, rtol=1e-8, atol=1e-12)
+        assert float(v) == pytest.approx(v_ref, rel=1e-12)
+
+
+def test_moment_matched_update_converges_to_the_laplace_posterior():
+    """With V = p(1 − p) the iterations are Newton's method on the Bernoulli log-likelihood
+    plus the Gaussian prior: they converge to the MAP (found here by scipy in float64), and
+    the Joseph covariance there is the Laplace covariance (Σ⁻¹ + p(1 − p) φφᵀ)⁻¹. This case
+    (a surprising label, logit variance 27 along φ) makes undamped Newton cycle between two
+    points; the line search breaks the cycle. The fixed V/2 = 0.035 lands elsewhere (the
+    check can fail)."""
+    from scipy.optimize import minimize
+
+    from prefekf.posteriors.subspace_ekf import moment_update
+
+    rng = np.random.default_rng(8)
+    d = 5
+    mu, sigma = 0.3 * rng.normal(size=d), _rand_spd(rng, d, 0.8)
+    phi = 2.0 * rng.normal(size=d)
+    y = 1.0 if phi @ mu < 0 else 0.0
+    prec = np.linalg.inv(sigma)
+
+    def neg_log_post(z):
+        t = phi @ z
+        return 0.5 * (z - mu) @ prec @ (z - mu) - (y * -np.logaddexp(0, -t) + (1 - y) * -np.logaddexp(0, t))
+
+    z_map = minimize(neg_log_post, mu, method="BFGS", options={"gtol": 1e-12}).x
+    p_map = 1.0 / (1.0 + np.exp(-phi @ z_map))
+    cov_laplace = np.linalg.inv(prec + p_map * (1 - p_map) * np.outer(phi, phi))
+    with jax.enable_x64(True):
+        h = lambda z: jax.nn.sigmoid(jnp.asarray(phi) @ z)
+        mean, cov, _ = moment_update(jnp.asarray(mu), jnp.asarray(sigma), h, jnp.asarray(y), 40, 1e-12, 1.0)
+        np.testing.assert_allclose(np.asarray(mean), z_map, rtol=1e-6, atol=1e-8)
+        np.testing.assert_allclose(np.asarray(cov), cov_laplace, rtol=1e-5, atol=1e-9)
+        fixed, _, _ = iterated_update(jnp.asarray(mu), jnp.asarray(sigma), h, jnp.asarray(y), 0.035, 30)
+        assert np.max(np.abs(np.asarray(fixed) - z_map)) > 1e-2
+
+
+def test_moment_matched_filter_reports_its_noise_and_refits():
+    model = RewardMLP(obs_dim=3, hidden=(8,))
+    warm = _pairs(jax.random.key(0), 4)
+    pair = jax.tree.map(lambda a: a[0], _pairs(jax.random.key(1), 1))
+    cfg = EKFConfig(subspace_dim=6, obs_noise="moment", sgd=SGDConfig(num_steps=40, burnin=0))
+    ekf = make_ekf(model, cfg)
+    s = ekf.init(jax.random.key(2), warm, 0)
+    s2, info = jax.jit(ekf.update)(None, s, pair)
+    p = float(info.predicted_prob)
+    assert 2e-3 <= float(info.obs_var) <= 0.5 + 1e-6 and np.all(np.isfinite(np.asarray(s2.cov)))
+    fixed = make_ekf(model, EKFConfig(subspace_dim=6, sgd=SGDConfig(num_steps=40, burnin=0)))
+    s3, _ = fixed.update(None, fixed.init(jax.random.key(2), warm, 0), pair)
+    assert not np.allclose(np.asarray(s2.mean), np.asarray(s3.mean))  # the noise model matters
+    assert 0.0 < p < 1.0
+    refit = make_ekf(model, EKFConfig(subspace_dim=6, obs_noise="moment", refit_every=2, refit_steps=20,
+                                      sgd=SGDConfig(num_steps=40, burnin=0)))
+    r = refit.init(jax.random.key(2), warm, 8)
+    r, rinfo = jax.jit(refit.update)(jax.random.key(3), r, pair)
+    assert hasattr(rinfo, "obs_var") and int(r.since_refit) == 1

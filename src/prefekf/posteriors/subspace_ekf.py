@@ -13,9 +13,8 @@ V/2: with H₂ = (g, −g)ᵀ (g = ∇p) the information H₂ᵀ (V I₂)⁻¹ H
 innovation term H₂ᵀ (V I₂)⁻¹ (y₂ − h₂) = 2 g (y − p) / V both equal those of one scalar
 measurement with variance V/2, so mean and covariance are identical and the innovation
 covariance stays 1×1. ``obs_var`` keeps the paper's meaning (the variance V of *each*
-component of the 2-vector). Before this was fixed the code used ``obs_var`` as the scalar
-variance, which is the paper's filter with ``obs_var = 0.14`` (half the weight per label);
-``-o obs_var=0.14`` reproduces that behaviour.
+component of the 2-vector); a scalar measurement with variance V = 0.07 is the paper's
+filter with ``obs_var = 0.14``, i.e. half the weight per label.
 
 Each label is one predict step and one iterated (Gauss–Newton, Bell & Cathey 1993)
 measurement update with n_linearize relinearisations, all starting from the *predicted*
@@ -24,6 +23,13 @@ memory, O(n_linearize·(d² + cost of one gradient of h)) time; old data are nev
 
 Options beyond the paper (off by default; measurements in BENCHMARKS.md):
 
+- ``obs_noise="moment"``: the scalar measurement variance is the Bernoulli label's own
+  variance p(1 − p) at each linearisation point (floored at ``obs_var_floor``, times
+  ``obs_noise_scale``; :func:`~prefekf.posteriors.ekf_updates.moment_update`). The
+  iterated update is then Newton's method (with a backtracking line search) on the
+  Bradley–Terry log-likelihood plus the predicted belief, and the posterior the Laplace
+  approximation at that MAP, instead of a Gaussian measurement whose fixed V/2 treats a
+  near-coin-flip answer as several times more certain than it is.
 - ``obs_noise="vb"``: the scalar measurement variance is learnt online from the
   innovations by variational Bayes, with an inverse-gamma belief IG(a, b) over it whose
   prior mean is obs_var/2 with ``obs_noise_count`` pseudo-observations (Särkkä &
@@ -56,16 +62,18 @@ import jax.numpy as jnp
 from jax import Array
 
 from .._fields import ConfigError, check, setting
-from ..linalg import joseph_update, sample_mvn, symmetrize
+from ..linalg import sample_mvn, symmetrize
 from ..models import LabelledPairs, RewardMLP, pair_probs
-from .subspace import SUBSPACES, SGDConfig, build_subspace
 from .base import PosteriorMethod
+from .ekf_updates import iterated_update, moment_update, moment_variance, predict, vb_noise_update, warmup_log_evidence
 from .retraining import PairBuffer, append_pair, make_buffer
+from .subspace import SUBSPACES, SGDConfig, build_subspace
 
-__all__ = ["EKFConfig", "EKFState", "EKFVBState", "EKFRefitState", "EKFInfo", "refit_sgd_config", "EKFVBInfo", "make_ekf", "predict", "iterated_update",
-           "vb_noise_update", "warmup_log_evidence", "OBS_NOISE_MODES", "PRIOR_VAR_MODES", "EVIDENCE_GRID"]
+__all__ = ["EKFConfig", "EKFState", "EKFVBState", "EKFRefitState", "EKFInfo", "EKFNoiseInfo", "EKFVBInfo", "refit_sgd_config",
+           "make_ekf", "predict", "iterated_update", "moment_variance", "moment_update", "vb_noise_update", "warmup_log_evidence",
+           "OBS_NOISE_MODES", "PRIOR_VAR_MODES", "EVIDENCE_GRID"]
 
-OBS_NOISE_MODES = ("fixed", "vb")
+OBS_NOISE_MODES = ("fixed", "vb", "moment")
 PRIOR_VAR_MODES = ("fixed", "evidence")
 #: ``prior_var_mode="evidence"``: W candidates, geomspace(lo, hi, n).
 EVIDENCE_GRID = (1e-3, 10.0, 41)
@@ -84,11 +92,15 @@ class EKFConfig:
     n_linearize: int = setting(5, ge=1, help="Iterated-EKF relinearisations per label.")
     prior_var: float = setting(0.07, gt=0.0, help="Prior variance W of the subspace coordinates.")
     process_var: float = setting(1e-4, ge=0.0, help="Process-noise variance U per label.")
-    obs_var: float = setting(0.07, gt=0.0, help="Measurement-noise variance V of each component of the paper's 2-vector (p, 1 − p); the filter's scalar update uses V/2. obs_var=0.14 is the behaviour before the 2-vector fix.")
+    obs_var: float = setting(0.07, gt=0.0, help="Measurement-noise variance V of each component of the paper's 2-vector (p, 1 − p); the filter's scalar "
+                          "update uses V/2 (obs_var=0.14: half the paper's weight per label).")
     prior_var_mode: str = setting("fixed", choices=PRIOR_VAR_MODES, help="fixed (W = prior_var) or evidence (W maximising the "
                                   "warm-up labels' linearised marginal likelihood over a log grid 1e-3…10).")
-    obs_noise: str = setting("fixed", choices=OBS_NOISE_MODES, help="fixed V, or vb: V learnt online from the innovations "
-                             "(variational Bayes, inverse-gamma prior with mean obs_var).")
+    obs_noise: str = setting("fixed", choices=OBS_NOISE_MODES, help="fixed V; vb: V learnt online from the innovations "
+                             "(variational Bayes, inverse-gamma prior with mean obs_var); moment: the label's Bernoulli "
+                             "variance p(1 − p) at each linearisation point (obs_var unused).")
+    obs_var_floor: float = setting(1e-3, gt=0.0, help="obs_noise=moment: lower bound of p(1 − p), so that S > 0 where p saturates.")
+    obs_noise_scale: float = setting(1.0, gt=0.0, help="obs_noise=moment: factor on the moment-matched variance (< 1: stronger updates).")
     obs_noise_count: float = setting(8.0, gt=0.0, help="obs_noise=vb: prior pseudo-observations of the noise belief.")
     vb_iters: int = setting(3, ge=1, help="obs_noise=vb: fixed-point iterations per label.")
     refit_every: int = setting(0, ge=0, help="Re-run the SGD warm-up on all labels held every k labels (new θ* and "
@@ -105,6 +117,10 @@ class EKFConfig:
 
 
 class EKFState(NamedTuple):
+    """The plain filter's belief N(mean, cov) over z, and its subspace θ = basis z + offset.
+    The other states repeat these four fields first (flat, so a saved posterior keeps one
+    leaf layout for every variant)."""
+
     mean: Array    # [d]     posterior mean of z
     cov: Array     # [d, d]  posterior covariance of z
     basis: Array   # [P, d]  A
@@ -150,110 +166,49 @@ class EKFInfo(NamedTuple):
     cov_trace: Array       # tr Σ after the update
 
 
-class EKFVBInfo(NamedTuple):
+class EKFNoiseInfo(NamedTuple):
+    """:class:`EKFInfo` plus the noise the update used (``obs_noise`` vb or moment)."""
+
     predicted_prob: Array
     innovation: Array
     innovation_var: Array
     cov_trace: Array
-    obs_var: Array  # the paper's V this update used: 2 × the scalar-measurement estimate V̂
+    obs_var: Array  # the paper's per-component V this update used: 2 × the scalar measurement variance
 
 
-def predict(mean: Array, cov: Array, process_var: float) -> tuple[Array, Array]:
-    """Identity dynamics: μ⁻ = μ, Σ⁻ = Σ + U with U = process_var·I."""
-    return mean, cov + process_var * jnp.eye(cov.shape[-1], dtype=cov.dtype)
+#: ``obs_noise="vb"``'s info (the same fields).
+EKFVBInfo = EKFNoiseInfo
 
 
-def iterated_update(
-    mean_pred: Array, cov_pred: Array, h: Callable[[Array], Array], y: Array, obs_var: float, n_linearize: int
-) -> tuple[Array, Array, tuple[Array, Array]]:
-    """Gauss–Newton iterated EKF measurement update for a scalar measurement.
-
-    From the predicted belief (μ⁻ ``[d]``, Σ⁻ ``[d, d]``) and linearisation point z_0 = μ⁻,
-    for k = 0 … n−1:
-        H_k = ∇h(z_k)                                   ``[d]``
-        S_k = H_k Σ⁻ H_kᵀ + V                           scalar (V = ``obs_var`` here is the
-                                                        variance of the scalar measurement)
-        K_k = Σ⁻ H_kᵀ / S_k                             ``[d]``
-        z_{k+1} = μ⁻ + K_k (y − h(z_k) − H_k (μ⁻ − z_k))
-    Posterior: μ = z_n, Σ = (I − K H) Σ⁻ (I − K H)ᵀ + K V Kᵀ with the last (K, H).
-    Only the linearisation point moves; every iteration conditions the *predicted* belief
-    on the label once, so n = 1 is the standard EKF and a linear h gives the exact Kalman
-    update for any n.
-
-    Returns (mean, cov, (S_last, h(z_n))).
-    """
-
-    def relinearise(z, _):
-        h_z, jac = jax.value_and_grad(h)(z)
-        s = jac @ cov_pred @ jac + obs_var
-        gain = cov_pred @ jac / s
-        z_next = mean_pred + gain * (y - h_z - jac @ (mean_pred - z))
-        return z_next, (gain, jac, s)
-
-    z, (gains, jacs, ss) = jax.lax.scan(relinearise, mean_pred, None, length=n_linearize)
-    gain, jac, s = gains[-1], jacs[-1], ss[-1]
-    cov = joseph_update(cov_pred, gain[:, None], jac[None, :], jnp.full((1, 1), obs_var, cov_pred.dtype))
-    return z, cov, (s, h(z))
-
-
-def vb_noise_update(
-    mean_pred: Array, cov_pred: Array, h: Callable[[Array], Array], y: Array, a_pred: Array, b_pred: Array,
-    n_linearize: int, n_vb: int,
-) -> tuple[Array, Array, Array, Array, tuple[Array, Array]]:
-    """Iterated EKF update with the scalar measurement variance learnt by variational Bayes.
-
-    Mean-field q(z) q(V), q(V) = IG(a, b) (Särkkä & Nummenmaa 2009, static noise):
-        a = a⁻ + ½;  V̂_0 = b⁻ / a⁻;  for j = 1 … n_vb:
-            (μ_j, Σ_j) = iterated_update(μ⁻, Σ⁻, h, y, V̂_{j−1})
-            b_j = b⁻ + ½ [(y − h(μ_j))² + H Σ_j Hᵀ],  H = ∇h(μ_j)   (expected squared residual)
-            V̂_j = b_j / a
-    Returns (μ_{n_vb}, Σ_{n_vb}, a, b_{n_vb}, (S_last, V̂_{n_vb − 1})): the returned belief is
-    conditioned on V̂_{n_vb − 1}. Deterministic, O(n_vb · n_linearize · d²).
-    """
-    a = a_pred + 0.5
-
-    def step(carry, _):
-        v = carry[0]
-        mean, cov, (s, _) = iterated_update(mean_pred, cov_pred, h, y, v, n_linearize)
-        h_mu, jac = jax.value_and_grad(h)(mean)
-        b = b_pred + 0.5 * ((y - h_mu) ** 2 + jac @ cov @ jac)
-        return (b / a, mean, cov, s, v, b), None
-
-    v0 = b_pred / a_pred
-    init = (v0, mean_pred, cov_pred, jnp.zeros((), cov_pred.dtype), v0, b_pred)
-    (_, mean, cov, s, v_used, b), _ = jax.lax.scan(step, init, None, length=n_vb)
-    return mean, cov, a, b, (s, v_used)
-
-
-def warmup_log_evidence(resid: Array, jac: Array, prior_vars: Array, noise_var: float) -> Array:
-    """Linearised (EKF) log marginal likelihood of the warm-up labels for each W.
-
-    With h(z) ≈ h(0) + H z, z ~ N(0, W I), y = h(z) + N(0, v I) (v = ``noise_var``, the
-    scalar measurement variance):
-        log p(y | W) = log N(r; 0, C),  r = y − h(0) ``[n]``,  C = W H Hᵀ + v I ``[n, n]``,
-    H = ``jac`` ``[n, d]``; ``prior_vars [G]`` → ``[G]``.
-    """
-    n = resid.shape[0]
-    gram = jac @ jac.T
-
-    def one(w):
-        chol = jnp.linalg.cholesky(symmetrize(w * gram + noise_var * jnp.eye(n, dtype=gram.dtype)))
-        alpha = jax.scipy.linalg.solve_triangular(chol, resid, lower=True)
-        return -0.5 * alpha @ alpha - jnp.sum(jnp.log(jnp.diag(chol))) - 0.5 * n * jnp.log(2 * jnp.pi)
-
-    return jax.vmap(one)(prior_vars)
+def _refit_sgd(config: EKFConfig) -> SGDConfig | None:
+    return refit_sgd_config(config.sgd, config.refit_steps) if config.refit_every > 0 else None
 
 
 def make_ekf(model: RewardMLP, config: EKFConfig = EKFConfig(), *, beta: float = 1.0) -> PosteriorMethod:
-    """PreferenceEKF behind the posterior-method protocol."""
+    """PreferenceEKF behind the posterior-method protocol: one builder per state type
+    (the plain filter, the filter with a learnt noise belief, the re-fitting filter)."""
     if config.subspace_dim > model.num_params:
         raise ConfigError(f"method.options.subspace_dim={config.subspace_dim}: exceeds the reward MLP's {model.num_params} "
                           "parameters; lower it or widen the network (--hidden)")
-    scalar_var = config.obs_var / 2.0  # the paper's 2-vector noise V·I₂ as one scalar measurement
-    vb = config.obs_noise == "vb"
+    parts = _Parts(model, config, beta)
+    if config.refit_every > 0:
+        return _refit_method(parts)
+    if config.obs_noise == "vb":
+        return _vb_method(parts)
+    return _plain_method(parts)
 
-    def prior_var(basis: Array, offset: Array, warmup: LabelledPairs) -> Array:
+
+class _Parts:
+    """What every builder shares: the warm-up fit, the measurement function, the update
+    with the configured noise model (fixed V/2 or moment-matched), and sampling."""
+
+    def __init__(self, model: RewardMLP, config: EKFConfig, beta: float):
+        self.model, self.config, self.beta = model, config, beta
+        self.scalar_var = config.obs_var / 2.0  # the paper's 2-vector noise V·I₂ as one scalar measurement
+
+    def prior_var(self, basis: Array, offset: Array, warmup: LabelledPairs) -> Array:
         """W: ``prior_var``, or the evidence maximiser over :data:`EVIDENCE_GRID`."""
+        config, model, beta = self.config, self.model, self.beta
         w = jnp.asarray(config.prior_var, basis.dtype)
         if config.prior_var_mode != "evidence" or warmup.y.shape[0] == 0:
             return w
@@ -263,47 +218,82 @@ def make_ekf(model: RewardMLP, config: EKFConfig = EKFConfig(), *, beta: float =
         jac = jax.jacrev(h)(z0) * warmup.w[:, None]    # [n, d]
         lo, hi, num = EVIDENCE_GRID
         grid = jnp.geomspace(lo, hi, num).astype(basis.dtype)
-        return grid[jnp.argmax(warmup_log_evidence(resid, jac, grid, scalar_var))]
+        return grid[jnp.argmax(warmup_log_evidence(resid, jac, grid, self.scalar_var))]
 
-    refit = config.refit_every > 0
-    refit_sgd = refit_sgd_config(config.sgd, config.refit_steps) if refit else None
-
-    def fitted_belief(key: Array, theta0: Array, pairs: LabelledPairs, sgd: SGDConfig) -> EKFState:
+    def fitted_belief(self, key: Array, theta0: Array, pairs: LabelledPairs, sgd: SGDConfig) -> EKFState:
         """SGD on ``pairs`` (rows with w > 0) → subspace; belief N(0, W) around θ*."""
-        sub = build_subspace(config.subspace, key, model, theta0, pairs, config.subspace_dim, sgd, beta,
+        config = self.config
+        sub = build_subspace(config.subspace, key, self.model, theta0, pairs, config.subspace_dim, sgd, self.beta,
                              center=config.subspace_center, energy=config.subspace_energy)
         d = config.subspace_dim
         basis = sub.basis.astype(theta0.dtype)
-        return EKFState(
-            mean=jnp.zeros((d,), theta0.dtype),
-            cov=prior_var(basis, sub.offset, pairs) * jnp.eye(d, dtype=theta0.dtype),
-            basis=basis,
-            offset=sub.offset,
-        )
+        return EKFState(mean=jnp.zeros((d,), theta0.dtype),
+                        cov=self.prior_var(basis, sub.offset, pairs) * jnp.eye(d, dtype=theta0.dtype),
+                        basis=basis, offset=sub.offset)
 
-    def init(key: Array, warmup: LabelledPairs, capacity: int = 0) -> EKFState | EKFVBState | EKFRefitState:
+    def warm_start(self, key: Array, warmup: LabelledPairs) -> tuple[EKFState, Array]:
+        """The belief after the warm-up and the initial network θ₀ it was fitted from."""
         k_net, k_sub = jax.random.split(key)
-        theta0 = model.init(k_net)
-        state = fitted_belief(k_sub, theta0, warmup, config.sgd)
-        if refit:  # keeps every label for the re-fits; otherwise the filter keeps no data
-            buffer = make_buffer(warmup, max(capacity, int(warmup.y.shape[0])))
-            return EKFRefitState(*state, data=buffer, theta0=theta0, since_refit=jnp.zeros((), jnp.int32))
-        if not vb:
-            return state
-        a0 = jnp.asarray(config.obs_noise_count / 2.0, theta0.dtype)
-        return EKFVBState(*state, noise_a=a0, noise_b=a0 * scalar_var)
+        theta0 = self.model.init(k_net)
+        return self.fitted_belief(k_sub, theta0, warmup, self.config.sgd), theta0
 
-    def measurement(state, pair: LabelledPairs) -> Callable[[Array], Array]:
+    def measurement(self, state, pair: LabelledPairs) -> Callable[[Array], Array]:
         """h(z) = p(a ≻ b | θ = A z + θ*) for one unbatched pair, in the state's subspace."""
         batched = jax.tree.map(lambda a: a[None], pair)
+        model, beta = self.model, self.beta
         return lambda z: pair_probs(model, state.basis @ z + state.offset, batched, beta)[0]
 
-    def update(key: Array, state, pair: LabelledPairs):
-        if refit:
-            return refit_update(key, state, pair)
-        if not vb:
-            return update_plain(state, pair)  # deterministic: the key is unused
-        h = measurement(state, pair)
+    def condition(self, state, pair: LabelledPairs):
+        """One predict + iterated update with the configured noise (any state with
+        EKFState's fields); returns (state, info)."""
+        config = self.config
+        h = self.measurement(state, pair)
+        mean_pred, cov_pred = predict(state.mean, state.cov, config.process_var)
+        p_before = h(mean_pred)
+        if config.obs_noise == "moment":
+            mean, cov, (s, h_post, v) = moment_update(mean_pred, cov_pred, h, pair.y, config.n_linearize,
+                                                      config.obs_var_floor, config.obs_noise_scale)
+            info = EKFNoiseInfo(predicted_prob=p_before, innovation=pair.y - h_post, innovation_var=s,
+                                cov_trace=jnp.trace(cov), obs_var=2.0 * v)
+        else:
+            mean, cov, (s, h_post) = iterated_update(mean_pred, cov_pred, h, pair.y, self.scalar_var, config.n_linearize)
+            info = EKFInfo(predicted_prob=p_before, innovation=pair.y - h_post, innovation_var=s, cov_trace=jnp.trace(cov))
+        return state._replace(mean=mean, cov=symmetrize(cov)), info
+
+    def method(self, init: Callable, update: Callable, *, rebases: bool = False) -> PosteriorMethod:
+        def sample(key: Array, state: EKFState | EKFVBState | EKFRefitState, n: int) -> Array:
+            z = sample_mvn(key, state.mean, state.cov, n)  # [n, d]
+            return z @ state.basis.T + state.offset
+
+        return PosteriorMethod(name="ekf", init=init, update=update, sample=sample, num_samples=self.config.num_samples,
+                               subspace_gaussian=lambda state: (state.mean, state.cov, state.basis, state.offset),
+                               rebases=rebases)
+
+
+def _plain_method(parts: _Parts) -> PosteriorMethod:
+    """The paper's filter (fixed or moment-matched noise): state :class:`EKFState`; the
+    update is deterministic (its key is unused)."""
+
+    def init(key: Array, warmup: LabelledPairs, capacity: int = 0) -> EKFState:
+        return parts.warm_start(key, warmup)[0]
+
+    def update(key: Array, state: EKFState, pair: LabelledPairs):
+        return parts.condition(state, pair)
+
+    return parts.method(init, update)
+
+
+def _vb_method(parts: _Parts) -> PosteriorMethod:
+    """``obs_noise="vb"``: state :class:`EKFVBState` (the belief plus IG(a, b) over V/2)."""
+    config = parts.config
+
+    def init(key: Array, warmup: LabelledPairs, capacity: int = 0) -> EKFVBState:
+        state, theta0 = parts.warm_start(key, warmup)
+        a0 = jnp.asarray(config.obs_noise_count / 2.0, theta0.dtype)
+        return EKFVBState(*state, noise_a=a0, noise_b=a0 * parts.scalar_var)
+
+    def update(key: Array, state: EKFVBState, pair: LabelledPairs) -> tuple[EKFVBState, EKFVBInfo]:
+        h = parts.measurement(state, pair)
         mean_pred, cov_pred = predict(state.mean, state.cov, config.process_var)
         mean, cov, a, b, (s, v) = vb_noise_update(mean_pred, cov_pred, h, pair.y, state.noise_a, state.noise_b,
                                                   config.n_linearize, config.vb_iters)
@@ -311,32 +301,31 @@ def make_ekf(model: RewardMLP, config: EKFConfig = EKFConfig(), *, beta: float =
                          cov_trace=jnp.trace(cov), obs_var=2.0 * v)
         return state._replace(mean=mean, cov=symmetrize(cov), noise_a=a, noise_b=b), info
 
-    def refit_update(key: Array, state: EKFRefitState, pair: LabelledPairs) -> tuple[EKFRefitState, EKFInfo]:
-        """Filter the label, store it; on every ``refit_every``-th label re-run the warm-up
-        on all labels held (one compiled program: ``lax.cond`` runs one branch)."""
-        filtered, info = update_plain(EKFState(state.mean, state.cov, state.basis, state.offset), pair)
+    return parts.method(init, update)
+
+
+def _refit_method(parts: _Parts) -> PosteriorMethod:
+    """``refit_every > 0``: state :class:`EKFRefitState`. The filter keeps every label in
+    a fixed-capacity buffer; every ``refit_every``-th label re-runs the warm-up on all of
+    them (one compiled program: ``lax.cond`` runs one branch). The basis changes there,
+    so the method ``rebases``."""
+    config, refit_sgd = parts.config, _refit_sgd(parts.config)
+
+    def init(key: Array, warmup: LabelledPairs, capacity: int = 0) -> EKFRefitState:
+        state, theta0 = parts.warm_start(key, warmup)
+        buffer = make_buffer(warmup, max(capacity, int(warmup.y.shape[0])))
+        return EKFRefitState(*state, data=buffer, theta0=theta0, since_refit=jnp.zeros((), jnp.int32))
+
+    def update(key: Array, state: EKFRefitState, pair: LabelledPairs):
+        filtered, info = parts.condition(EKFState(state.mean, state.cov, state.basis, state.offset), pair)
         data = append_pair(state.data, pair)
         since = state.since_refit + 1
 
         def refitted(_):
-            return fitted_belief(key, state.theta0, data.pairs, refit_sgd)
+            return parts.fitted_belief(key, state.theta0, data.pairs, refit_sgd)
 
         belief = jax.lax.cond(since >= config.refit_every, refitted, lambda _: filtered, None)
         since = jnp.where(since >= config.refit_every, 0, since).astype(jnp.int32)
         return EKFRefitState(*belief, data=data, theta0=state.theta0, since_refit=since), info
 
-    def update_plain(state, pair: LabelledPairs):
-        """One predict + iterated update with the fixed V/2 (any state with EKFState's fields)."""
-        h = measurement(state, pair)
-        mean_pred, cov_pred = predict(state.mean, state.cov, config.process_var)
-        p_before = h(mean_pred)
-        mean, cov, (s, h_post) = iterated_update(mean_pred, cov_pred, h, pair.y, scalar_var, config.n_linearize)
-        info = EKFInfo(predicted_prob=p_before, innovation=pair.y - h_post, innovation_var=s, cov_trace=jnp.trace(cov))
-        return state._replace(mean=mean, cov=symmetrize(cov)), info
-
-    def sample(key: Array, state: EKFState, n: int) -> Array:
-        z = sample_mvn(key, state.mean, state.cov, n)  # [n, d]
-        return z @ state.basis.T + state.offset
-
-    return PosteriorMethod(name="ekf", init=init, update=update, sample=sample, num_samples=config.num_samples,
-                           subspace_gaussian=lambda state: (state.mean, state.cov, state.basis, state.offset), rebases=refit)
+    return parts.method(init, update, rebases=True)
