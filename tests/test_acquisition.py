@@ -142,3 +142,62 @@ def test_loglik_clipping_is_for_the_log_only():
 def test_metrics_reject_bad_shapes():
     with pytest.raises(ValueError, match="equal-length"):
         log_likelihood(np.zeros(3), np.zeros(2))
+
+
+def _epig_double_sum(probs, targets, weights):
+    """EPIG in bits by brute force in float64: for each pair and target, the 2 × 2 joint
+    p(y, y*) = Σ_m w_m p_m(y) p_m(y*) and the mutual information Σ p log(p / (p(y) p(y*)))."""
+    out = np.zeros(len(probs))
+    for n, row in enumerate(probs):
+        total = 0.0
+        for t in targets:
+            mi = 0.0
+            for y in (0, 1):
+                py = row if y else 1 - row
+                for ys in (0, 1):
+                    pt = t if ys else 1 - t
+                    joint = float(np.sum(weights * py * pt))
+                    marg = float(np.sum(weights * py)) * float(np.sum(weights * pt))
+                    if joint > 0:
+                        mi += joint * math.log(joint / marg)
+            total += mi
+        out[n] = total / len(targets) / math.log(2)
+    return out
+
+
+@pytest.mark.parametrize("weighted", [False, True])
+def test_epig_matches_a_float64_double_sum(weighted):
+    from prefekf.acquisition import epig
+
+    rng = np.random.default_rng(3)
+    n, m, k = 37, 9, 11
+    probs = rng.uniform(0.02, 0.98, (n, m))
+    probs[0] = 0.5                    # models agree: no information about anything
+    probs[1, :] = [1.0] * 4 + [0.0] * 5  # saturated disagreement: finite, exact zeros inside
+    w = rng.dirichlet(np.ones(m)) if weighted else np.full(m, 1.0 / m)
+    key = jax.random.key(5)
+    with jax.enable_x64(True):
+        got = np.asarray(epig(key, jnp.asarray(probs), jnp.asarray(w) if weighted else None, num_targets=k, target_rows=20,
+                              block_rows=8))
+        idx = np.asarray(jax.random.randint(jax.random.fold_in(key, 2), (k,), 0, 20))
+    assert idx.max() < 20  # targets only from the first target_rows rows (the pool)
+    np.testing.assert_allclose(got, _epig_double_sum(probs, probs[idx], w), rtol=1e-9, atol=1e-12)
+    assert got[0] == pytest.approx(0.0, abs=1e-12) and np.all(got >= 0.0)
+    # float32 with the default block size agrees to rounding; rows beyond target_rows never matter
+    other = probs.copy()
+    other[20:] = rng.uniform(0.02, 0.98, (n - 20, m))
+    f32 = np.asarray(epig(key, jnp.asarray(other, jnp.float32), None if not weighted else jnp.asarray(w, jnp.float32),
+                          num_targets=k, target_rows=20))
+    idx32 = np.asarray(jax.random.randint(jax.random.fold_in(key, 2), (k,), 0, 20))  # 32-bit draws differ from x64's
+    ref = _epig_double_sum(other, other[idx32], w)
+    np.testing.assert_allclose(f32[:20], ref[:20], atol=2e-5)
+
+
+def test_epig_is_bounded_by_infogain():
+    """I(y; y*) ≤ I(y; θ) for every target (data processing: y* depends on x only through
+    θ), so EPIG ≤ InfoGain row by row."""
+    from prefekf.acquisition import epig
+
+    probs = jax.random.uniform(jax.random.key(0), (500, 30), minval=0.01, maxval=0.99)
+    e = np.asarray(epig(jax.random.key(1), probs, num_targets=64))
+    assert np.all(e <= np.asarray(infogain(None, probs)) + 1e-5) and e.max() > 1e-3

@@ -1,8 +1,10 @@
 """Acquisition scores over a pool of queries, picked by name from :data:`ACQUISITIONS`.
 
 Every score takes ``(key, probs)`` with ``probs [P, M]`` = p_{θ_m}(τ_a ≻ τ_b) for each
-pool query and sampled model (model axis last) and returns ``[P]``. A selection rule
-then picks the next query among those not yet asked (:data:`SELECTIONS`):
+pool query and sampled model (model axis last) and returns ``[P]``. InfoGain, disagreement
+and entropy are row-wise; EPIG (:func:`epig`) scores each row against target rows drawn
+from the pool. A selection rule then picks the next query among those not yet asked
+(:data:`SELECTIONS`):
 
 - ``"argmax"`` (the paper): the best score (:func:`select`).
 - ``"power"``: a draw with probability ∝ score^γ (:func:`select_power`; PowerBALD, Kirsch
@@ -28,6 +30,8 @@ __all__ = [
     "infogain",
     "disagreement",
     "entropy",
+    "epig",
+    "EPIG_BLOCK_ROWS",
     "random_scores",
     "ACQUISITIONS",
     "select",
@@ -70,6 +74,52 @@ def entropy(key: Array, probs: Array) -> Array:
     return binary_entropy(jnp.mean(probs, axis=-1))
 
 
+#: Rows per block of :func:`epig` (its [rows, K] joint is built one block at a time).
+EPIG_BLOCK_ROWS = 4096
+
+
+def _epig_rows(probs: Array, target_probs: Array, weights: Array) -> Array:
+    """EPIG in nats of each row against every target, averaged over the targets.
+
+    With the models' weights w̃ ``[M]`` (1/M each for fresh draws):
+        p₁ = P w̃ ``[N]``,  q₁ = P* w̃ ``[K]``,  p₁₁ = P diag(w̃) P*ᵀ ``[N, K]``
+        p₁₀ = p₁ − p₁₁,  p₀₁ = q₁ − p₁₁,  p₀₀ = 1 − p₁ − q₁ + p₁₁   (rounding negatives clipped)
+        I(y; y* | x, x*) = Σ_ab p_ab log p_ab − Σ_a p_a log p_a − Σ_b q_b log q_b
+    and EPIG(x) = (1/K) Σ_k I(y; y*_k). Shapes: probs ``[N, M]``, target_probs ``[K, M]`` → ``[N]``.
+    """
+    p1, q1 = probs @ weights, target_probs @ weights
+    p11 = (probs * weights) @ target_probs.T
+    p10, p01 = p1[:, None] - p11, q1[None, :] - p11
+    p00 = 1.0 - p1[:, None] - q1[None, :] + p11
+    joint = sum(xlogy(c, c) for c in (jnp.maximum(a, 0.0) for a in (p11, p10, p01, p00)))  # [N, K]
+    neg_h = lambda p: xlogy(p, p) + xlogy(1.0 - p, 1.0 - p)
+    return jnp.mean(joint, axis=-1) - neg_h(p1) - jnp.mean(neg_h(q1))
+
+
+def epig(key: Array, probs: Array, weights: Array | None = None, *, num_targets: int = 256,
+         target_rows: int | None = None, block_rows: int = EPIG_BLOCK_ROWS) -> Array:
+    """Expected predictive information gain in bits (Bickford Smith et al., AISTATS 2023):
+    EPIG(x) = E_{x* ~ p*} I(y; y* | x, x*), the information a label on x gives about the
+    label of a *typical* pair x*, instead of about the parameters (InfoGain/BALD).
+
+    The targets x* are ``num_targets`` rows drawn uniformly (with replacement) from the
+    first ``target_rows`` rows of ``probs`` (default all; a scoring pass that stacks pool
+    and test rows passes the pool size, so targets never come from the test pairs), with
+    ``fold_in(key, 2)``. ``weights [M]``: importance weights of the models (default 1/M).
+    Cost O(N·K·M), built ``block_rows`` rows at a time (:func:`_epig_rows`).
+    Shapes: probs ``[N, M]`` → ``[N]``.
+    """
+    n, m = probs.shape
+    w = jnp.full((m,), 1.0 / m, probs.dtype) if weights is None else weights.astype(probs.dtype)
+    idx = jax.random.randint(jax.random.fold_in(key, 2), (num_targets,), 0, n if target_rows is None else target_rows)
+    targets = probs[idx]
+    block = min(block_rows, n)
+    pad = (-n) % block
+    padded = jnp.pad(probs, ((0, pad), (0, 0)), constant_values=0.5).reshape(-1, block, m)
+    nats = jax.lax.map(lambda rows: _epig_rows(rows, targets, w), padded).reshape(-1)[:n]
+    return jnp.maximum(nats, 0.0) / _LN2
+
+
 def random_scores(key: Array, probs: Array) -> Array:
     """Uniform random scores: with :func:`select` this samples without replacement."""
     return jax.random.uniform(key, probs.shape[:1])
@@ -79,6 +129,7 @@ ACQUISITIONS: dict[str, Callable[[Array, Array], Array]] = {
     "infogain": infogain,
     "disagreement": disagreement,
     "entropy": entropy,
+    "epig": epig,
     "random": random_scores,
 }
 

@@ -42,7 +42,7 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 from jax import Array
 
-from .acquisition import binary_entropy
+from .acquisition import binary_entropy, epig
 from .linalg import JITTER, add_jitter, symmetrize
 
 __all__ = [
@@ -193,6 +193,7 @@ WEIGHTED_ACQUISITIONS: dict[str, Callable[[Array, Array, Array], Array]] = {
     "infogain": lambda key, p, w: weighted_infogain(p, w),
     "disagreement": lambda key, p, w: weighted_disagreement(p, w),
     "entropy": lambda key, p, w: weighted_entropy(p, w),
+    "epig": lambda key, p, w: epig(key, p, w),
     "random": _weighted_random,
 }
 

@@ -33,7 +33,7 @@ from ._fields import ConfigError, build, check, setting, to_dict
 
 __all__ = [
     "ConfigError", "RunConfig", "TaskConfig", "ModelConfig", "MethodConfig", "AcquisitionConfig", "RuntimeConfig",
-    "FLAT_NAMES", "SECTIONS", "resolve_flat", "config_from_dict",
+    "FLAT_NAMES", "SECTIONS", "ADDED_SETTINGS", "resolve_flat", "config_from_dict",
 ]
 
 
@@ -148,13 +148,14 @@ class MethodConfig:
 class AcquisitionConfig:
     """How the next query is chosen (paper §4: arg-max InfoGain over the pool)."""
 
-    name: str = setting("infogain", choices=_acquisitions, help="Acquisition score: infogain, disagreement, entropy or random.")
+    name: str = setting("infogain", choices=_acquisitions, help="Acquisition score: infogain, disagreement, entropy, epig or random.")
     selection: str = setting("argmax", choices=_selections, help="Pick the next query: argmax (the paper) or power (a draw ∝ score^power).")
     selection_power: float = setting(1.0, gt=0.0, help="Exponent of --selection power.")
     scoring: str = setting("amortised", choices=("exact", "amortised"),
                            help="Pool scoring: exact (fresh posterior draws every label) or amortised (draws kept, "
                                 "one group redrawn per label, importance-weighted; PreferenceEKF only).")
     refresh_groups: int = setting(10, ge=1, help="Amortised scoring: draws are refreshed in this many groups (one per label).")
+    epig_targets: int = setting(256, ge=1, help="EPIG: target pairs drawn from the pool per pass (cost ∝ pool × M × this).")
 
     def __post_init__(self) -> None:
         check(self, "acquisition")
@@ -320,6 +321,27 @@ class RunConfig:
     def flat(self) -> dict[str, Any]:
         """Every leaf setting by flat name (method options under ``method_options``)."""
         return {name: self.get(name) for name in FLAT_NAMES if name not in ("subspace_dim", "subspace")}
+
+    def identity(self) -> dict[str, Any]:
+        """:meth:`to_dict` without the settings of :data:`ADDED_SETTINGS` that hold the value
+        reproducing the behaviour from before they existed: what names a run (sweep run
+        ids) and binds an annotation store, so that adding a setting renames no old run
+        and refuses no old store."""
+        tree = self.to_dict()
+        for path, legacy in ADDED_SETTINGS.items():
+            node = tree
+            for p in path[:-1]:
+                node = node.get(p, {})
+            if path[-1] in node and node[path[-1]] == legacy:
+                del node[path[-1]]
+        return tree
+
+
+#: Settings added after run directories, sweeps and stores already existed → the value
+#: that behaves as before they existed (a missing key in a recorded config means it).
+ADDED_SETTINGS: dict[tuple[str, ...], Any] = {
+    ("acquisition", "epig_targets"): 256,   # only read by --acquisition epig
+}
 
 
 def config_from_dict(d: Mapping[str, Any], *, where: str = "config.json") -> RunConfig:

@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 
 from . import amortised
-from .acquisition import ACQUISITIONS, binary_entropy, make_selector, select
+from .acquisition import ACQUISITIONS, binary_entropy, epig, make_selector, select
 from .config import RunConfig
 from .models import RewardMLP
 from .posteriors import PosteriorMethod
@@ -75,12 +75,23 @@ def resolved_scoring(config: RunConfig, method: PosteriorMethod) -> str:
     return "amortised" if wants and method.subspace_gaussian is not None else "exact"
 
 
+def _pool_scores(acq: Any, n_pool: int) -> tuple[Callable[..., Any], Callable[..., Any]]:
+    """The acquisition's score ``(key, probs)`` and weighted score ``(key, probs, w̃)`` over
+    the stacked pool + test rows. EPIG draws its ``epig_targets`` target pairs from the
+    first ``n_pool`` rows, the pool, never from the test pairs."""
+    if acq.name == "epig":
+        k = acq.epig_targets
+        return (lambda key, probs: epig(key, probs, num_targets=k, target_rows=n_pool),
+                lambda key, probs, w: epig(key, probs, w, num_targets=k, target_rows=n_pool))
+    return ACQUISITIONS[acq.name], amortised.WEIGHTED_ACQUISITIONS[acq.name]
+
+
 def make_passes(config: RunConfig, task: Task, model: RewardMLP, method: PosteriorMethod, beta: float) -> Passes:
     """The scoring passes of a run (pure and jittable; nothing is compiled here)."""
     acq, rt = config.acquisition, config.runtime
     m, n_pool = method.num_samples, task.pool.size
     scores_pool = acq.name != "random"
-    score, weighted_score = ACQUISITIONS[acq.name], amortised.WEIGHTED_ACQUISITIONS[acq.name]
+    score, weighted_score = _pool_scores(acq, n_pool)
     choose = make_selector(acq.selection, acq.selection_power) if scores_pool else (lambda key, s, asked: select(s, asked))
 
     def prob_fn(queries: QuerySet) -> Callable[[Any], Any]:
