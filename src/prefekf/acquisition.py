@@ -10,10 +10,9 @@ from the pool. A selection rule then picks the next query among those not yet as
 - ``"power"``: a draw with probability ∝ score^γ (:func:`select_power`; PowerBALD, Kirsch
   et al. 2023, "Stochastic Batch Acquisition"). Arg-max acquisition keeps asking the
   pairs nearest the model's decision boundary; when the reward class cannot separate the
-  labels (SOAR eggplant's success/failure from 7-d proprioception: a linear reward fit
-  to *all* training pairs is right 74 % of the time), many of those pairs are ones even
-  that model gets wrong (38 % of the asked pairs against 25 % of the pool; BENCHMARKS.md)
-  and the posterior fits them. Sampling ∝ score keeps the preference for informative
+  labels (SOAR's success/failure from 7-d proprioception), many of those pairs are ones
+  even a model fit to all training pairs gets wrong, and the posterior fits them
+  (BENCHMARKS.md, "SOAR: active querying and the test split"). Sampling ∝ score keeps the preference for informative
   pairs but spreads the queries over the pool; γ → ∞ recovers arg-max.
 """
 

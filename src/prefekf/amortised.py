@@ -22,10 +22,9 @@ Rolling refresh (a variant): redraw only a group of the M draws from each new be
 the draws then come from a mixture of the last few beliefs and the balance-heuristic
 weight p_t(z) / Σ_j (n_j / M) q_j(z) (Veach & Guibas 1995; multiple importance sampling)
 replaces p_t / q (:func:`mixture_log_density`, :func:`rolling_step`): every label costs
-1/R of a pass and the draws never lag more than R − 1 labels. Measured on the default
-task (``benchmarks/bench_scoring.py --part ess``, active InfoGain, V = 0.07, 60 labels):
-plain reweighting with a redraw at ESS < M/2 needs 19 full passes for 61 scorings; the
-rolling refresh with R = 4 keeps a median ESS of 82 (minimum 46) at 1/4 pass per label.
+1/R of a pass and the draws never lag more than R − 1 labels (how many full passes plain
+reweighting needs and what ESS the rolling refresh keeps: BENCHMARKS.md, "Amortised
+scoring and bfloat16").
 
 Everything here is a pure function (no jit); the loop jits. Densities use the same
 jittered covariance Σ + JITTER·I that :func:`prefekf.linalg.sample_mvn` samples from, so

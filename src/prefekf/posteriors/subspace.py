@@ -20,10 +20,9 @@ Two constructions (paper §4 and appendix "Implementation details"), picked by n
   This is the mode used when there is no warm-up data.
 
 Learning rate: the paper's appendix text says 1e-4, the authors' released configuration
-3e-3. At 1e-4 the iterates barely move (‖θ* − θ₀‖ ≈ 0.36 against ‖θ₀‖ ≈ 11 on
-walker2d-mixed) and only 10–20 of the 200 singular directions carry more than float32
-noise. 3e-3 won the tuning comparison of {1e-4, 1e-3, 3e-3, 1e-2} on tuning data
-(BENCHMARKS.md, "EKF fidelity (issue 9): tuning"), so it is the default;
+3e-3. At 1e-4 the iterates barely move and few of the 200 singular directions carry more
+than float32 noise; 3e-3 won the tuning comparison of {1e-4, 1e-3, 3e-3, 1e-2} on tuning
+data (BENCHMARKS.md, "EKF fidelity: tuning"), so it is the default;
 ``-o sgd.learning_rate=1e-4`` gives the paper text's value.
 """
 
