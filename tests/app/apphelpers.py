@@ -60,3 +60,50 @@ def start_server(args: list[str], port: int, env_extra: dict | None = None, time
             time.sleep(0.3)
     proc.kill()
     raise RuntimeError(f"server did not start in {timeout} s")
+
+
+class SlowEngine:
+    """An engine whose transitions take ``delay`` seconds longer (a bigger model's), to
+    test what waits on them; results are the wrapped engine's."""
+
+    def __init__(self, engine, delay: float):
+        self._engine, self.delay = engine, delay
+
+    def __getattr__(self, name):
+        return getattr(self._engine, name)
+
+    def advance(self, *args, **kwargs):
+        time.sleep(self.delay)
+        return self._engine.advance(*args, **kwargs)
+
+
+class ThreadServer:
+    """uvicorn serving ``app`` on a free port in a daemon thread (a real socket and event
+    loop, in this process): ``with ThreadServer(app) as srv: srv.port``."""
+
+    def __init__(self, app):
+        import uvicorn
+
+        self.port = free_port()
+        self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning"))
+        self.thread = None
+
+    def __enter__(self) -> "ThreadServer":
+        import threading
+
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+        self.thread.start()
+        t0 = time.monotonic()
+        while not self.server.started:
+            if time.monotonic() - t0 > 30 or not self.thread.is_alive():
+                raise RuntimeError("the server did not start")
+            time.sleep(0.02)
+        return self
+
+    @property
+    def base(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def __exit__(self, *exc) -> None:
+        self.server.should_exit = True
+        self.thread.join(15)

@@ -147,7 +147,7 @@ def test_token_is_required_then_remembered(make_session):
 
 def test_binding_beyond_localhost_requires_a_token():
     assert access_token("127.0.0.1", None) == (None, None)
-    assert access_token("localhost", "given") == ("given", None)
+    assert access_token("localhost", "given-token") == ("given-token", None)
     token, warning = access_token("0.0.0.0", None)
     assert token and len(token) >= 20 and "unencrypted" in warning
-    assert access_token("192.168.1.5", "mine")[0] == "mine"
+    assert access_token("192.168.1.5", "mine-mine")[0] == "mine-mine"

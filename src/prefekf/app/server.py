@@ -11,8 +11,11 @@ Routes (documented for clients in docs/annotate.md):
     GET  /media/<start>-<length>.webm|json   a segment's video or plot data
 
 Session errors map to HTTP statuses: :class:`InvalidRequest` → 422, :class:`Conflict`
-→ 409, :class:`QueryTimeout` → 503. With a token every request needs it: ``?token=``
-once (answered with a cookie), the cookie, or ``Authorization: Bearer``; else 401.
+→ 409 (a replayed undone answer with its ``undone_at``), :class:`QueryTimeout` → 503, a
+store that cannot journal → 503 (retry with the same ``answer_id``). With a token every
+request needs it: ``?token=`` once (answered with a cookie), the cookie, or
+``Authorization: Bearer``; else 401. Bodies over :data:`~prefekf.app.guard.MAX_BODY`
+bytes → 413; error messages never echo the input (:mod:`prefekf.app.guard`).
 """
 
 
@@ -24,21 +27,29 @@ from typing import Any, Literal, Optional
 
 from .._optional import require
 from .export import EXPORT_FORMATS, export_text
+from .guard import BodyLimit, check_token, clip, describe_invalid, local_target, same_secret
 from .media import Media
-from .records import ANNOTATOR_PATTERN, Conflict, InvalidRequest, Query, QueryTimeout
-from .session import AnnotationSession
+from .records import ANNOTATOR_PATTERN, Conflict, InvalidRequest, Query, QueryTimeout, SessionError
+from .session import AnnotationSession, AnswerUndone
+from .store import StoreError
 
-__all__ = ["create_app", "query_json", "access_token", "LOCAL_HOSTS", "TOKEN_COOKIE"]
+__all__ = ["create_app", "query_json", "access_token", "LOCAL_HOSTS", "TOKEN_COOKIE", "STATE_WAIT_S"]
 
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
 TOKEN_COOKIE = "prefekf_token"
 _STATIC = resources.files("prefekf.app") / "static"
+#: GET /api/state waits at most this long for a running update, then answers with the
+#: last applied posterior (``"updating": true``).
+STATE_WAIT_S = 1.0
+#: names an error message may repeat (anything else in a location came from the client)
+_FIELDS = frozenset({"body", "query", "path", "header", "cookie", "query_id", "answer", "answer_id", "annotator", "format", "name"})
 
 
 def access_token(host: str, token: str | None) -> tuple[str | None, str | None]:
     """The token to require and a warning to print: on localhost none unless given; on any
     other address the given one or a generated one, and the warning that the traffic is
-    unencrypted."""
+    unencrypted. ServeError for a token that cannot travel in a URL, cookie and header."""
+    token = check_token(token)
     if host in LOCAL_HOSTS:
         return token, None
     return (token or secrets.token_urlsafe(18),
@@ -59,6 +70,7 @@ def create_app(session: AnnotationSession, media: Media | None = None, *, token:
     """The FastAPI application serving ``session`` (and ``media``, if given)."""
     fastapi = require("fastapi", "app", "prefekf annotate")
     from fastapi import Body, FastAPI, HTTPException, Query as Q, Request
+    from fastapi.exceptions import RequestValidationError
     from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, PlainTextResponse, RedirectResponse
     from fastapi.staticfiles import StaticFiles
     from pydantic import BaseModel, ConfigDict, Field
@@ -74,64 +86,71 @@ def create_app(session: AnnotationSession, media: Media | None = None, *, token:
         model_config = ConfigDict(extra="forbid")
         annotator: Optional[str] = Field(default=None, pattern=f"^{ANNOTATOR_PATTERN}$")
 
+    token = check_token(token)
     app = FastAPI(title="prefekf annotate", docs_url=None, redoc_url=None, openapi_url=None)
     annotator_q = Q(None, pattern=f"^{ANNOTATOR_PATTERN}$")
 
     @app.middleware("http")
-    async def check_token(request: Request, call_next):
+    async def token_gate(request: Request, call_next):
         if token is None:
             return await call_next(request)
-        given = request.query_params.get("token")
-        if given is not None and secrets.compare_digest(given, token):
+        if same_secret(request.query_params.get("token"), token):
             if request.method == "GET" and not request.url.path.startswith(("/api/", "/media/")):
                 params = [(k, v) for k, v in request.query_params.multi_items() if k != "token"]
-                target = request.url.path + ("?" + "&".join(f"{k}={v}" for k, v in params) if params else "")
-                response = RedirectResponse(target, status_code=303)
+                # the decoded ASGI path: Starlette's request.url.path re-parses it (a tab vanishes, "/%09/x" → "//x")
+                response = RedirectResponse(local_target(request.scope["path"], params), status_code=303)
             else:
                 response = await call_next(request)
             response.set_cookie(TOKEN_COOKIE, token, httponly=True, samesite="strict")
             return response
         auth = request.headers.get("authorization", "")
-        cookie = request.cookies.get(TOKEN_COOKIE, "")
-        if secrets.compare_digest(cookie, token) or secrets.compare_digest(auth, f"Bearer {token}"):
+        if same_secret(request.cookies.get(TOKEN_COOKIE), token) or (auth[:7] == "Bearer " and same_secret(auth[7:], token)):
             return await call_next(request)
         return JSONResponse({"detail": "access token required: open the URL printed by prefekf annotate (…?token=…)"},
                             status_code=401)
 
-    def call(fn, *args, **kwargs):
-        try:
-            return fn(*args, **kwargs)
-        except InvalidRequest as e:
-            raise HTTPException(422, str(e)) from None
-        except Conflict as e:
-            raise HTTPException(409, str(e)) from None
-        except QueryTimeout as e:
-            raise HTTPException(503, str(e), headers={"Retry-After": "1"}) from None
+    app.add_middleware(BodyLimit)  # outermost: no body over the cap reaches anything else
+
+    @app.exception_handler(RequestValidationError)
+    async def invalid_request(request: Request, exc: RequestValidationError):
+        return JSONResponse({"detail": describe_invalid(exc.errors(), _FIELDS)}, status_code=422)
+
+    @app.exception_handler(SessionError)
+    async def session_error(request: Request, exc: SessionError):
+        status = 422 if isinstance(exc, InvalidRequest) else 409 if isinstance(exc, Conflict) else 503
+        body: dict[str, Any] = {"detail": clip(exc, 500)}
+        if isinstance(exc, AnswerUndone):
+            body["undone_at"] = exc.undone_at
+        return JSONResponse(body, status_code=status, headers={"Retry-After": "1"} if isinstance(exc, QueryTimeout) else None)
+
+    @app.exception_handler(StoreError)
+    async def store_error(request: Request, exc: StoreError):
+        return JSONResponse({"detail": clip(exc, 500)}, status_code=503, headers={"Retry-After": "1"})
 
     @app.get("/api/query")
     def get_query(annotator: Optional[str] = annotator_q):
-        q = call(session.next_query, annotator, timeout=60.0)
+        q = session.next_query(annotator, timeout=60.0)
         if q is None:
-            st = call(session.state, annotator)
+            st = session.state(annotator)
             return {"done": True, "step": st["num_answers"], "budget": st["budget"]}
         return query_json(session, media, q)
 
     @app.post("/api/answer")
     def post_answer(body: AnswerBody = Body(...)):
-        return call(session.answer, body.query_id, body.answer, annotator=body.annotator, answer_id=body.answer_id)
+        return session.answer(body.query_id, body.answer, annotator=body.annotator, answer_id=body.answer_id)
 
     @app.post("/api/undo")
     def post_undo(body: Optional[UndoBody] = Body(None)):
-        return call(session.undo, body.annotator if body is not None else None)
+        return session.undo(body.annotator if body is not None else None)
 
     @app.get("/api/state")
     def get_state(annotator: Optional[str] = annotator_q):
-        return call(session.state, annotator)
+        return session.state(annotator, wait=STATE_WAIT_S)
 
     @app.get("/api/export")
     def get_export(format: str = Q("jsonl"), annotator: Optional[str] = annotator_q):
         if format not in ("jsonl", "csv"):
-            raise HTTPException(422, f"format {format!r}: expected jsonl or csv")
+            raise HTTPException(422, "format: expected jsonl or csv")
         text = export_text(session.store.rows(annotator=annotator), format)
         return PlainTextResponse(text, media_type=EXPORT_FORMATS[format],
                                  headers={"Content-Disposition": f'attachment; filename="labels.{format}"'})
@@ -140,7 +159,7 @@ def create_app(session: AnnotationSession, media: Media | None = None, *, token:
     def get_media(name: str):
         seg = media.parse(name) if media is not None else None
         if seg is None:
-            raise HTTPException(404, f"{name}: not a segment of this dataset")
+            raise HTTPException(404, "not a segment of this dataset")
         if media.kind == "plot":
             return media.plot(seg)
         return FileResponse(media.video(seg), media_type="video/webm", headers={"Cache-Control": "max-age=86400"})

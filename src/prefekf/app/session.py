@@ -7,7 +7,10 @@
     session.state()                       # progress, test log-likelihood, posterior digest
 
 Every answer is committed to the store (:mod:`prefekf.app.store`) before the posterior is
-updated; the update and the next pass run on a background :class:`~prefekf.app.worker.Worker`.
+updated, and journaled there before it is acknowledged; an existing store is checked
+against the session's settings before anything is compiled or opened for writing, so a
+refusal changes no file. The update and the next pass run on a background
+:class:`~prefekf.app.worker.Worker`.
 While the person looks at a query the worker computes the position after each answer
 they may give — the more likely side first (the model's prediction), then the other,
 then "equal", then "skip" — so the matching one is usually ready when the answer
@@ -37,28 +40,27 @@ import numpy as np
 
 from ..config import RunConfig
 from ..datasets import TrajectoryDataset, load_dataset
-from .engine import Engine, Position, posterior_digest
+from .binding import claim_store, store_meta
+from .engine import Engine, Position
 from .records import (Conflict, InvalidRequest, Query, QueryTimeout, annotation_task, canonical_answer, check_annotator,
-                      config_differences, dataset_fingerprint, label_of, learner_record, request_sha, segments_of)
-from .store import AnswerStore, StoreError, now_iso
+                      dataset_fingerprint, label_of, request_sha, segments_of)
+from .store import StoreClaim, now_iso
+from .tracked import TrackedPosterior as _Posterior
 from .worker import SPECULATIVE, URGENT, Worker
 
-__all__ = ["AnnotationSession"]
+__all__ = ["AnnotationSession", "AnswerUndone"]
 
 log = logging.getLogger(__name__)
 SHARED = "*"
 
 
-class _Posterior:
-    """Mutable bookkeeping of one posterior (guarded by the session's condition)."""
+class AnswerUndone(Conflict):
+    """A repeated ``answer_id`` whose answer was undone (HTTP 409, with ``undone_at``)."""
 
-    def __init__(self, key: str, pos: Position, committed: int, curve: list[tuple[int, float]]):
-        self.key, self.pos, self.committed, self.curve = key, pos, committed, curve
-        self.pending: dict[str, Query] = {}                       # annotator -> the query it is shown
-        self.spec: dict[tuple[str, Any], tuple[Position, Any]] = {}  # (query_id, label) -> (base, future)
-        self.busy = 0                                             # transitions queued or running
-        self.updates = 0                                          # committed answers that update (pool, not skip)
-        self.error: BaseException | None = None
+    def __init__(self, undone_at: str):
+        super().__init__(f"this answer_id's answer was undone at {undone_at}; nothing was stored — "
+                         "answer the current query with a new answer_id")
+        self.undone_at = undone_at
 
 
 class AnnotationSession:
@@ -78,10 +80,15 @@ class AnnotationSession:
             dataset = engine.task.dataset
         ds = dataset if dataset is not None else load_dataset(config.task.dataset, seed=config.task.dataset_seed, require_rewards=False)
         self.dataset, self.fingerprint = ds, dataset_fingerprint(ds)
-        self.store = self._open_store(store)
+        claim = self._claim_store(store)  # checked, nothing changed yet: a refusal leaves the files as they were
         try:
             self.task = annotation_task(config, ds) if engine is None else engine.task
             self.engine = Engine(config, self.task) if engine is None else engine
+            self.store = claim.open(self._meta())
+        except BaseException:
+            claim.release()
+            raise
+        try:
             self._cv = threading.Condition(threading.RLock())
             self._posteriors: dict[str, _Posterior] = {}
             #: transitions served by a finished speculation (hit), one still running when the
@@ -96,30 +103,16 @@ class AnnotationSession:
             raise
 
     # -- opening
-    def _open_store(self, path: str | os.PathLike | None) -> AnswerStore:
-        meta = {"config": json.dumps(learner_record(self.config), sort_keys=True), "dataset_fingerprint": self.fingerprint,
-                "dataset": self.dataset.source or self.dataset.name, "shared_posterior": "1" if self.shared else "0"}
+    def _meta(self) -> dict[str, str]:
+        return store_meta(self.config, self.dataset, self.fingerprint, self.shared)
+
+    def _claim_store(self, path: str | os.PathLike | None) -> StoreClaim:
         if path is None:
             import tempfile
 
             self._tmp = tempfile.TemporaryDirectory(prefix="prefekf-annotate-")
             path = Path(self._tmp.name) / "answers.db"
-        store = AnswerStore.open(path, create_meta=meta)
-        try:
-            diffs = config_differences(json.loads(store.meta["config"]), learner_record(self.config))
-            if diffs:
-                raise StoreError(f"{store.path}: made with other learner settings: {'; '.join(diffs)}; "
-                                 "use the store's settings or another --store")
-            if store.meta.get("shared_posterior") != meta["shared_posterior"]:
-                was = "with" if store.meta.get("shared_posterior") == "1" else "without"
-                raise StoreError(f"{store.path}: made {was} --shared-posterior; use the same setting or another --store")
-            if store.meta.get("dataset_fingerprint") != self.fingerprint:
-                raise StoreError(f"{store.path}: made with another dataset ({store.meta.get('dataset')}, fingerprint "
-                                 f"{store.meta.get('dataset_fingerprint', '')[:12]}…; now {meta['dataset']}, {self.fingerprint[:12]}…)")
-        except BaseException:
-            store.close()
-            raise
-        return store
+        return claim_store(path, self._meta(), self.config)
 
     def _rebuild(self, key: str, upto: int | None = None) -> _Posterior:
         """A posterior from its recorded answers (the store is the truth), those up to
@@ -240,19 +233,22 @@ class AnnotationSession:
         if not isinstance(query_id, str) or not query_id:
             raise InvalidRequest("query_id: expected a non-empty string")
         if answer not in ("left", "right", "equal", "skip", "a", "b"):
-            raise InvalidRequest(f"answer {answer!r}: expected one of left, right, equal, skip")
+            raise InvalidRequest("answer: expected one of left, right, equal, skip")
         answer_id = str(uuid.uuid4()) if answer_id is None else str(answer_id)
         sha = request_sha(query_id, answer, annotator)
         with self._cv:
             old = self.store.get(answer_id)
             if old is not None:
+                if old["undone_at"] is not None:
+                    raise AnswerUndone(old["undone_at"])
                 if old["request_sha"] != sha:
-                    raise Conflict(f"answer_id {answer_id!r} was already used for another answer")
+                    raise Conflict("this answer_id was already used for another answer")
+                self.store.acknowledge()  # in case the first attempt stored it but could not journal it
                 return json.loads(old["response"])
             post = self._posterior(annotator)
             q = post.pending.get(annotator)
             if q is None or q.query_id != query_id:
-                raise Conflict(f"query {query_id!r} is not the current query of {annotator!r}"
+                raise Conflict(f"the query_id given is not the current query of {annotator!r}"
                                + (f" (that is {q.query_id!r})" if q is not None else ""))
             canonical = canonical_answer(q, answer)
             label = label_of(canonical)
@@ -261,7 +257,7 @@ class AnnotationSession:
             n_after = post.committed + 1
             response = {"step": n_after, "done": n_after >= self.total, "predicted_left": q.predicted_left()}
             row = self._row(post, q, answer, canonical, label, n_after, answer_id, sha, response)
-            seq = self.store.insert(row)  # committed before any update
+            seq = self.store.insert(row, acknowledge=False)  # committed before any update
             post.committed += 1
             post.updates += int(row["update_step"] is not None)
             del post.pending[annotator]
@@ -273,6 +269,7 @@ class AnnotationSession:
             post.spec.clear()
             post.busy += 1
             self.worker.submit(URGENT, lambda: self._apply(post, q, label, seq, chosen))
+            self.store.acknowledge()  # journaled (fsync'd) before the response goes out
         return response
 
     def undo(self, annotator: str | None = None, *, timeout: float = 60.0) -> dict[str, Any]:
@@ -289,7 +286,7 @@ class AnnotationSession:
             last = mine[-1]
             if last["phase"] == "warmup" and any(r["phase"] == "pool" for r in rows):
                 raise Conflict("the warm-up is complete; its answers can no longer be undone")
-            self.store.mark_undone(last["seq"])
+            self.store.mark_undone(last["seq"], acknowledge=False)
             post.committed -= 1
             post.updates -= int(last["phase"] == "pool" and last["label"] is not None)
             upto = max(r["seq"] for r in rows)
@@ -299,22 +296,29 @@ class AnnotationSession:
             post.pending.pop(annotator, None)
             post.busy += 1
             self.worker.submit(URGENT, lambda: self._replace_posterior(post, upto))
+            self.store.acknowledge()
             return {"step": post.committed, "undone": last["query_id"]}
 
-    def state(self, annotator: str | None = None, *, timeout: float = 60.0) -> dict[str, Any]:
+    def state(self, annotator: str | None = None, *, timeout: float = 60.0, wait: float | None = None) -> dict[str, Any]:
         """Progress, the latest test log-likelihood (None without test labels), the curve
-        and the posterior digest, once pending updates are applied."""
+        and the posterior digest, once pending updates are applied — or, with ``wait``,
+        after at most ``wait`` seconds, with the last applied posterior (``updating``
+        true: a progress poll never stalls behind a running transition)."""
         annotator = self._annotator(annotator)
         with self._cv:
             post = self._posterior(annotator)
-            self._wait_idle(post, time.monotonic() + timeout)
+            try:
+                self._wait_idle(post, time.monotonic() + (timeout if wait is None else wait))
+            except QueryTimeout:
+                if wait is None:
+                    raise
             pos = post.pos
             own = post.committed if not self.shared else len(self.store.rows(posterior=post.key, annotator=annotator))
             return {"annotator": annotator, "num_answers": post.committed, "own_answers": own, "budget": self.total,
                     "warmup": self.engine.num_warmup, "labels_budget": self.engine.budget, "done": post.committed >= self.total,
                     "phase": "pool" if pos.ready else "warmup", "test_loglik": pos.test_loglik,
-                    "curve": [[n, v] for n, v in post.curve], "posterior_digest": posterior_digest(pos.belief),
-                    "shared_posterior": self.shared, "has_test_labels": self.engine.has_labels,
+                    "curve": [[n, v] for n, v in post.curve], "posterior_digest": post.digest(),
+                    "updating": bool(post.busy), "shared_posterior": self.shared, "has_test_labels": self.engine.has_labels,
                     "method": self.config.method.name, "acquisition": self.config.acquisition.name,
                     "dataset": self.dataset.name}
 

@@ -41,15 +41,20 @@ def annotate(
 
     Answers go to --store (SQLite, one committed transaction per answer); restarting on the same store replays them
     and continues. Export them with `prefekf export-labels`, or make a run directory with `prefekf run --labels STORE`.
+    Every refusal (a flag, a port in use, a store made otherwise) is one line, exit 2, and leaves the store as it was.
     """
     os.environ.setdefault("MUJOCO_GL", "egl")
     quiet_third_party()
+    from urllib.parse import quote
+
     from .._optional import require
 
+    sock = None
     try:
         require("fastapi", "app", "prefekf annotate")
         uvicorn = require("uvicorn", "app", "prefekf annotate")
         from ..app import AnnotationSession, Media, create_app, start_autopilot
+        from ..app.guard import bind_socket
         from ..app.records import check_annotator, dataset_fingerprint
         from ..app.server import LOCAL_HOSTS, access_token
         from ..config import RunConfig
@@ -62,6 +67,8 @@ def annotate(
         config = RunConfig(**settings, **({"method_options": opts} if opts else {}))
         local = host in LOCAL_HOSTS
         token, warning = access_token(host, token)
+        sock = bind_socket(host, port)  # before the dataset and the store: a bind failure touches nothing
+        port = sock.getsockname()[1]
         console.print(f"loading {config.task.dataset}…", highlight=False)
         ds = load_dataset(config.task.dataset, seed=config.task.dataset_seed, require_rewards=False)
         media = Media(ds, dataset_fingerprint(ds), render=render, cache_dir=media_dir)
@@ -70,21 +77,30 @@ def annotate(
         console.print("preparing queries and compiling the step functions…", highlight=False)
         session = AnnotationSession(config, store, annotator=annotator, shared_posterior=shared_posterior, speculate=speculate,
                                     dataset=ds, on_media=media.prerender)
-    except _errors() as e:
-        fail(e, debug)
-        return
+    except BaseException as e:
+        if sock is not None:
+            sock.close()
+        from ..app.guard import ServeError
+
+        if isinstance(e, (*_errors(), ServeError)):
+            fail(e, debug)
+            return
+        raise
     try:
+        for note in session.store.notes:
+            console.print(f"note: {note}", highlight=False, soft_wrap=True)
         st = session.state()
         app = create_app(session, media, token=token)
-        url = f"http://{host if local or host not in ('0.0.0.0', '::') else 'HOST'}:{port}/" + (f"?token={token}" if token else "")
+        url = f"http://{host if local or host not in ('0.0.0.0', '::') else 'HOST'}:{port}/" + (f"?token={quote(token, safe='')}" if token else "")
         out.print(f"prefekf annotate: {ds.name}, {config.method.name}/{config.acquisition.name}, store {session.store.path} "
                   f"({st['num_answers']} / {st['budget']} answers of {annotator})\nopen {url}", highlight=False, soft_wrap=True)
         if warning:
             console.print(f"[yellow]warning:[/] {warning}", highlight=False)
         if autopilot:
             start_autopilot(session, annotator, think_s=autopilot_think)
-        uvicorn.run(app, host=host, port=port, log_level="warning")
+        uvicorn.Server(uvicorn.Config(app, log_level="warning")).run(sockets=[sock])
     finally:
+        sock.close()
         session.close()
         media.close()
 

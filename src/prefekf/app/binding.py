@@ -1,0 +1,48 @@
+"""A store bound to a session's settings: the meta a new store records, and the checks an
+existing store must pass before the session opens it (docs/annotate.md, "The store")."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from ..config import RunConfig
+from ..datasets import TrajectoryDataset
+from .records import config_differences, learner_record
+from .store import AnswerStore, StoreClaim, StoreError
+
+__all__ = ["store_meta", "check_store_meta", "claim_store"]
+
+
+def store_meta(config: RunConfig, dataset: TrajectoryDataset, fingerprint: str, shared: bool) -> dict[str, str]:
+    """What a new store records of the session: learner settings, data, posterior sharing."""
+    return {"config": json.dumps(learner_record(config), sort_keys=True), "dataset_fingerprint": fingerprint,
+            "dataset": dataset.source or dataset.name, "shared_posterior": "1" if shared else "0"}
+
+
+def check_store_meta(path: Path, meta: dict[str, str], expected: dict[str, str], config: RunConfig) -> None:
+    """StoreError naming the first way the store at ``path`` was made differently."""
+    diffs = config_differences(json.loads(meta["config"]), learner_record(config))
+    if diffs:
+        raise StoreError(f"{path}: made with other learner settings: {'; '.join(diffs)}; use the store's settings or another --store")
+    if meta.get("shared_posterior") != expected["shared_posterior"]:
+        was = "with" if meta.get("shared_posterior") == "1" else "without"
+        raise StoreError(f"{path}: made {was} --shared-posterior; use the same setting or another --store")
+    if meta.get("dataset_fingerprint") != expected["dataset_fingerprint"]:
+        raise StoreError(f"{path}: made with another dataset ({meta.get('dataset')}, fingerprint "
+                         f"{meta.get('dataset_fingerprint', '')[:12]}…; now {expected['dataset']}, {expected['dataset_fingerprint'][:12]}…)")
+
+
+def claim_store(path: str | os.PathLike, expected: dict[str, str], config: RunConfig) -> StoreClaim:
+    """The store's writer lock, an existing store checked against ``expected`` (see
+    :meth:`AnswerStore.claim`: a refusal changes no file); :meth:`StoreClaim.open` it
+    once the session is ready to write."""
+    claim = AnswerStore.claim(path)
+    try:
+        if claim.meta is not None:
+            check_store_meta(claim.path, claim.meta, expected, config)
+    except BaseException:
+        claim.release()
+        raise
+    return claim
