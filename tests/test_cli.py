@@ -75,6 +75,7 @@ def test_incomplete_runs_are_continued_or_replaced_never_clobbered(tmp_path):
     out = tmp_path / "run"
     with RunWriter.open(out, budget=2) as w:
         w.write_config(prefekf.RunConfig(dataset="synthetic").to_dict())
+        w.checkpoint([np.zeros(3)], {"step": 0, "rows": [{"step": 0}], "asked": []})  # a committed first step
         w.fail("KeyboardInterrupt")
     one_line_error(cli(["run", *S, "--out", out]), "--resume")
     one_line_error(cli(["run", "--resume", out, "--budget", "3"]), "recorded config")
@@ -112,7 +113,7 @@ def test_bad_input_is_one_line_before_any_computation(tmp_path, args, needle):
             i = base.index(flag)
             del base[i : i + 2]
     one_line_error(cli(["run", *base, *args, "--out", tmp_path / "r"]), needle)
-    assert not (tmp_path / "r").exists() or run_status(tmp_path / "r") != "complete"
+    assert not (tmp_path / "r").exists()  # refused before the run directory is made
 
 
 def test_os_errors_at_the_target_are_one_line(tmp_path, monkeypatch):

@@ -153,3 +153,25 @@ def test_an_unwritable_results_folder_is_one_line(tmp_path, monkeypatch):
     monkeypatch.setattr(pathlib.Path, "mkdir", denied)
     with pytest.raises(RunDirError, match="permission denied"):
         make_report(tmp_path)
+
+
+def test_per_task_tables_show_the_settings_that_vary(tmp_path):
+    """Runs with different --pool-size (a setting shared by the methods) and an EKF-only
+    option: the pool size is a column, the option splits the EKF's column, no row is empty."""
+    for pool, shift in ((500, 0.0), (1000, 0.1)):
+        for seed in (0, 1):
+            fake_run(tmp_path / f"ekf-{pool}-{seed}", seed=seed, pool_size=pool, curve=(-0.6, -0.5, -0.30 + shift))
+            fake_run(tmp_path / f"drop-{pool}-{seed}", method="dropout", seed=seed, pool_size=pool, curve=(-0.6, -0.5, -0.40 + shift))
+    make_report(tmp_path, n_resamples=200)
+    text = (tmp_path / "report.md").read_text()
+    assert "| task | pool_size | PreferenceEKF | Dropout |" in text
+    assert "| synthetic | 500 | -0.300 | -0.400 |" in text and "| synthetic | 1000 | -0.200 | -0.300 |" in text
+    assert "| task | pool_size | acquisition | PreferenceEKF | best baseline | its final | margin |" in text
+    assert "| synthetic | 1000 | infogain | -0.200 | Dropout | -0.300 | +0.100 |" in text
+    best = read_csv(tmp_path / "tables" / "ekf_vs_best_baseline.csv")
+    assert sorted(x["settings"] for x in best) == ["pool_size=1000", "pool_size=500"] and "factors" not in best[0]
+    fake_run(tmp_path / "ekf-d50", pool_size=500, subspace_dim=50, curve=(-0.6, -0.5, -0.25))
+    make_report(tmp_path, n_resamples=200)
+    text = (tmp_path / "report.md").read_text()
+    assert "| task | pool_size | PreferenceEKF | PreferenceEKF · subspace_dim=50 | Dropout |" in text
+    assert "| synthetic | 500 | -0.300 | -0.250 | -0.400 |" in text and "| synthetic | 1000 | -0.200 | – | -0.300 |" in text

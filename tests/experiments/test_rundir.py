@@ -58,3 +58,48 @@ def test_newer_format_and_damaged_posterior_are_refused_by_name(tmp_path):
     (d / "prefekf-run.json").write_text(json.dumps({**marker, "format_version": RUN_FORMAT_VERSION + 1}))
     with pytest.raises(RunDirError, match=f"format version {RUN_FORMAT_VERSION + 1}"):
         read_run(d)
+
+
+def test_a_run_that_stopped_before_its_first_step_is_replaced_without_overwrite(tmp_path):
+    """Failed (or killed) before the first checkpoint and metrics row: nothing a rerun would
+    not recompute, so a new run takes the directory; with a committed step it is refused."""
+    from prefekf.experiments.rundir import check_target, has_progress
+
+    d = tmp_path / "run"
+    for status in ("failed", "running"):
+        with RunWriter.open(d, overwrite=True, budget=2) as w:
+            w.write_config({"budget": 2})
+            if status == "failed":
+                w.fail("ConfigError: bad input")
+        (d / "mine.txt").write_text("keep")
+        assert run_status(d) == status and not has_progress(d)
+        assert check_target(d) == status
+        with RunWriter.open(d, budget=3) as w:
+            marker = json.loads((d / "prefekf-run.json").read_text())
+            assert marker["status"] == "running" and marker["budget"] == 3 and "error" not in marker
+            assert not (d / "config.json").exists() and (d / "mine.txt").read_text() == "keep"
+            with pytest.raises(RunDirError, match="another prefekf process"):  # a live writer is never replaced
+                RunWriter.open(d, budget=3)
+    with RunWriter.open(d, overwrite=True, budget=2) as w:
+        w.write_metrics([{"step": 0}], ["step"])
+        w.fail("KeyboardInterrupt")
+    assert has_progress(d)
+    with pytest.raises(RunDirError, match="incomplete run.*--resume"):
+        check_target(d)
+    with RunWriter.open(d, overwrite=True, budget=2) as w:
+        w.checkpoint([np.zeros(2)], {"step": 0, "rows": [], "asked": []})
+    with pytest.raises(RunDirError, match="--overwrite"):
+        RunWriter.open(d, budget=2)
+
+
+def test_a_plain_file_is_not_a_missing_run_directory(tmp_path):
+    from prefekf.experiments.rundir import check_target
+
+    f = tmp_path / "afile"
+    f.write_text("x")
+    with pytest.raises(RunDirError, match="is a file, not a run directory"):
+        read_run(f)
+    with pytest.raises(RunDirError, match="is a file, not a run directory; --resume"):
+        check_target(f, resume=True)
+    with pytest.raises(RunDirError, match="run directory does not exist"):
+        read_run(tmp_path / "nothing")

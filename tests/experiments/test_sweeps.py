@@ -157,7 +157,8 @@ def test_failed_run_is_recorded_not_fatal(tmp_path):
     assert sweep["counts"]["failed"] == 1 and sweep["runs"][0]["status"] == "failed" and sweep["status"] == "finished"
     assert sweep["spec"]["tasks"] == ["synthetic"] and sweep["spec"]["base"]["segment_length"] == 5000  # the grid, recorded
     assert not any(is_complete(p) for p in (tmp_path / "res" / "runs").rglob("*"))
-    assert {run_status(p) for p in (tmp_path / "res" / "runs").glob("*/*")} == {"failed"}  # marked, kept
+    # refused before its run directory was made (README, run-directory rules): failures.json alone records it
+    assert not [p for p in (tmp_path / "res" / "runs").glob("*/*") if run_status(p) is not None]
 
 
 def _rows_without_timing(run_dir: Path):

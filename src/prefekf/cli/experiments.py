@@ -148,6 +148,7 @@ def sweep(
             seeds=seed_list, methods=_split_values(methods), acquisitions=_split_values(acquisitions), include_random=include_random,
             base=base, grid=_parse_grid(grid or []), method_options=parse_options(option or []))
         if dry_run:
+            sweeps.check_results_dir(out_dir, backend=backend, cpus_per_run=cpus_per_run)  # what the real sweep checks first
             planned = sweeps.plan(spec_obj)
             for p in planned:
                 state = run_status(out_dir / sweeps.RESULTS_SUBDIR / p.run_id) or "todo"
@@ -191,6 +192,7 @@ def _offline_rl_sweep(reward_sweep: Optional[Path], out_dir: Path, preset_name: 
                                   seeds=sweeps.parse_seeds(_split_values(seeds)) if seeds else None,
                                   methods=_split_values(methods), acquisitions=_split_values(acquisitions))
         if dry_run:
+            sweeps.check_results_dir(out_dir, backend=run_kwargs["backend"], cpus_per_run=run_kwargs["cpus_per_run"])
             for p in planned:
                 state = run_status(out_dir / sweeps.RESULTS_SUBDIR / p.run_id) or "todo"
                 out.print(f"{state:9s} {p.run_id}", highlight=False, soft_wrap=True)

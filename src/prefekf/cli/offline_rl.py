@@ -15,14 +15,16 @@ __all__ = ["label", "offline_rl"]
 
 def label(
     run_dir: Path = typer.Argument(..., help="A complete reward-learning run directory (prefekf run)."),
-    out_file: Path = typer.Option(..., "--out", help="The relabelled D4RL-schema .hdf5 file to write."),
+    out_file: Path = typer.Option(..., "--out", help="The relabelled D4RL-schema .hdf5 file to write (never the dataset read, nor a file in the run directory)."),
     dataset: Optional[str] = typer.Option(None, "--dataset", "-d", help="Dataset to relabel: built-in name or D4RL .hdf5 (default: the run's own)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out file."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out, if an earlier `prefekf label` wrote it."),
     debug: bool = typer.Option(False, help="Show tracebacks."),
 ) -> None:
     """Relabel every transition with the run's learned reward (posterior mean, z-scored, clipped to ±10).
 
     The file keeps the dataset's actions, terminals, timeouts, next observations and infos/qpos, infos/qvel; its attributes record the run's config, method, commit, date, the transform and the reference scores.
+
+    Relabelling the run's own dataset checks that it is still the data the run learned from (the fingerprint in its summary.json) and refuses otherwise.
     """
     from ..offline_rl.relabel import relabel
 

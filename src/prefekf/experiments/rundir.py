@@ -21,8 +21,11 @@ the marker (or, for runs written before the marker existed, every legacy run fil
 Nothing else is ever deleted or overwritten: ``--out`` on a non-empty folder that is not a
 run directory is refused, a complete run is replaced only with ``overwrite`` (and then
 only the files prefekf wrote are removed), an incomplete one is continued with
-``resume`` or replaced with ``overwrite``. The target is checked, created and locked
-before any computation; the lock (``fcntl.flock`` on ``.prefekf-lock``) refuses a second
+``resume`` or replaced with ``overwrite`` — except one that stopped before its first
+committed step (:func:`has_progress`: no checkpoint, no metrics row), which a new run
+replaces without ``overwrite`` since it holds nothing a rerun would not recompute. The
+target is checked (:func:`check_target`) before any computation and created and locked
+(:meth:`RunWriter.open`) once the run's inputs are validated; the lock (``fcntl.flock`` on ``.prefekf-lock``) refuses a second
 writer and is released by the OS when the process dies. Every file is written to a
 temporary name and moved into place, so a kill leaves the previous version; leftover
 temporary files are cleaned the next time the directory is opened.
@@ -46,7 +49,7 @@ from .files import (TMP_MARK, RunDirError, json_safe, load_arrays, os_error, rea
                     save_npy, write_json)
 
 __all__ = [
-    "RunDirError", "RunWriter", "RunFiles", "Checkpoints", "check_target", "RUN_FORMAT_VERSION", "MARKER", "run_status", "is_complete", "is_run_dir",
+    "RunDirError", "RunWriter", "RunFiles", "Checkpoints", "check_target", "has_progress", "RUN_FORMAT_VERSION", "MARKER", "run_status", "is_complete", "is_run_dir",
     "read_run", "iter_run_dirs", "run_kind", "REWARD_KIND", "OFFLINE_RL_KIND", "json_safe", "os_error", "write_json", "read_json", "clean_leftovers", "save_arrays", "load_arrays",
 ]
 
@@ -139,7 +142,7 @@ def read_run(path: str | os.PathLike, *, require_complete: bool = True) -> RunFi
     p = Path(path)
     status = run_status(p)
     if status is None:
-        raise RunDirError(f"{p}: not a prefekf run directory (no {MARKER})" if p.is_dir() else f"{p}: run directory does not exist")
+        raise RunDirError(f"{p}: not a prefekf run directory (no {MARKER})" if p.is_dir() else _missing_dir(p))
     marker = read_json(p / MARKER) if (p / MARKER).is_file() else {"format_version": 1, "status": "complete"}
     version = marker.get("format_version")
     if not isinstance(version, int) or version > RUN_FORMAT_VERSION:
@@ -154,6 +157,30 @@ def read_run(path: str | os.PathLike, *, require_complete: bool = True) -> RunFi
         raise RunDirError(f"{p / 'metrics.json'}: field 'rows' must be a list of objects")
     summary = read_json(p / "summary.json") if status == "complete" else None
     return RunFiles(p, marker, config, rows, summary)
+
+
+def _missing_dir(p: Path, what: str = "run directory") -> str:
+    """Why ``p`` (not a directory) cannot be read as a ``what``: a file there, or nothing."""
+    if p.exists():
+        return f"{p}: is a file, not a {what}"
+    return f"{p}: {what} does not exist"
+
+
+def has_progress(path: str | os.PathLike) -> bool:
+    """Whether an incomplete run got as far as its first committed step: a checkpoint
+    (``checkpoint/meta.json``) or a metrics row. A run that failed (or was killed) before
+    that holds nothing a rerun would not recompute; :func:`check_target` lets a new run
+    replace it without ``overwrite``."""
+    p = Path(path)
+    if (p / CHECKPOINT / "meta.json").is_file():
+        return True
+    if not (p / "metrics.json").is_file():
+        return False
+    try:
+        rows = read_json(p / "metrics.json").get("rows")
+    except RunDirError:
+        return True  # unreadable: keep it, the user decides
+    return bool(rows)
 
 
 def iter_run_dirs(root: str | os.PathLike, *, kind: str | None = REWARD_KIND) -> Iterable[Path]:
@@ -172,6 +199,8 @@ def check_target(path: str | os.PathLike, *, overwrite: bool = False, resume: bo
     flag that would help if not); returns its run status. Changes nothing."""
     p = Path(path).expanduser().absolute()
     if p.exists() and not p.is_dir():
+        if resume:
+            raise RunDirError(f"{p}: is a file, not a run directory; --resume takes the run directory")
         raise RunDirError(f"{p}: exists and is not a directory; choose another --out")
     parent = next((a for a in p.parents if a.exists()), None)
     if parent is not None and not parent.is_dir():
@@ -183,7 +212,7 @@ def check_target(path: str | os.PathLike, *, overwrite: bool = False, resume: bo
         raise RunDirError(f"{p}: no run to resume here")
     if status == "complete" and not overwrite and not resume:
         raise RunDirError(f"{p}: holds a complete run; pass --overwrite to replace it (or choose another --out)")
-    if status in ("running", "failed") and not (overwrite or resume):
+    if status in ("running", "failed") and not (overwrite or resume) and has_progress(p):
         raise RunDirError(f"{p}: holds an incomplete run (status {status}); continue it with --resume {p} "
                           "or replace it with --overwrite")
     return status
@@ -264,7 +293,7 @@ class RunWriter:
         os.ftruncate(fd, 0)
         os.write(fd, f"{os.getpid()}\n".encode())
         clean_leftovers(p)
-        if overwrite and status is not None and not resume:
+        if status is not None and not resume and (overwrite or status != "complete"):  # check_target allowed it
             for name in _OWN:
                 if name != LOCK:
                     target = p / name

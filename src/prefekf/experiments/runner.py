@@ -22,13 +22,16 @@ import numpy as np
 from ..config import ConfigError, RunConfig, config_from_dict
 from ..datasets import load_dataset
 from ..loop import METRIC_COLUMNS, LoopCheckpoint, LoopResult, build_method, resolve_beta, run_loop
-from ..models import LabelledPairs, RewardMLP
+from ..models import RewardMLP
 from ..posteriors import PosteriorMethod
 from ..queries import Normalizer
 from ..task import Task, prepare_task
 from .figures import plot_metrics
+from .fingerprint import dataset_fingerprint
+from .memory import check_memory
+from .posterior_file import posterior_arrays, read_posterior, state_layout
 from .reward_quality import run_reward_quality
-from .rundir import RunDirError, RunWriter, load_arrays, read_run
+from .rundir import RunDirError, RunWriter, check_target, read_run
 
 __all__ = ["RunState", "Result", "reward_function", "enable_compile_cache", "config_record", "posterior_arrays", "run", "write_run", "load_run", "LoadedRun", "NonFiniteMetricError", "environment"]
 
@@ -159,26 +162,6 @@ def config_record(config: RunConfig, task: Task, method: PosteriorMethod) -> dic
     return {**config.to_dict(), "resolved": _resolved(config, task, method)}
 
 
-def posterior_arrays(state: Any, model: RewardMLP, task: Task, capacity: int) -> dict[str, np.ndarray]:
-    import json
-
-    leaves = jax.tree.leaves(state)
-    arrays = {f"state_{i}": np.asarray(x) for i, x in enumerate(leaves)}
-    arrays["normalizer_mean"] = task.normalizer.mean
-    arrays["normalizer_std"] = task.normalizer.std
-    if task.normalizer.clip is not None:
-        arrays["normalizer_clip"] = np.asarray(task.normalizer.clip, np.float64)
-    meta = {"obs_dim": model.obs_dim, "warmup": task.warmup.size, "max_len": task.max_len, "capacity": capacity, "num_leaves": len(leaves)}
-    arrays["meta_json"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
-    return arrays
-
-
-def _state_treedef(method: PosteriorMethod, obs_dim: int, warmup: int, max_len: int, capacity: int) -> Any:
-    n, L, D = warmup, max_len, obs_dim
-    warm = LabelledPairs(jnp.zeros((n, L, D)), jnp.ones((n, L)), jnp.zeros((n, L, D)), jnp.ones((n, L)), jnp.zeros(n), jnp.ones(n))
-    return jax.tree.structure(jax.eval_shape(lambda k, w: method.init(k, w, capacity), jax.random.key(0), warm))
-
-
 def _check_finite(row: dict[str, Any]) -> None:
     for k in _METRICS:
         v = row.get(k)
@@ -193,7 +176,7 @@ def _summary(config, ds, task, model, method, loop: LoopResult, timing: dict[str
         "warmup_metrics": {k: rows[0][k] for k in _METRICS},
         "best_test_loglik": float(max(r["test_loglik"] for r in rows)),
         "timing": {**loop.summary, **timing},
-        "dataset": ds.summary(),
+        "dataset": {**ds.summary(), "fingerprint": dataset_fingerprint(ds)},
         "task": task.summary(),
         "method": method.name,
         "num_params": model.num_params,
@@ -212,7 +195,7 @@ def _resume_point(writer: RunWriter, config: RunConfig, method: PosteriorMethod,
     n_scoring = int(meta.get("scoring_leaves", 0))
     scoring = tuple(jnp.asarray(x) for x in leaves[len(leaves) - n_scoring:]) if n_scoring else None
     leaves = leaves[: len(leaves) - n_scoring]
-    treedef = _state_treedef(method, model.obs_dim, task.warmup.size, task.max_len, task.warmup.size + config.budget)
+    treedef = jax.tree.structure(state_layout(method, model.obs_dim, task.warmup.size, task.max_len, task.warmup.size + config.budget))
     if treedef.num_leaves != len(leaves):
         raise RunDirError(f"{writer.path}: checkpoint holds {len(leaves)} arrays, method {config.method.name!r} needs "
                           f"{treedef.num_leaves}; rerun with --overwrite")
@@ -233,23 +216,37 @@ def run(
 ) -> Result:
     """Run active preference learning as ``config`` says; write ``out_dir`` if given.
 
-    ``out_dir`` is checked and locked first (:meth:`RunWriter.open`: ``overwrite``
-    replaces an earlier run, ``resume`` continues an incomplete one with the same config).
+    ``out_dir`` is checked first (:func:`check_target`: ``overwrite`` replaces an earlier
+    run, ``resume`` continues an incomplete one with the same config), then every input is
+    validated — memory estimate, dataset, pool and test sizes, the method's options
+    against the network — and only then is the directory created and locked
+    (:meth:`RunWriter.open`), so a refused input leaves no run directory behind.
     ``on_phase`` hears "loading dataset", "preparing queries", "compiling", … as they start.
     """
     t0 = time.perf_counter()
     phase = on_phase or (lambda _: None)
+    if out_dir is not None:
+        _check_out(config, out_dir, overwrite=overwrite, resume=resume)
+    prepared = _prepare(config, phase, on_ready, t0)
     writer = RunWriter.open(out_dir, overwrite=overwrite, resume=resume, budget=config.budget) if out_dir is not None else None
     with RunWriter.guarding(writer):
-        if writer is not None and resume and (writer.path / "config.json").is_file():
-            recorded = config_from_dict(read_run(writer.path, require_complete=False).config, where=str(writer.path / "config.json"))
-            if recorded != config:
-                raise ConfigError(f"{writer.path}: the run was started with another config; resume it with its own (prefekf run --resume DIR)")
         if writer is not None and writer.status == "complete":
             raise RunDirError(f"{writer.path}: the run is already complete; nothing to do")
         if writer is not None and not resume:  # recorded first, so a run killed at any point can be resumed
             writer.write_config(config.to_dict())
-        return _run(config, writer, t0, phase, on_step, on_ready)
+        return _run(prepared, writer, t0, phase, on_step)
+
+
+def _check_out(config: RunConfig, out_dir: str | os.PathLike, *, overwrite: bool, resume: bool) -> None:
+    """What :meth:`RunWriter.open` will check, plus a resumed run's recorded config; reads only."""
+    status = check_target(out_dir, overwrite=overwrite, resume=resume)
+    p = Path(out_dir).expanduser().absolute()
+    if resume and status == "complete":
+        raise RunDirError(f"{p}: the run is already complete; nothing to do")
+    if resume and (p / "config.json").is_file():
+        recorded = config_from_dict(read_run(p, require_complete=False).config, where=str(p / "config.json"))
+        if recorded != config:
+            raise ConfigError(f"{p}: the run was started with another config; resume it with its own (prefekf run --resume DIR)")
 
 
 def enable_compile_cache(folder: str | os.PathLike | None = None) -> Path | None:
@@ -271,7 +268,24 @@ def enable_compile_cache(folder: str | os.PathLike | None = None) -> Path | None
     return path
 
 
-def _run(config, writer, t0, phase, on_step, on_ready) -> Result:
+@dataclass
+class _Prepared:
+    """A run's validated inputs: the data, the task and the method, before any directory exists."""
+
+    config: RunConfig
+    ds: Any
+    task: Task
+    model: RewardMLP
+    method: PosteriorMethod
+    same_compute: dict[str, Any] | None
+    t_data: float
+    t_task: float
+
+
+def _prepare(config: RunConfig, phase: Callable[[str], None], on_ready: Callable[[Task], None] | None, t0: float) -> _Prepared:
+    """Check the memory estimate, load the data, prepare the task and build the method
+    (each refusal is one ConfigError / DatasetError / QueryError naming the input)."""
+    check_memory(config)  # before the data: a lower bound from the settings alone
     if config.runtime.compile_cache:
         enable_compile_cache()
     phase("loading dataset")
@@ -290,6 +304,14 @@ def _run(config, writer, t0, phase, on_step, on_ready) -> Result:
         same_compute = matched_update_steps(config, task)
         config = config.replace(**{"method.options.update_steps": same_compute["update_steps"]})
     model, method = build_method(config, ds.obs_dim, task.max_len)
+    check_memory(config, ds.obs_dim, task.max_len)
+    return _Prepared(config, ds, task, model, method, same_compute, t_data, t_task)
+
+
+def _run(prepared: _Prepared, writer: RunWriter | None, t0: float, phase: Callable[[str], None],
+         on_step: Callable[[dict[str, Any]], None] | None) -> Result:
+    config, ds, task, model, method = prepared.config, prepared.ds, prepared.task, prepared.model, prepared.method
+    t_data, t_task, same_compute = prepared.t_data, prepared.t_task, prepared.same_compute
     capacity = task.warmup.size + config.budget
     resume_from = _resume_point(writer, config, method, model, task) if writer is not None else None
     if writer is not None:
@@ -339,26 +361,13 @@ def write_run(result: Result, out_dir: str | os.PathLike, *, overwrite: bool = F
 
 def load_run(run_dir: str | os.PathLike) -> LoadedRun:
     """Load a complete run directory, including its posterior (any format version this
-    prefekf reads; older ones are refused with a message naming their version)."""
-    import json
-
+    prefekf reads; older ones are refused with a message naming their version). The
+    posterior is checked against the run's config (:func:`.posterior_file.read_posterior`:
+    shapes, dtypes, finiteness), so a damaged file is one RunDirError naming the array."""
     files = read_run(run_dir)
     p = files.path
     config = config_from_dict(files.config, where=str(p / "config.json"))
-    arrays = load_arrays(p / "posterior.npz")
-    try:
-        meta = json.loads(bytes(arrays["meta_json"]).decode())
-        leaves = [arrays[f"state_{i}"] for i in range(meta["num_leaves"])]
-        clip = float(arrays["normalizer_clip"]) if "normalizer_clip" in arrays else None
-        normalizer = Normalizer(arrays["normalizer_mean"], arrays["normalizer_std"], clip)
-    except (KeyError, ValueError, UnicodeDecodeError) as e:
-        raise RunDirError(f"{p / 'posterior.npz'}: missing or unreadable field ({e})") from None
-    model, method = build_method(config, meta["obs_dim"], meta["max_len"])
-    treedef = _state_treedef(method, meta["obs_dim"], meta["warmup"], meta["max_len"], meta["capacity"])
-    if treedef.num_leaves != len(leaves):
-        version = files.marker.get("format_version", 1)
-        raise RunDirError(f"{p / 'posterior.npz'}: holds {len(leaves)} arrays, method {config.method.name!r} needs "
-                          f"{treedef.num_leaves} (run directory format version {version}, written by an older prefekf)")
-    state = jax.tree.unflatten(treedef, [jnp.asarray(x) for x in leaves])
+    model, method, state, normalizer = read_posterior(p / "posterior.npz", config, files.config,
+                                                      files.marker.get("format_version", 1))
     return LoadedRun(config=config, rows=files.rows, summary=files.summary, model=model, method=method, state=state,
                      normalizer=normalizer, path=p)

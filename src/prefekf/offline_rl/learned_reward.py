@@ -5,7 +5,9 @@ posterior's ``M`` models once, and returns :class:`LearnedReward`: a callable
 ``obs [T, obs_dim] → (mean [T], std [T])`` of the per-state reward ``r_θ(s)`` over the
 ``M`` models, with the run's own feature normalisation (fitted on its training states)
 applied inside. The per-state mean is what relabelling and offline RL use
-(:mod:`.relabel`); the std is the posterior's disagreement.
+(:mod:`.relabel`); the std is the posterior's disagreement. Used on the run's own dataset,
+:meth:`LearnedReward.check_dataset` tells whether that dataset is still the one the run
+learned from (its recorded fingerprint).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import numpy as np
 
 from ..config import ConfigError
 from ..experiments import load_run
+from ..experiments.fingerprint import check_fingerprint, recorded_fingerprint
 from ..experiments.rundir import REWARD_KIND, RunDirError, run_kind
 
 __all__ = ["LearnedReward", "RewardSourceError", "load_reward"]
@@ -49,6 +52,18 @@ class LearnedReward:
             raise RewardSourceError(f"{self.run_dir}: the run's reward takes observations of size {self.obs_dim}, "
                                     f"got shape {tuple(obs.shape)}")
         return self._fn(obs)
+
+    @property
+    def dataset_fingerprint(self) -> str | None:
+        """The fingerprint of the dataset the run learned from (``summary.json``; None for
+        runs written before it was recorded)."""
+        return recorded_fingerprint(self.summary)
+
+    def check_dataset(self, dataset: Any, *, where: str) -> None:
+        """Refuse (:class:`~prefekf.experiments.fingerprint.FingerprintError`, one line
+        naming ``where`` and both fingerprints) a ``dataset`` that is meant to be the run's
+        own but is not the data it learned from — e.g. its file was relabelled in place."""
+        check_fingerprint(self.dataset_fingerprint, dataset, where=where, run=str(self.run_dir))
 
     def mean(self, observations: np.ndarray) -> np.ndarray:
         """Only the posterior-mean reward ``[T]``."""

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from ..datasets import DatasetError, detect_kind, generate_builtin, load_d4rl_hdf5, write_d4rl_hdf5
+from ..datasets import DatasetError, builtin_cached, detect_kind, generate_builtin, load_d4rl_hdf5, load_dataset, write_d4rl_hdf5
 from .learned_reward import LearnedReward, RewardSourceError, load_reward
 from .reference_scores import ENV_ID_ATTR, REF_MAX_ATTR, REF_MIN_ATTR, reference_scores
 from .reward_transform import REWARD_CLIP, RewardTransform, transform_rewards
@@ -109,32 +109,68 @@ def _transform_record(t: RewardTransform) -> dict[str, Any]:
             "clip": t.clip, "floor": t.floor, "doc": "prefekf.offline_rl.reward_transform"}
 
 
-def relabel(run_dir: str | os.PathLike[str], out: str | os.PathLike[str], *, dataset: str | os.PathLike[str] | None = None,
-            overwrite: bool = False) -> Path:
-    """Write ``out``: ``dataset`` (default: the run's own ``task.dataset``) with the run's
-    learned reward (module docstring). Returns the path written.
+def _same_file(a: Path, b: Path) -> bool:
+    """Whether ``a`` and ``b`` name one file (``samefile`` where both exist, else the resolved paths)."""
+    try:
+        if a.exists() and b.exists():
+            return os.path.samefile(a, b)
+    except OSError:
+        pass
+    return a.expanduser().resolve() == b.expanduser().resolve()
 
-    Raises:
-        RunDirError: ``run_dir`` is not a complete reward-learning run.
-        RewardSourceError: the dataset's observation size differs from the run's.
-        TransitionsError / DatasetError: no ``actions``, a schema error, ``out`` exists
-            (without ``overwrite``) or cannot be written.
-    """
-    out = Path(out).expanduser()
-    if out.exists() and (out.is_dir() or not overwrite):
-        raise DatasetError(f"{out}: exists; choose another --out" + ("" if out.is_dir() else " or pass --overwrite"))
-    reward = load_reward(run_dir)
-    task = reward.config.get("task", {})
-    name = str(dataset) if dataset is not None else str(task.get("dataset"))
-    src = resolve_dataset(name, seed=int(task.get("dataset_seed", 0)) if dataset is None else 0)
-    arrays = read_d4rl_arrays(src)
-    obs = arrays["observations"]
-    r, mean, std, t = learned_rewards(reward, obs, where=f"dataset {name}")
-    refs = reference_scores(src)
-    attrs = read_file_attrs(src)
-    env_id = attrs.get(ENV_ID_ATTR)
-    infos = {k: v for k, v in arrays.items() if k.startswith("infos/") and k not in ("infos/qpos", "infos/qvel")}
-    infos.update({"infos/learned_reward_mean": mean, "infos/learned_reward_std": std})
+
+def _is_relabelled(path: Path) -> bool:
+    """Whether ``path`` is a file an earlier ``prefekf label`` wrote (its attributes say so)."""
+    try:
+        attrs = read_file_attrs(path)
+    except Exception:  # not HDF5, unreadable: not ours
+        return False
+    return attrs.get("kind") == "relabelled" and attrs.get("prefekf_command") == "prefekf label"
+
+
+def _check_out(out: Path, run_dir: Path, overwrite: bool) -> None:
+    """Refuse a directory, a file inside the run directory, or an existing file without
+    ``overwrite`` (checks that need no data)."""
+    if out.is_dir():
+        raise DatasetError(f"{out}: is a directory; choose another --out")
+    run = run_dir.expanduser().resolve()
+    if run in out.expanduser().resolve().parents:
+        raise DatasetError(f"{out}: inside the run directory {run_dir}; write the relabelled file elsewhere")
+    if out.exists() and not overwrite:
+        raise DatasetError(f"{out}: exists; choose another --out or pass --overwrite")
+
+
+def _check_not_a_source(out: Path, sources: list[tuple[str, Path | None]]) -> None:
+    """Refuse ``out`` when it is one of the datasets read (the one relabelled, the run's
+    own), and an existing ``out`` that an earlier ``prefekf label`` did not write."""
+    for what, src in sources:
+        if src is not None and _same_file(out, src):
+            raise DatasetError(f"{out}: is {what}; relabelling writes a new file — choose another --out")
+    if out.exists() and not _is_relabelled(out):
+        raise DatasetError(f"{out}: exists and was not written by `prefekf label`; --overwrite replaces only an earlier "
+                           "relabelled file — choose another --out")
+
+
+def _run_dataset_path(name: str, seed: int) -> Path | None:
+    """The file of the run's own dataset, where there is one without generating anything."""
+    try:
+        kind = detect_kind(name)
+        if kind == "builtin" and builtin_cached(name, seed=seed) is False:
+            return None
+        return resolve_dataset(name, seed=seed) if kind in ("builtin", "d4rl") else None
+    except DatasetError:
+        return None
+
+
+def _check_own_dataset(reward: LearnedReward, name: str, seed: int, src: Path) -> None:
+    """The run's own dataset must be the one it learned from: its fingerprint as recorded
+    in ``summary.json`` (:mod:`prefekf.experiments.fingerprint`)."""
+    if reward.dataset_fingerprint is not None:
+        reward.check_dataset(load_dataset(name, seed=seed, require_rewards=False), where=f"dataset {src}")
+
+
+def _metadata(run_dir: Path, reward: LearnedReward, name: str, src: Path, t: RewardTransform, refs: Any,
+              attrs: dict[str, Any]) -> dict[str, Any]:
     md = {
         "name": f"{Path(src).stem}-relabelled",
         "kind": "relabelled",
@@ -153,13 +189,49 @@ def relabel(run_dir: str | os.PathLike[str], out: str | os.PathLike[str], *, dat
         "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "prefekf_command": "prefekf label",
     }
-    if env_id:
-        md[ENV_ID_ATTR] = str(env_id)
+    if attrs.get(ENV_ID_ATTR):
+        md[ENV_ID_ATTR] = str(attrs[ENV_ID_ATTR])
     for key in ("max_episode_steps",):
         if key in attrs:
             md[key] = attrs[key]
     if refs is not None:
         md[REF_MIN_ATTR], md[REF_MAX_ATTR] = refs.r_random, refs.r_best
+    return md
+
+
+def relabel(run_dir: str | os.PathLike[str], out: str | os.PathLike[str], *, dataset: str | os.PathLike[str] | None = None,
+            overwrite: bool = False) -> Path:
+    """Write ``out``: ``dataset`` (default: the run's own ``task.dataset``) with the run's
+    learned reward (module docstring). Returns the path written.
+
+    ``out`` is never one of the datasets read (the one relabelled, the run's own) nor a
+    file inside the run directory; ``overwrite`` replaces only a file an earlier
+    ``prefekf label`` wrote. Relabelling the run's own dataset checks that it is still
+    the data the run learned from (the fingerprint in ``summary.json``).
+
+    Raises:
+        RunDirError: ``run_dir`` is not a complete reward-learning run, or its posterior is damaged.
+        RewardSourceError: the dataset's observation size differs from the run's.
+        TransitionsError / DatasetError: no ``actions``, a schema error, a refused ``out``
+            (see above), the run's own dataset changed since the run, or ``out`` cannot be written.
+    """
+    out, run_path = Path(out).expanduser(), Path(run_dir).expanduser()
+    _check_out(out, run_path, overwrite)
+    reward = load_reward(run_path)
+    task = reward.config.get("task", {})
+    own_name, own_seed = str(task.get("dataset")), int(task.get("dataset_seed", 0))
+    name = str(dataset) if dataset is not None else own_name
+    src = resolve_dataset(name, seed=own_seed if dataset is None else 0)
+    own_src = src if dataset is None else _run_dataset_path(own_name, own_seed)
+    _check_not_a_source(out, [("the dataset being relabelled", src), ("the run's input dataset", own_src)])
+    if own_src is not None and _same_file(src, own_src):
+        _check_own_dataset(reward, own_name, own_seed, src)
+    arrays = read_d4rl_arrays(src)
+    obs = arrays["observations"]
+    r, mean, std, t = learned_rewards(reward, obs, where=f"dataset {name}")
+    infos = {k: v for k, v in arrays.items() if k.startswith("infos/") and k not in ("infos/qpos", "infos/qvel")}
+    infos.update({"infos/learned_reward_mean": mean, "infos/learned_reward_std": std})
+    md = _metadata(run_path, reward, name, src, t, reference_scores(src), read_file_attrs(src))
     return write_d4rl_hdf5(out, obs, arrays["actions"], r, arrays["terminals"],
                            arrays.get("timeouts", np.zeros(obs.shape[0], bool)), qpos=arrays.get("infos/qpos"),
                            qvel=arrays.get("infos/qvel"), next_observations=arrays.get("next_observations"), metadata=md,

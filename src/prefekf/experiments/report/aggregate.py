@@ -88,26 +88,38 @@ def warmup_table(groups: dict[GroupKey, list[RunRecord]], est: Estimator) -> lis
 def per_task_final(groups: dict[GroupKey, list[RunRecord]], est: Estimator) -> list[dict[str, Any]]:
     """:func:`final_metrics` per task and group (step-0 and final values, AUC, … over the
     task's seeds), each row with its ``task``."""
-    return [{"task": task, **final_metrics({key: [r for r in rs if r.task == task]}, est)[0]}
+    return [{"task": task, **final_metrics({key: [r for r in rs if r.task == task]}, est)[0], "factors": key[2]}
             for key, rs in groups.items() for task in sorted({r.task for r in rs})]
 
 
+def _own_options(x: dict[str, Any]) -> bool:
+    """Whether a :func:`per_task_final` row has method options of its own among its
+    settings (such a row is not comparable across methods)."""
+    factors = x.get("factors")
+    if factors is None:  # a row without its factors: only one without settings compares
+        return bool(x["settings"])
+    return any(k.startswith("method_options.") for k, _ in factors)
+
+
 def ekf_vs_best_baseline(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per task and active acquisition (from :func:`per_task_final` rows without extra
-    settings): active PreferenceEKF's mean final test log-likelihood against the best
-    baseline's with the same acquisition; ``margin`` > 0 when the EKF is ahead."""
+    """Per task, active acquisition and shared settings (e.g. ``pool_size``; from
+    :func:`per_task_final` rows without method options of their own): active
+    PreferenceEKF's mean final test log-likelihood against the best baseline's with the
+    same acquisition and settings; ``margin`` > 0 when the EKF is ahead."""
     out = []
-    active = [x for x in rows if x["acquisition"] != "random" and not x["settings"]]
-    for task, acq in sorted({(x["task"], x["acquisition"]) for x in active}):
-        here = [x for x in active if x["task"] == task and x["acquisition"] == acq]
+    active = [x for x in rows if x["acquisition"] != "random" and not _own_options(x)]
+    shared = lambda x: comparable(x.get("factors") or ())  # noqa: E731
+    for task, acq, factors in sorted({(x["task"], x["acquisition"], shared(x)) for x in active}, key=lambda k: (k[0], k[1], sort_key(k[2]))):
+        here = [x for x in active if x["task"] == task and x["acquisition"] == acq and shared(x) == factors]
         ekf = [x for x in here if x["method"] == "ekf"]
         base = [x for x in here if x["method"] != "ekf" and math.isfinite(x["final_test_loglik_mean"])]
         if not ekf or not base:
             continue
         best = max(base, key=lambda x: x["final_test_loglik_mean"])
-        out.append({"task": task, "acquisition": acq, "ekf_final": ekf[0]["final_test_loglik_mean"], "ekf_n": ekf[0]["runs"],
-                    "best_baseline": best["method"], "best_final": best["final_test_loglik_mean"], "best_n": best["runs"],
-                    "margin": ekf[0]["final_test_loglik_mean"] - best["final_test_loglik_mean"]})
+        out.append({"task": task, "settings": factor_label(factors), "acquisition": acq, "ekf_final": ekf[0]["final_test_loglik_mean"],
+                    "ekf_n": ekf[0]["runs"], "best_baseline": best["method"], "best_final": best["final_test_loglik_mean"],
+                    "best_n": best["runs"], "margin": ekf[0]["final_test_loglik_mean"] - best["final_test_loglik_mean"],
+                    "factors": factors})
     return out
 
 

@@ -1,6 +1,8 @@
 """The report's per-task section: each task's log-likelihood curves, its final and warm-up
 (step 0) test log-likelihood per method, and active PreferenceEKF against the best active
-baseline on that task (tables from :func:`.aggregate.per_task_final`)."""
+baseline on that task (tables from :func:`.aggregate.per_task_final`). Settings that vary
+across the runs (``pool_size``, ``hidden``, …) are columns of these tables, so runs that
+differ in them are never shown as one."""
 
 from __future__ import annotations
 
@@ -9,7 +11,7 @@ from typing import Any
 
 from . import aggregate as agg
 from .figures import plot_curves
-from .records import METHOD_NAMES, method_rank
+from .records import METHOD_NAMES, comparable, factor_label, fmt_value, method_rank, sort_key
 
 __all__ = ["per_task"]
 
@@ -37,25 +39,61 @@ def _plot(r: Any, tasks: list[str]) -> list[dict[str, Any]]:
     return rows
 
 
+def _setting_names(final: list[dict[str, Any]]) -> list[str]:
+    """Settings that vary across the runs and are shared by their methods (``pool_size``,
+    ``hidden``, …): each gets a column of the per-task tables."""
+    return sorted({k for x in final for k, _ in comparable(x["factors"])})
+
+
+def _row_key(x: dict[str, Any], names: list[str]) -> tuple:
+    shared = dict(comparable(x["factors"]))
+    return (x["task"], tuple(shared.get(k) for k in names))
+
+
+def _col_key(x: dict[str, Any]) -> tuple:
+    """A column: a method with its own option settings (e.g. the EKF's subspace_dim)."""
+    return (x["method"], tuple((k, v) for k, v in x["factors"] if k.startswith("method_options.")))
+
+
 def _pivot(final: list[dict[str, Any]], tasks: list[str], value: str, acquisitions: list[str]) -> tuple[list[str], list[list[str]]]:
-    """Rows = tasks, columns = methods; a cell joins the acquisitions' means (``a / b``)."""
+    """Rows = tasks × the varying shared settings (one column each), columns = methods
+    (× their own varying options); a cell joins the acquisitions' means (``a / b``)."""
     from .render import num
 
-    plain = [x for x in final if not x["settings"]]
-    methods = sorted({x["method"] for x in plain}, key=method_rank)
-    cell = {(x["task"], x["method"], x["acquisition"]): x for x in plain}
-    body = [[t] + [" / ".join(num(cell[(t, m, a)][f"{value}_mean"]) if (t, m, a) in cell else "–" for a in acquisitions)
-                   for m in methods] for t in tasks]
-    return ["task"] + [METHOD_NAMES.get(m, m) for m in methods], body
+    names = _setting_names(final)
+    cols = sorted({_col_key(x) for x in final}, key=lambda c: (method_rank(c[0]), sort_key(c[1])))
+    keys = sorted({_row_key(x, names) for x in final}, key=lambda k: (tasks.index(k[0]), sort_key(k[1])))
+    cell = {(_row_key(x, names), _col_key(x), x["acquisition"]): x for x in final}
+    body = [[task, *(fmt_value(v) for v in values)]
+            + [" / ".join(num(cell[((task, values), c, a)][f"{value}_mean"]) if ((task, values), c, a) in cell else "–"
+                          for a in acquisitions) for c in cols]
+            for task, values in keys]
+    head = ["task", *names] + [METHOD_NAMES.get(m, m) + (f" · {factor_label(f)}" if f else "") for m, f in cols]
+    return head, body
+
+
+def _best_table(best: list[dict[str, Any]]) -> str:
+    from .render import md_table, num
+
+    names = sorted({k for x in best for k, _ in x["factors"]})
+    rows = [[x["task"], *(fmt_value(dict(x["factors"]).get(k)) for k in names), x["acquisition"], num(x["ekf_final"]),
+             METHOD_NAMES.get(x["best_baseline"], x["best_baseline"]), num(x["best_final"]), f"{x['margin']:+.3f}"] for x in best]
+    return md_table(["task", *names, "acquisition", "PreferenceEKF", "best baseline", "its final", "margin"], rows)
+
+
+def _csv_rows(rows: list[dict[str, Any]]) -> tuple[list[dict[str, Any]], list[str]]:
+    """The rows for CSV: the raw ``factors`` left out (``settings`` spells them)."""
+    columns = [c for c in (rows[0] if rows else {}) if c != "factors"]
+    return rows, columns
 
 
 def per_task(r: Any) -> str:
-    from .render import _link, md_table, num, write_csv
+    from .render import _link, md_table, write_csv
 
     tasks = sorted({x.task for x in r.runs})
     write_csv(r.fig / "loglik_per_task.csv", _plot(r, tasks))
     final = agg.per_task_final(r.groups, r.est)
-    write_csv(r.tab / "per_task_final.csv", final)
+    write_csv(r.tab / "per_task_final.csv", *_csv_rows(final))
     lines = ["## Per task", "", "Each task's runs pooled over seeds (mean, 95 % bootstrap CI).", "",
              "![per-task test log-likelihood](figures/loglik_per_task.png)", ""]
     acqs = sorted({x["acquisition"] for x in final}, key=lambda a: (a == "random", a))
@@ -67,12 +105,9 @@ def per_task(r: Any) -> str:
                   "seed share it):", "", md_table(head, body), ""]
     best = agg.ekf_vs_best_baseline(final)
     if best:
-        write_csv(r.tab / "ekf_vs_best_baseline.csv", best)
-        lines += ["Active PreferenceEKF against the best baseline with the same acquisition, per task (mean final test "
-                  "log-likelihood; margin > 0: the EKF is ahead):", "",
-                  md_table(["task", "acquisition", "PreferenceEKF", "best baseline", "its final", "margin"],
-                           [[x["task"], x["acquisition"], num(x["ekf_final"]), METHOD_NAMES.get(x["best_baseline"], x["best_baseline"]),
-                             num(x["best_final"]), f"{x['margin']:+.3f}"] for x in best]), ""]
+        write_csv(r.tab / "ekf_vs_best_baseline.csv", *_csv_rows(best))
+        lines += ["Active PreferenceEKF against the best baseline with the same acquisition (and settings), per task (mean "
+                  "final test log-likelihood; margin > 0: the EKF is ahead):", "", _best_table(best), ""]
     lines.append(f"Data: {_link('loglik_per_task.csv')}, {_link('per_task_final.csv', 'tables')}"
                  + (f", {_link('ekf_vs_best_baseline.csv', 'tables')}." if best else "."))
     return "\n".join(lines)

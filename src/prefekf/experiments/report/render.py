@@ -396,7 +396,8 @@ def make_report(results_dir: str | os.PathLike, *, n_resamples: int = 10000, see
     matplotlib.use("Agg")
     root = Path(results_dir).expanduser()
     if not root.is_dir():
-        raise RunDirError(f"{root}: results directory does not exist")
+        raise RunDirError(f"{root}: is a file, not a results directory (a sweep's RESULTS_DIR or a folder of run directories)"
+                          if root.exists() else f"{root}: results directory does not exist")
     runs = load_results(root)
     offline_only = not runs and any(iter_run_dirs(root, kind=OFFLINE_RL_KIND))
     if not runs and not offline_only:

@@ -38,7 +38,7 @@ from ..rundir import RunDirError, is_complete, is_run_dir, read_json, write_json
 from .plan import RESULTS_SUBDIR, PlannedRun, plan
 from .spec import SweepSpec, spec_summary
 
-__all__ = ["SweepResult", "run_sweep", "run_jobs", "Execute"]
+__all__ = ["SweepResult", "check_results_dir", "run_sweep", "run_jobs", "Execute"]
 
 #: ``execute(config_dict, out_dir, jax_cache) -> {"ok": bool, "seconds": float, "error": str, …}``; never raises.
 Execute = Callable[[dict[str, Any], str, "str | None"], dict[str, Any]]
@@ -178,6 +178,26 @@ class _Tracker:
         write_json(self.out / "sweep.json", d)
 
 
+def check_results_dir(out: str | os.PathLike, *, backend: str = "ray", cpus_per_run: float = 1.0) -> Path:
+    """What :func:`run_jobs` refuses before it starts (ConfigError naming the flag): an
+    unknown backend, ``cpus_per_run`` ≤ 0, an ``out`` that is a file or a non-empty folder
+    that is not a sweep's RESULTS_DIR. Changes nothing; returns ``out`` resolved. A dry
+    run calls it too, so it plans only what the real sweep would run."""
+    if backend not in ("ray", "serial"):
+        raise ConfigError(f"backend={backend!r}: must be 'ray' or 'serial'")
+    if cpus_per_run <= 0:
+        raise ConfigError(f"cpus_per_run={cpus_per_run!r}: must be > 0")
+    p = Path(out).expanduser().resolve()
+    if p.exists() and not p.is_dir():
+        raise ConfigError(f"--out {p}: exists and is not a directory")
+    parent = next((a for a in p.parents if a.exists()), None)
+    if parent is not None and not parent.is_dir():
+        raise ConfigError(f"--out {p}: {parent} is not a directory")
+    if p.is_dir() and any(p.iterdir()) and not (p / "sweep.json").is_file() and not (p / RESULTS_SUBDIR).is_dir():
+        raise ConfigError(f"--out {p}: not empty and not a sweep's RESULTS_DIR; nothing there is touched — choose another --out")
+    return p
+
+
 def run_sweep(
     spec: SweepSpec,
     out: str | os.PathLike,
@@ -230,15 +250,7 @@ def run_jobs(
             smaller compile and total times, so leave it off for runtime comparisons.
         on_result: called with (run, result dict) after every executed run.
     """
-    if backend not in ("ray", "serial"):
-        raise ConfigError(f"backend={backend!r}: must be 'ray' or 'serial'")
-    if cpus_per_run <= 0:
-        raise ConfigError(f"cpus_per_run={cpus_per_run!r}: must be > 0")
-    out = Path(out).expanduser().resolve()
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"--out {out}: exists and is not a directory")
-    if out.is_dir() and any(out.iterdir()) and not (out / "sweep.json").is_file() and not (out / RESULTS_SUBDIR).is_dir():
-        raise ConfigError(f"--out {out}: not empty and not a sweep's RESULTS_DIR; nothing there is touched — choose another --out")
+    out = check_results_dir(out, backend=backend, cpus_per_run=cpus_per_run)
     cache = str(Path(jax_cache).expanduser().resolve()) if jax_cache else None
     try:
         out.mkdir(parents=True, exist_ok=True)
