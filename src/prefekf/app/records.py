@@ -139,7 +139,9 @@ def learner_record(config: RunConfig) -> dict[str, Any]:
 
 
 def _leaves(d: Any, path: tuple[str, ...] = ()) -> dict[tuple[str, ...], Any]:
-    if isinstance(d, dict) and (not path or path[:2] != ("method", "options") or d):
+    """Every leaf setting by path; an empty table (``method.options = {}``) has none, so
+    an option given on one side only is named by its own path."""
+    if isinstance(d, dict):
         out: dict[tuple[str, ...], Any] = {}
         for k, v in d.items():
             out.update(_leaves(v, path + (str(k),)))
@@ -148,6 +150,9 @@ def _leaves(d: Any, path: tuple[str, ...] = ()) -> dict[tuple[str, ...], Any]:
 
 
 def _flag(path: tuple[str, ...]) -> str:
+    """The command-line spelling of a setting: its flag (``--num-samples``; the EKF's
+    ``--subspace-dim`` / ``--subspace`` for those two options), else ``-o KEY`` for a
+    method option, else the dotted path."""
     flat = {v: k for k, v in FLAT_NAMES.items()}.get(path)
     if flat is not None:
         return "--" + flat.replace("_", "-")
@@ -156,17 +161,51 @@ def _flag(path: tuple[str, ...]) -> str:
     return ".".join(path)
 
 
+def _show(v: Any) -> str:
+    """A setting's value as one would type it: ``64,64``, ``svd``, ``true``, ``0.07``;
+    None (the paper default, capped by the data) as ``default``."""
+    if v is None:
+        return "default"
+    if isinstance(v, bool):
+        return str(v).lower()
+    if isinstance(v, (list, tuple)):
+        return ",".join(_show(x) for x in v)
+    if isinstance(v, dict):
+        return json.dumps(v, sort_keys=True, separators=(",", ":"))
+    return str(v)
+
+
+def _option_default(record: dict[str, Any], path: tuple[str, ...]) -> str:
+    """``default`` for an unset method option, with the method's value where it has one."""
+    from .._fields import to_dict
+    from ..posteriors import method_config
+
+    try:
+        method = record["method"]
+        node: Any = to_dict(method_config(method["name"], {}, num_samples=method.get("num_samples")))
+        for p in path[2:]:
+            node = node[p]
+    except (KeyError, TypeError, ValueError):
+        return "default"
+    return f"default ({_show(node)})"
+
+
 def config_differences(recorded: dict[str, Any], given: dict[str, Any]) -> list[str]:
-    """One phrase per setting that differs (``--num-samples 100 (store) vs 50``); the
-    dataset is compared by fingerprint, not by name."""
+    """One phrase per setting that differs, named by its flag (``--num-samples 100 (store)
+    vs 50 (now)``, ``--subspace-dim default (200) (store) vs 50 (now)``); the dataset is
+    compared by fingerprint, not by name."""
     old, new = _leaves(recorded), _leaves(given)
     out = []
     for path in sorted(set(old) | set(new)):
         if path == ("task", "dataset"):
             continue
-        a, b = old.get(path, "unset"), new.get(path, "unset")
-        if json.dumps(a, sort_keys=True) != json.dumps(b, sort_keys=True):
-            out.append(f"{_flag(path)} {a!r} (store) vs {b!r} (now)")
+        missing = object()
+        a, b = old.get(path, missing), new.get(path, missing)
+        if a is not missing and b is not missing and json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True):
+            continue
+        shown = [_show(v) if v is not missing else _option_default(rec, path) if path[:2] == ("method", "options") else "unset"
+                 for v, rec in ((a, recorded), (b, given))]
+        out.append(f"{_flag(path)} {shown[0]} (store) vs {shown[1]} (now)")
     return out
 
 

@@ -7,7 +7,8 @@ the task's pair, and replays the answers in their recorded order through the sam
 functions as the live session (:class:`~prefekf.app.engine.Engine`): the posterior is the
 live one, bit for bit. After the warm-up and after every update it records the metrics row
 ``prefekf run`` records (test metrics are null without test labels); skipped pairs make
-no row. The result is written with :class:`~prefekf.experiments.rundir.RunWriter`, so
+no row. Every answer, the target and the dataset are checked before the run directory is
+created. The result is written with :class:`~prefekf.experiments.rundir.RunWriter`, so
 reports, ``load_run`` and the offline-RL relabelling take it like any run.
 """
 
@@ -25,13 +26,15 @@ import numpy as np
 from ..config import ConfigError, RunConfig, config_from_dict
 from ..datasets import load_dataset
 from ..experiments.figures import plot_metrics
-from ..experiments.rundir import RunWriter
+from ..experiments.fingerprint import dataset_fingerprint
+from ..experiments.memory import check_memory
+from ..experiments.rundir import RunWriter, check_target
 from ..experiments.runner import config_record, posterior_arrays, environment
 from ..loop import METRIC_COLUMNS
 from ..metrics import evaluate, reliability
 from .engine import Engine, posterior_digest
 from .export import read_labels
-from .records import annotation_task, config_differences, dataset_fingerprint, learner_record, segments_of
+from .records import annotation_task, config_differences, learner_record, segments_of
 from .store import StoreError
 
 __all__ = ["replay_labels", "labels_config"]
@@ -114,47 +117,85 @@ def _replay_rows(engine: Engine, rows: list[dict[str, Any]], on_step: Callable[[
     return pos, out, asked
 
 
-def replay_labels(labels: str | os.PathLike, out_dir: str | os.PathLike, *, annotator: str | None = None,
-                  settings: dict[str, Any] | None = None, overwrite: bool = False,
-                  on_step: Callable[[dict[str, Any]], None] | None = None) -> Path:
-    """Replay recorded answers into the run directory ``out_dir``; returns its path."""
-    t_start = time.perf_counter()
+def _check_order(rows: list[dict[str, Any]], num_warmup: int, budget: int, where: str) -> None:
+    """The answers must be replayable as the live session gave them: each warm-up pair
+    once, every pool answer after the warm-up, at most ``budget`` pool updates."""
+    seen: set[int] = set()
+    updates = 0
+    for r in rows:
+        name = f"{where}: answer {r.get('answer_id') or r['pair_index']}"
+        if r["phase"] == "warmup":
+            if r["pair_index"] in seen:
+                raise StoreError(f"{name}: warm-up pair {r['pair_index']} is answered twice")
+            seen.add(r["pair_index"])
+        elif len(seen) < num_warmup:
+            raise StoreError(f"{name}: a pool answer before the warm-up's {num_warmup} answers")
+        else:
+            updates += r["label"] is not None
+            if updates > budget:
+                raise StoreError(f"{name}: more pool updates than the recorded budget ({budget})")
+    if len(seen) < num_warmup:
+        raise StoreError(f"{where}: {len(rows)} answers; the warm-up needs {num_warmup} before a posterior exists")
+
+
+def _summary(engine: Engine, ds, task, pos, out, asked, rows, labels, annotator, t_start: float, capacity: int) -> dict[str, Any]:
+    has = engine.has_labels
+    return {
+        "final": {k: out[-1][k] for k in _METRICS}, "warmup_metrics": {k: out[0][k] for k in _METRICS},
+        "best_test_loglik": float(np.nanmax([r["test_loglik"] for r in out])) if has else None,
+        "timing": {"compile_s": engine.compile_s, "total_s": time.perf_counter() - t_start,
+                   "total_update_s": float(sum(r["update_s"] for r in out)), "num_samples": engine.method.num_samples,
+                   "capacity": capacity},
+        "dataset": {**ds.summary(), "fingerprint": dataset_fingerprint(ds)}, "task": task.summary(), "method": engine.method.name,
+        "num_params": engine.model.num_params, "asked": asked,
+        "reliability": reliability(pos.test_p, task.test_y) if has else None, "environment": environment(),
+        "labels": {"source": str(Path(labels).absolute()), "annotator": annotator, "num_answers": len(rows),
+                   "num_equal": sum(r["answer"] == "equal" for r in rows), "num_skipped": sum(r["answer"] == "skip" for r in rows),
+                   "posterior_digest": posterior_digest(pos.belief)},
+    }
+
+
+def _prepare(labels, annotator, settings, out_dir, overwrite: bool):
+    """Read and check everything before the run directory exists: the answers, the
+    settings, the target, the memory estimate, the dataset (fingerprint), every pair and
+    the answers' order; returns (rows, config, dataset, task, engine)."""
     rows, meta = read_labels(labels, annotator=annotator)
     where = str(labels)
-    posteriors = sorted({r.get("posterior", r["annotator"]) for r in rows})
+    posteriors = sorted({r.get("posterior") or r.get("annotator") or "" for r in rows})
     if len(posteriors) > 1:
         raise StoreError(f"{where}: answers of several annotators ({', '.join(posteriors)}), each with its own posterior; "
                          "pick one with --annotator")
     config = labels_config(meta, settings, where)
+    check_target(out_dir, overwrite=overwrite)
+    check_memory(config)
+    ds = load_dataset(config.task.dataset, seed=config.task.dataset_seed, require_rewards=False)
+    fp = meta.get("dataset_fingerprint")
+    if fp and fp != dataset_fingerprint(ds):
+        raise StoreError(f"{where}: the answers were given on another dataset than {config.task.dataset} as it is now "
+                         f"(fingerprint {fp[:12]}…)")
+    task = annotation_task(config, ds)
+    _check_pairs(task, rows, where)
+    _check_order(rows, task.warmup.size, config.budget, where)
+    check_memory(config, ds.obs_dim, task.max_len)
+    return rows, config, ds, task, Engine(config, task)
+
+
+def replay_labels(labels: str | os.PathLike, out_dir: str | os.PathLike, *, annotator: str | None = None,
+                  settings: dict[str, Any] | None = None, overwrite: bool = False,
+                  on_step: Callable[[dict[str, Any]], None] | None = None) -> Path:
+    """Replay recorded answers into the run directory ``out_dir``; returns its path. Every
+    input is checked before the directory is created (:func:`_prepare`), so a refusal
+    leaves no run directory behind."""
+    t_start = time.perf_counter()
+    rows, config, ds, task, engine = _prepare(labels, annotator, settings, out_dir, overwrite)
     writer = RunWriter.open(out_dir, overwrite=overwrite, budget=config.budget)
     try:
         writer.write_config(config.to_dict())
-        ds = load_dataset(config.task.dataset, seed=config.task.dataset_seed, require_rewards=False)
-        fp = meta.get("dataset_fingerprint")
-        if fp and fp != dataset_fingerprint(ds):
-            raise StoreError(f"{where}: the answers were given on another dataset than {config.task.dataset} as it is now "
-                             f"(fingerprint {fp[:12]}…)")
-        task = annotation_task(config, ds)
-        _check_pairs(task, rows, where)
-        engine = Engine(config, task)
         pos, out, asked = _replay_rows(engine, rows, on_step)
         if not pos.ready:
-            raise StoreError(f"{where}: {len(rows)} answers; the warm-up needs {engine.num_warmup} before a posterior exists")
+            raise StoreError(f"{labels}: {len(rows)} answers; the warm-up needs {engine.num_warmup} before a posterior exists")
         capacity = task.warmup.size + config.budget
-        metrics = {k: out[-1][k] for k in _METRICS}
-        summary = {
-            "final": metrics, "warmup_metrics": {k: out[0][k] for k in _METRICS},
-            "best_test_loglik": float(np.nanmax([r["test_loglik"] for r in out])) if engine.has_labels else None,
-            "timing": {"compile_s": engine.compile_s, "total_s": time.perf_counter() - t_start,
-                       "total_update_s": float(sum(r["update_s"] for r in out)), "num_samples": engine.method.num_samples,
-                       "capacity": capacity},
-            "dataset": ds.summary(), "task": task.summary(), "method": engine.method.name, "num_params": engine.model.num_params,
-            "asked": asked, "reliability": reliability(pos.test_p, task.test_y) if engine.has_labels else None,
-            "environment": environment(),
-            "labels": {"source": str(Path(labels).absolute()), "annotator": annotator, "num_answers": len(rows),
-                       "num_equal": sum(r["answer"] == "equal" for r in rows), "num_skipped": sum(r["answer"] == "skip" for r in rows),
-                       "posterior_digest": posterior_digest(pos.belief)},
-        }
+        summary = _summary(engine, ds, task, pos, out, asked, rows, labels, annotator, t_start, capacity)
         title = f"{config.method.name} / {config.acquisition.name} on {ds.name} (human labels)"
         figure = (lambda path: plot_metrics(out, path, title=title)) if engine.has_labels else None
         writer.complete(config=config_record(config, task, engine.method), rows=out, columns=METRIC_COLUMNS, summary=summary,

@@ -107,16 +107,20 @@ def annotate(
 
 def export_labels(
     store: Path = typer.Argument(..., help="The annotation store (prefekf annotate --store)."),
-    out_file: Path = typer.Option(..., "--out", help="File to write."),
+    out_file: Path = typer.Option(..., "--out", help="File to write: never the store or its -wal/-shm/.lock files, nor a file in a run directory."),
     fmt: str = typer.Option("jsonl", "--format", help="jsonl, csv or uni-rlhf (.npz with indices_1, indices_2, labels; -1 = equal)."),
-    annotator: Optional[str] = typer.Option(None, help="Only this annotator's answers."),
+    annotator: Optional[str] = typer.Option(None, help="Only this annotator's answers (refused if it has none)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out, if it is an earlier export in the same format."),
     debug: bool = typer.Option(False, help="Show tracebacks."),
 ) -> None:
-    """Export the recorded answers (undone ones left out); the store may be in use."""
+    """Export the recorded answers (undone ones left out); the store may be in use.
+
+    An existing --out is replaced only with --overwrite, and only if it is an earlier export of the same format (a .jsonl or .csv of answer rows, a Uni-RLHF .npz); a store, a dataset, a run directory's file or any other file is refused and left untouched.
+    """
     try:
         from ..app import export_labels as export
 
-        n = export(store, out_file, fmt, annotator=annotator)
+        n = export(store, out_file, fmt, annotator=annotator, overwrite=overwrite)
     except _errors() as e:
         fail(e, debug)
         return
