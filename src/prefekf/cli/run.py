@@ -55,6 +55,7 @@ def run(
     A second identical command refuses to touch the finished run (pass --overwrite to
     replace it); a killed run continues with --resume DIR to the same final metrics.
     """
+    from ..experiments.memory import check_memory
     from ..experiments.rundir import check_target
     from ..experiments.runner import NonFiniteMetricError, run as run_fn
 
@@ -70,6 +71,7 @@ def run(
         if resume is not None and status == "complete":
             console.print(f"{target}: the run is already complete; nothing to do", highlight=False)
             return
+        check_memory(config)  # before the progress display: a network that cannot fit is one line
         first = _first_use_note(config.task.dataset, config.task.dataset_seed)
     except user_errors() as e:
         fail(e, debug)
