@@ -9,7 +9,7 @@ import pytest
 from scipy import stats
 from scipy.special import logsumexp
 
-from prefekf.acquisition import disagreement, entropy, infogain
+from prefekf.acquisition import ACQUISITIONS, disagreement, entropy, infogain
 from prefekf.amortised import (
     WEIGHTED_ACQUISITIONS,
     draw,
@@ -158,7 +158,10 @@ def test_integer_weights_equal_duplicated_models():
     for got, want in zip(_weighted_all(p, jnp.array([2.0, 1.0, 3.0]) / 6), _unweighted_all(dup)):
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-6)
     names = [n for n in WEIGHTED_ACQUISITIONS if n != "random"]
-    assert names == ["infogain", "disagreement", "entropy"]  # the registry maps to these estimators
+    assert names == ["infogain", "disagreement", "entropy", "epig"]  # the registry maps to these estimators
+    key = jax.random.key(4)  # EPIG: the same key draws the same target rows from both matrices
+    np.testing.assert_allclose(np.asarray(WEIGHTED_ACQUISITIONS["epig"](key, p, jnp.array([2.0, 1.0, 3.0]) / 6)),
+                               np.asarray(ACQUISITIONS["epig"](key, dup)), atol=1e-6)
     np.testing.assert_allclose(np.asarray(WEIGHTED_ACQUISITIONS["infogain"](None, p, jnp.full((3,), 1 / 3))),
                                np.asarray(infogain(None, p)), atol=1e-6)
 

@@ -16,7 +16,7 @@ LAYERS = [
     ("maths", {"_fields", "_optional", "linalg", "models", "metrics", "acquisition", "stats", "kernels", "amortised", "reward_metrics"}),
     ("data", {"datasets", "queries", "oracles", "predictive"}),
     ("methods", {"posteriors"}),
-    ("run", {"config", "task", "scoring", "loop"}),
+    ("run", {"config", "task", "scoring", "schedule", "loop"}),
     ("experiments", {"experiments"}),
     ("tools", {"app", "offline_rl"}),
     ("cli", {"cli", "__init__", "__main__"}),

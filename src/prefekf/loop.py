@@ -38,6 +38,7 @@ from .metrics import evaluate, reliability
 from .models import RewardMLP
 from .posteriors import METHODS, PosteriorMethod
 from .queries import QueryError
+from .schedule import pass_cost, pass_keys, plan_pass, run_pass, step_keys
 from .scoring import make_passes, refresh_group_count, resolved_scoring
 from .task import Task
 
@@ -143,20 +144,6 @@ def compile_steps(steps: Steps, key: Any, warmup: Any, pair: Any, num_pool: int,
     return CompiledSteps(init_c, update_c, jax.jit(steps.acquire_evaluate), eval_c, start_c, step_c), belief, compile_s
 
 
-def step_keys(config: RunConfig) -> tuple[Any, Any]:
-    """``(k_init, keys [budget + 1, 3])`` from the run seed: row t holds the keys of step t
-    (evaluation, acquisition, update)."""
-    k_init, k_loop = jax.random.split(jax.random.key(config.seed))
-    return k_init, jax.random.split(k_loop, 3 * (config.budget + 1)).reshape(config.budget + 1, 3)
-
-
-def pass_keys(keys: Any, t: int) -> tuple[Any, Any]:
-    """(sampling, scoring) keys of the pass after step t. The same for every acquisition,
-    so an active run and a random run with the same seed share the warm-up belief *and*
-    its M posterior draws: their step-0 metrics agree (paired by seed)."""
-    return keys[t, 0], keys[t, 1]
-
-
 @dataclass
 class LoopCheckpoint:
     """Where a run stands after step ``len(rows) − 1``: enough to continue it exactly.
@@ -194,6 +181,44 @@ def _saved_part(cache: Any) -> Any:
     with a re-basing method the offset the draws were scored with."""
     kept = (cache.z, cache.means, cache.covs, cache.step) + ((cache.offset,) if cache.offset is not None else ())
     return tuple(np.asarray(a) for a in kept)
+
+
+class _Scored(NamedTuple):
+    """One pass's result for the host loop: the test predictive, the time counted as
+    evaluation, the next query (index, score, acquisition time; None after the last
+    label) and the draws' effective sample size."""
+
+    test_p: Any
+    eval_s: float
+    query: tuple[int, float, float] | None
+    ess: float
+
+
+class _Scorer:
+    """The host loop's scoring state between passes: the scoring cache, its saved part
+    before the last pass (what a checkpoint keeps) and the full passes run."""
+
+    def __init__(self, compiled: "CompiledSteps", keys: Any, config: RunConfig, method: PosteriorMethod, cache: Any,
+                 amortised: bool, scores_pool: bool):
+        self.compiled, self.keys, self.budget, self.m = compiled, keys, config.budget, method.num_samples
+        self.amortised, self.scores_pool = amortised, scores_pool
+        self.groups = refresh_group_count(config, method.num_samples)
+        self.cache, self.saved, self.passes = cache, None, 0.0
+
+    def after_step(self, t: int, belief: Any, asked: Any) -> _Scored:
+        """The pass after step t (:func:`prefekf.schedule.plan_pass`), timed."""
+        plan = plan_pass(t, self.keys, budget=self.budget, amortised=self.amortised, scores_pool=self.scores_pool,
+                         has_cache=self.cache is not None)
+        if plan.kind != "evaluate":
+            self.saved = _saved_part(self.cache) if self.amortised and self.cache is not None else None
+        t0 = time.perf_counter()
+        res = run_pass(self.compiled, plan, belief, asked, self.cache, self.m)
+        jax.block_until_ready(res.test_p)
+        pass_s = time.perf_counter() - t0
+        self.cache = res.cache
+        self.passes += pass_cost(plan, res.cache, self.amortised, self.groups)
+        query = (res.index, res.score, pass_s if plan.acquires else 0.0) if plan.asks else None
+        return _Scored(res.test_p, 0.0 if plan.acquires else pass_s, query, res.ess)
 
 
 def _info_row(info: Any, keys: list[str]) -> dict[str, float]:
@@ -234,30 +259,7 @@ def run_loop(
     asked = jnp.zeros((task.pool.size,), bool).at[jnp.asarray(asked_list, jnp.int32)].set(True) if asked_list else \
         jnp.zeros((task.pool.size,), bool)
     cache = None if saved is None else jax.jit(steps.scoring_rebuild)(saved, belief)
-    passes = 0.0
-
-    def predict_and_next(t, belief, asked):
-        """Test predictive after step t and, while labels remain, the next query (with
-        amortised scoring the final predictive comes from the weighted draws too)."""
-        nonlocal cache, saved, passes
-        if t < config.budget or amortised:
-            saved = _saved_part(cache) if amortised and cache is not None else None
-            if cache is None:
-                (idx, sc, p, cache, ess), pass_s = _timed(compiled.scoring_start, *pass_keys(keys, t), belief, asked)
-                passes += 1.0
-            else:
-                (idx, sc, p, cache, ess), pass_s = _timed(compiled.scoring_step, *pass_keys(keys, t), belief, asked, cache)
-                # a rolling refresh scores one group; a redraw after a re-fit (counter back at 0) all
-                partial = amortised and int(cache.step) > 0
-                passes += 1.0 / refresh_group_count(config, method.num_samples) if partial else 1.0
-            last = t == config.budget
-            if scores_pool and not last:  # the pass is the acquisition; the test predictive came with it
-                return p, 0.0, (int(idx), float(sc), pass_s), float(ess)
-            # random querying or the last step: the pass is the test evaluation
-            return p, pass_s, None if last else (int(idx), float(sc), 0.0), float(ess)
-        p, eval_s = _timed(compiled.evaluate, keys[t, 0], belief)
-        passes += 1.0
-        return p, eval_s, None, float(method.num_samples)
+    scorer = _Scorer(compiled, keys, config, method, cache, amortised, scores_pool)
 
     def record(step, update_s, acquire_s, query, info, p, eval_s, ess):
         t0 = time.perf_counter()
@@ -268,24 +270,25 @@ def run_loop(
                "query_label": label, "query_score": sc, "scoring_ess": ess, **_info_row(info, info_keys)}
         rows.append(row)
         if on_step is not None:
-            on_step(row, LoopCheckpoint(belief=belief, rows=rows, asked=asked_list, init_s=init_s, scoring=saved))
+            on_step(row, LoopCheckpoint(belief=belief, rows=rows, asked=asked_list, init_s=init_s, scoring=scorer.saved))
         return p
 
     phase("querying")
     t0 = len(rows) - 1 if rows else 0
-    p, eval_s, nxt, ess = predict_and_next(t0, belief, asked)
+    scored = scorer.after_step(t0, belief, asked)
+    p = scored.test_p
     if not rows:
-        p = record(0, 0.0, 0.0, (-1, float("nan"), float("nan")), None, p, eval_s, ess)
+        p = record(0, 0.0, 0.0, (-1, float("nan"), float("nan")), None, scored.test_p, scored.eval_s, scored.ess)
     for t in range(t0 + 1, config.budget + 1):
-        idx, sc, acquire_s = nxt
+        idx, sc, acquire_s = scored.query
         if idx < 0:
             raise QueryError("the pool is exhausted: every query has been asked")
         asked = asked.at[idx].set(True)
         asked_list.append(idx)
         y = float(task.pool_y[idx])
         (belief, info), update_s = _timed(compiled.update, keys[t, 2], belief, task.pool_pair(idx))
-        p, eval_s, nxt, ess = predict_and_next(t, belief, asked)
-        p = record(t, update_s, acquire_s, (idx, y, sc), info, p, eval_s, ess)
+        scored = scorer.after_step(t, belief, asked)
+        p = record(t, update_s, acquire_s, (idx, y, sc), info, scored.test_p, scored.eval_s, scored.ess)
 
     summary = {
         "init_s": init_s,
@@ -296,6 +299,6 @@ def run_loop(
         "num_samples": method.num_samples,
         "capacity": task.warmup.size + config.budget,
         "scoring": resolved_scoring(config, method),
-        "scoring_passes": passes,
+        "scoring_passes": scorer.passes,
     }
     return LoopResult(rows, belief, summary, np.asarray(asked_list, np.int64), p, reliability(p, task.test_y))

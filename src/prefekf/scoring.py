@@ -86,11 +86,39 @@ def _pool_scores(acq: Any, n_pool: int) -> tuple[Callable[..., Any], Callable[..
     return ACQUISITIONS[acq.name], amortised.WEIGHTED_ACQUISITIONS[acq.name]
 
 
-def make_passes(config: RunConfig, task: Task, model: RewardMLP, method: PosteriorMethod, beta: float) -> Passes:
-    """The scoring passes of a run (pure and jittable; nothing is compiled here)."""
+class _Pass(NamedTuple):
+    """What both scoring modes share: the M models' probabilities on the stacked pool +
+    test rows (``pass_fn``; test rows only for random querying), the test-only function,
+    the scores and the selection rule."""
+
+    method: PosteriorMethod
+    m: int
+    n_pool: int
+    scores_pool: bool
+    offset: int                      # first test row in pass_fn's output
+    pass_fn: Callable[[Any], Any]    # thetas [M', P] -> probs [rows, M']
+    test_fn: Callable[[Any], Any]
+    score: Callable[..., Any]        # (key, probs) -> [rows]
+    weighted_score: Callable[..., Any]  # (key, probs, w) -> [rows]
+    select_from: Callable[..., Any]  # (k_score, pool_scores [P], asked) -> (index, score)
+
+    def evaluate(self, key: Any, belief: Any) -> Any:
+        return jnp.mean(self.test_fn(self.method.sample(key, belief, self.m)), axis=-1)
+
+    def pool_scores(self, k_score: Any, probs: Any, weights: Any = None) -> Any:
+        """``[P]`` scores of the pool rows. The scores are computed on all P + T rows and the
+        ``[P + T]`` result sliced, never the ``[P + T, M]`` matrix (a row slice of it is a
+        copy XLA does not fuse away); random querying has no pool rows to score."""
+        if not self.scores_pool:
+            zeros = jnp.zeros((self.n_pool, 1))
+            return self.score(k_score, zeros) if weights is None else self.weighted_score(k_score, zeros, weights)
+        full = self.score(k_score, probs) if weights is None else self.weighted_score(k_score, probs, weights)
+        return full[: self.n_pool]
+
+
+def _pass_parts(config: RunConfig, task: Task, model: RewardMLP, method: PosteriorMethod, beta: float) -> _Pass:
     acq, rt = config.acquisition, config.runtime
-    m, n_pool = method.num_samples, task.pool.size
-    scores_pool = acq.name != "random"
+    n_pool, scores_pool = task.pool.size, acq.name != "random"
     score, weighted_score = _pool_scores(acq, n_pool)
     choose = make_selector(acq.selection, acq.selection_power) if scores_pool else (lambda key, s, asked: select(s, asked))
 
@@ -98,56 +126,60 @@ def make_passes(config: RunConfig, task: Task, model: RewardMLP, method: Posteri
         return make_pair_prob_fn(model, build_pair_index(task.states, queries, task.dataset.starts), beta=beta,
                                  model_chunk=rt.model_chunk, state_chunk=rt.state_chunk, precision=rt.precision)
 
-    test_fn = prob_fn(task.test)
-    # pool and test pairs share one index (one pass for both); random querying scores no pool
-    pass_fn = prob_fn(QuerySet.concatenate([task.pool, task.test])) if scores_pool else test_fn
-    offset = n_pool if scores_pool else 0
-
-    def evaluate(key, belief):
-        return jnp.mean(test_fn(method.sample(key, belief, m)), axis=-1)
-
     def select_from(k_score, pool_scores, asked):
         # fold_in: the arg-max rule's key stream is unchanged by the selection key
         return choose(jax.random.fold_in(k_score, 1), pool_scores, asked)
 
-    # Scores are row-wise: score all P + T rows and slice the [P + T] result, never the
-    # [P + T, M] matrix (a row slice of it is a copy XLA does not fuse away: 4× the time
-    # of the matrix-vector products on the default task).
-    def exact(k_sample, k_score, belief, asked):
-        probs = pass_fn(method.sample(k_sample, belief, m))  # [P + T, M], or [T, M] for random querying
-        pool_scores = score(k_score, probs)[:n_pool] if scores_pool else score(k_score, jnp.zeros((n_pool, 1)))
-        idx, sc = select_from(k_score, pool_scores, asked)
-        return idx, sc, jnp.mean(probs, axis=-1)[offset:]
+    test_fn = prob_fn(task.test)
+    # pool and test pairs share one index (one pass for both); random querying scores no pool
+    pass_fn = prob_fn(QuerySet.concatenate([task.pool, task.test])) if scores_pool else test_fn
+    return _Pass(method, method.num_samples, n_pool, scores_pool, n_pool if scores_pool else 0, pass_fn, test_fn, score,
+                 weighted_score, select_from)
 
+
+def make_passes(config: RunConfig, task: Task, model: RewardMLP, method: PosteriorMethod, beta: float) -> Passes:
+    """The scoring passes of a run (pure and jittable; nothing is compiled here)."""
+    parts = _pass_parts(config, task, model, method, beta)
     if resolved_scoring(config, method) == "exact":
-        full = jnp.asarray(float(m))
-        return Passes(exact=exact, evaluate=evaluate, start=lambda ks, kc, b, a: (*exact(ks, kc, b, a), (), full),
-                      step=lambda ks, kc, b, a, cache: (*exact(ks, kc, b, a), cache, full),
-                      rebuild=lambda saved, b: (), amortised=False)
+        return _exact_passes(parts)
+    return _amortised_passes(parts, refresh_group_count(config, parts.m), config.acquisition.name == "infogain")
 
-    groups = refresh_group_count(config, m)
-    # InfoGain keeps the per-model entropies: between refreshes only the weights change
-    with_entropies = acq.name == "infogain"
+
+def _exact_passes(parts: _Pass) -> Passes:
+    """Fresh draws every pass; the cache is empty and the ESS is M."""
+
+    def exact(k_sample, k_score, belief, asked):
+        probs = parts.pass_fn(parts.method.sample(k_sample, belief, parts.m))  # [P + T, M], or [T, M] for random querying
+        idx, sc = parts.select_from(k_score, parts.pool_scores(k_score, probs), asked)
+        return idx, sc, jnp.mean(probs, axis=-1)[parts.offset:]
+
+    full = jnp.asarray(float(parts.m))
+    return Passes(exact=exact, evaluate=parts.evaluate, start=lambda ks, kc, b, a: (*exact(ks, kc, b, a), (), full),
+                  step=lambda ks, kc, b, a, cache: (*exact(ks, kc, b, a), cache, full),
+                  rebuild=lambda saved, b: (), amortised=False)
+
+
+def _amortised_passes(parts: _Pass, groups: int, with_entropies: bool) -> Passes:
+    """Rolling refresh of one group of M/R draws per pass, importance-weighted (module
+    docstring). InfoGain keeps the per-model entropies (``with_entropies``): between
+    refreshes only the weights change. A method that can replace its subspace
+    (PreferenceEKF re-fitting) makes every cached model stale at once: the cache remembers
+    the offset its models were scored with and redraws all M (one full pass) when it
+    changes."""
+    method, m, rebases = parts.method, parts.m, parts.method.rebases
+    exact = _exact_passes(parts).exact
 
     def probs_of_z(belief):
         _, _, basis, shift = method.subspace_gaussian(belief)
-        return lambda z: pass_fn(z @ basis.T + shift)
+        return lambda z: parts.pass_fn(z @ basis.T + shift)
 
     def weighted(k_score, cache, weights, asked):
-        probs = cache.probs
         if with_entropies:
-            pool_scores = amortised.weighted_infogain_from_entropies(probs, cache.entropies, weights)[:n_pool]
-        elif scores_pool:
-            pool_scores = weighted_score(k_score, probs, weights)[:n_pool]
+            pool_scores = amortised.weighted_infogain_from_entropies(cache.probs, cache.entropies, weights)[:parts.n_pool]
         else:
-            pool_scores = weighted_score(k_score, jnp.zeros((n_pool, 1)), weights)
-        idx, sc = select_from(k_score, pool_scores, asked)
-        return idx, sc, amortised.weighted_mean(probs, weights)[offset:]
-
-    # A method that can replace its subspace (PreferenceEKF re-fitting) makes every cached
-    # model stale at once: the cache remembers the offset its models were scored with and
-    # redraws all M from the current belief (one full pass) when it changes.
-    rebases = method.rebases
+            pool_scores = parts.pool_scores(k_score, cache.probs, weights)
+        idx, sc = parts.select_from(k_score, pool_scores, asked)
+        return idx, sc, amortised.weighted_mean(cache.probs, weights)[parts.offset:]
 
     def fresh(k_sample, belief):
         mean, cov, _, shift = method.subspace_gaussian(belief)
@@ -197,4 +229,4 @@ def make_passes(config: RunConfig, task: Task, model: RewardMLP, method: Posteri
         return amortised.RollingCache(z, probs, means, covs, count, binary_entropy(probs) if with_entropies else None,
                                       offset[0] if offset else None)
 
-    return Passes(exact=exact, evaluate=evaluate, start=start, step=step, rebuild=rebuild, amortised=True)
+    return Passes(exact=exact, evaluate=parts.evaluate, start=start, step=step, rebuild=rebuild, amortised=True)

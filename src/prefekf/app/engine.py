@@ -3,10 +3,10 @@
 :class:`Engine` compiles :func:`prefekf.loop.make_steps` once (:func:`prefekf.loop.compile_steps`)
 and moves a :class:`Position` — where a posterior stands — by one answer
 (:meth:`Engine.advance`). It follows ``prefekf run``'s key schedule
-(:func:`prefekf.loop.step_keys`): the warm-up answers initialise the belief with
+(:func:`prefekf.schedule.step_keys`): the warm-up answers initialise the belief with
 ``k_init``; the update that makes step t uses ``keys[t, 2]``; the pass after step t
-(next query and test predictive) uses the pass keys of step t; after the last label the
-test predictive comes from ``evaluate(keys[B, 0])``. So the same answers give the same
+(next query and test predictive) is the one :func:`prefekf.schedule.plan_pass` plans for step t, as in
+``prefekf run``. So the same answers give the same
 posterior as ``prefekf run``, bit for bit, and a replay of the recorded answers gives the
 live posterior.
 
@@ -36,7 +36,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..config import RunConfig
-from ..loop import build_method, compile_steps, make_steps, pass_keys, resolve_beta, step_keys
+from ..loop import build_method, compile_steps, make_steps, resolve_beta
+from ..schedule import plan_pass, run_pass, step_keys
 from ..scoring import resolved_scoring
 from ..metrics import evaluate
 from ..models import pair_probs
@@ -152,22 +153,17 @@ class Engine:
         return float(evaluate(p, self.task.test_y)["test_loglik"]) if self.has_labels else None
 
     def predict_and_next(self, u: int, belief: Any, asked: np.ndarray, cache: Any = None) -> tuple[np.ndarray, Candidate | None, Any]:
-        """Test predictive after step u and, while labels remain, the next query (the
-        host loop's ``predict_and_next``, amortised scoring's cache included); returns
-        (test predictive, candidate, cache after the pass)."""
-        if u < self.budget or self.amortised:
-            k_s, k_a = pass_keys(self.keys, u)
-            asked_j = jnp.asarray(asked)
-            if cache is None:
-                idx, sc, p, cache, _ = self.compiled.scoring_start(k_s, k_a, belief, asked_j)
-            else:
-                idx, sc, p, cache, _ = self.compiled.scoring_step(k_s, k_a, belief, asked_j, cache)
-            idx = int(idx)
-            if idx < 0 or u >= self.budget:
-                return np.asarray(p, np.float64), None, cache
-            prob = self._predict(k_s, belief, self.task.pool_pair(idx))
-            return np.asarray(p, np.float64), Candidate(idx, float(sc), float(prob)), cache
-        return np.asarray(self.compiled.evaluate(self.keys[u, 0], belief), np.float64), None, cache
+        """Test predictive after step u and, while labels remain, the next query: the pass
+        of :func:`prefekf.schedule.plan_pass`, as in ``prefekf run`` (amortised scoring's
+        cache included); returns (test predictive, candidate, cache after the pass)."""
+        plan = plan_pass(u, self.keys, budget=self.budget, amortised=self.amortised, scores_pool=self.scores_pool,
+                         has_cache=cache is not None)
+        res = run_pass(self.compiled, plan, belief, jnp.asarray(asked), cache, self.method.num_samples)
+        p = np.asarray(res.test_p, np.float64)
+        if res.index < 0:  # no query is asked after the last label, or the pool is exhausted
+            return p, None, res.cache
+        prob = self._predict(plan.keys[0], belief, self.task.pool_pair(res.index))
+        return p, Candidate(res.index, res.score, float(prob)), res.cache
 
     def evaluated(self, pos: Position, exclude: np.ndarray | None = None) -> Position:
         """``pos`` with its pass run: next query (avoiding ``exclude``, bool [P]) and test
