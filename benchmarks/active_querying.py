@@ -57,10 +57,13 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "moment0.5+epig": ("epig", {**MOMENT, "method.options.obs_noise_scale": 0.5}),
     "epig64": ("epig", {**FIXED, "epig_targets": 64}),
     "moment+epig64": ("epig", {**MOMENT, "epig_targets": 64}),
+    "epigq": ("epig", {**FIXED, "epig_estimator": "quadratic"}),
+    "moment+epigq": ("epig", {**MOMENT, "epig_estimator": "quadratic"}),
+    "moment+epigq+refit": ("epig", {**MOMENT, **REFIT, "epig_estimator": "quadratic"}),
 }
 
 
-_ACTIVE_ONLY = ("selection", "epig_targets")  # settings a random-query run ignores
+_ACTIVE_ONLY = ("selection", "epig_targets", "epig_estimator")  # settings a random-query run ignores
 
 
 def _random_settings(variant: str) -> dict[str, Any]:
@@ -150,7 +153,7 @@ def run_stages(variants: list[str], workers: int) -> None:
 def _auc(curve: list[float]) -> float:
     from prefekf.stats import normalized_auc
 
-    return float(normalized_auc(np.asarray([curve[s] for s in GRID]), np.asarray(GRID)))
+    return float(normalized_auc(np.asarray(curve)))  # every step, as prefekf report
 
 
 def report() -> str:

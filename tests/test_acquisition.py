@@ -201,3 +201,31 @@ def test_epig_is_bounded_by_infogain():
     probs = jax.random.uniform(jax.random.key(0), (500, 30), minval=0.01, maxval=0.99)
     e = np.asarray(epig(jax.random.key(1), probs, num_targets=64))
     assert np.all(e <= np.asarray(infogain(None, probs)) + 1e-5) and e.max() > 1e-3
+
+
+@pytest.mark.parametrize("weighted", [False, True])
+def test_epig_quadratic_matches_its_double_sum_and_the_exact_information(weighted):
+    """The quadratic estimator is Σ_k C_k² / (2 v v_k) / K over every target row (a float64
+    double sum checks the matrix form), and for weakly dependent labels it approaches the
+    exact mutual information averaged over the same targets."""
+    from prefekf.acquisition import epig_quadratic
+
+    rng = np.random.default_rng(11)
+    n, m, k = 25, 7, 15
+    w = rng.dirichlet(np.ones(m)) if weighted else np.full(m, 1.0 / m)
+    base = rng.uniform(0.2, 0.8, (n, 1))
+    for spread, tol in ((0.15, None), (0.01, 0.02)):
+        probs = np.clip(base + spread * rng.normal(size=(n, m)), 0.01, 0.99)
+        with jax.enable_x64(True):
+            got = np.asarray(epig_quadratic(None, jnp.asarray(probs), jnp.asarray(w) if weighted else None, target_rows=k))
+        pbar = probs @ w
+        ref = np.zeros(n)
+        for i in range(n):
+            for j in range(k):
+                c = np.sum(w * (probs[i] - pbar[i]) * (probs[j] - pbar[j]))
+                ref[i] += c * c / (2 * pbar[i] * (1 - pbar[i]) * pbar[j] * (1 - pbar[j]))
+        ref /= k * math.log(2)
+        np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-15)
+        if tol is not None:  # weak dependence: the expansion is the exact information to second order
+            exact = _epig_double_sum(probs, probs[:k], w)
+            np.testing.assert_allclose(got, exact, rtol=tol)

@@ -30,6 +30,8 @@ __all__ = [
     "disagreement",
     "entropy",
     "epig",
+    "epig_quadratic",
+    "EPIG_ESTIMATORS",
     "EPIG_BLOCK_ROWS",
     "random_scores",
     "ACQUISITIONS",
@@ -75,6 +77,9 @@ def entropy(key: Array, probs: Array) -> Array:
 
 #: Rows per block of :func:`epig` (its [rows, K] joint is built one block at a time).
 EPIG_BLOCK_ROWS = 4096
+#: EPIG estimators (``--epig-estimator``): the mutual information over K drawn targets, or
+#: its second-order expansion over every pool pair (:func:`epig_quadratic`).
+EPIG_ESTIMATORS = ("exact", "quadratic")
 
 
 def _epig_rows(probs: Array, target_probs: Array, weights: Array) -> Array:
@@ -117,6 +122,35 @@ def epig(key: Array, probs: Array, weights: Array | None = None, *, num_targets:
     padded = jnp.pad(probs, ((0, pad), (0, 0)), constant_values=0.5).reshape(-1, block, m)
     nats = jax.lax.map(lambda rows: _epig_rows(rows, targets, w), padded).reshape(-1)[:n]
     return jnp.maximum(nats, 0.0) / _LN2
+
+
+def epig_quadratic(key: Array, probs: Array, weights: Array | None = None, *, target_rows: int | None = None) -> Array:
+    """EPIG in bits with every one of the first ``target_rows`` rows as a target (default
+    all), by the second-order expansion of the mutual information of two binary labels:
+
+        I(y; y*) ≈ C² / (2 v v*),  C = Σ_m w̃_m (p_m − p̄)(p*_m − p̄*),  v = p̄ (1 − p̄)
+
+    (p_ab = p_a q_b + ε_ab with ε = ±C, and Σ ε² / (2 p_a q_b) = C² / (2 v v*)), exact to
+    second order in the dependence, which is weak between different pairs. Averaged over
+    the K targets it is one quadratic form per row,
+
+        EPIG(x) ≈ d(x)ᵀ G d(x) / (2 v(x) K),   G = diag(w̃) D*ᵀ diag(1/v*) D* diag(w̃)  ``[M, M]``
+
+    with d(x) = P(x) − p̄(x) ``[M]`` and D* ``[K, M]`` the targets' centred rows: O((N + K) M²),
+    independent of K, so the whole pool serves as targets at the cost of a few matrix
+    products and no logarithms. The key is unused (no target is drawn). Shapes: probs
+    ``[N, M]`` → ``[N]``."""
+    del key
+    n, m = probs.shape
+    w = jnp.full((m,), 1.0 / m, probs.dtype) if weights is None else weights.astype(probs.dtype)
+    k = n if target_rows is None else target_rows
+    centred = probs - (probs @ w)[:, None]
+    pbar = probs @ w
+    var = jnp.maximum(pbar * (1.0 - pbar), 1e-6)
+    targets = centred[:k] * w
+    gram = targets.T @ (targets / var[:k, None])                   # [M, M]
+    quad = jnp.sum((centred @ gram) * centred, axis=-1)            # [N]
+    return jnp.maximum(quad, 0.0) / (2.0 * var * k) / _LN2
 
 
 def random_scores(key: Array, probs: Array) -> Array:

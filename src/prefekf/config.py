@@ -43,6 +43,12 @@ def _methods():
     return sorted(METHODS)
 
 
+def _epig_estimators():
+    from .acquisition import EPIG_ESTIMATORS
+
+    return EPIG_ESTIMATORS
+
+
 def _acquisitions():
     from .acquisition import ACQUISITIONS
 
@@ -155,7 +161,9 @@ class AcquisitionConfig:
                            help="Pool scoring: exact (fresh posterior draws every label) or amortised (draws kept, "
                                 "one group redrawn per label, importance-weighted; PreferenceEKF only).")
     refresh_groups: int = setting(10, ge=1, help="Amortised scoring: draws are refreshed in this many groups (one per label).")
-    epig_targets: int = setting(256, ge=1, help="EPIG: target pairs drawn from the pool per pass (cost ∝ pool × M × this).")
+    epig_targets: int = setting(256, ge=1, help="EPIG, estimator exact: target pairs drawn from the pool per pass (cost ∝ pool × M × this).")
+    epig_estimator: str = setting("exact", choices=_epig_estimators, help="EPIG: exact (mutual information over --epig-targets "
+                                  "drawn targets) or quadratic (its second-order expansion over every pool pair).")
 
     def __post_init__(self) -> None:
         check(self, "acquisition")
@@ -341,6 +349,7 @@ class RunConfig:
 #: that behaves as before they existed (a missing key in a recorded config means it).
 ADDED_SETTINGS: dict[tuple[str, ...], Any] = {
     ("acquisition", "epig_targets"): 256,   # only read by --acquisition epig
+    ("acquisition", "epig_estimator"): "exact",
 }
 
 

@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 
 from . import amortised
-from .acquisition import ACQUISITIONS, binary_entropy, epig, make_selector, select
+from .acquisition import ACQUISITIONS, binary_entropy, epig, epig_quadratic, make_selector, select
 from .config import RunConfig
 from .models import RewardMLP
 from .posteriors import PosteriorMethod
@@ -77,8 +77,12 @@ def resolved_scoring(config: RunConfig, method: PosteriorMethod) -> str:
 
 def _pool_scores(acq: Any, n_pool: int) -> tuple[Callable[..., Any], Callable[..., Any]]:
     """The acquisition's score ``(key, probs)`` and weighted score ``(key, probs, w̃)`` over
-    the stacked pool + test rows. EPIG draws its ``epig_targets`` target pairs from the
-    first ``n_pool`` rows, the pool, never from the test pairs."""
+    the stacked pool + test rows. EPIG's targets are the first ``n_pool`` rows, the pool,
+    never the test pairs: ``epig_targets`` drawn ones (estimator ``exact``) or all of them
+    (``quadratic``)."""
+    if acq.name == "epig" and acq.epig_estimator == "quadratic":
+        return (lambda key, probs: epig_quadratic(key, probs, target_rows=n_pool),
+                lambda key, probs, w: epig_quadratic(key, probs, w, target_rows=n_pool))
     if acq.name == "epig":
         k = acq.epig_targets
         return (lambda key, probs: epig(key, probs, num_targets=k, target_rows=n_pool),
