@@ -15,7 +15,7 @@ import pytest
 import prefekf
 from prefekf.datasets import write_d4rl_hdf5
 from prefekf.datasets.mujoco_generated import generate_mujoco
-from prefekf.experiments.rundir import run_kind, run_status
+from prefekf.experiments.rundir import has_progress, run_kind, run_status
 from prefekf.offline_rl import iql, read_file_attrs, reference_scores
 from prefekf.offline_rl.relabel import learned_rewards
 from prefekf.offline_rl.runner import OfflineRLConfig, run_offline_rl
@@ -167,3 +167,41 @@ def test_offline_rl_sweep_over_a_reward_sweep_then_report(world, tmp_path):
     text = make_report(tmp_path / "orl", n_resamples=200).read_text()
     assert "## Offline RL on learned rewards" in text and "| PreferenceEKF / infogain | 1 |" in text and "| GT | 1 |" in text
     assert (tmp_path / "orl" / "figures" / "offline_rl_curves.png").is_file()
+
+
+@pytest.mark.slow  # three sweeps of three tiny IQL runs
+def test_offline_rl_sweep_trains_runs_together_and_resumes_the_program(world, tmp_path, monkeypatch):
+    from prefekf.experiments.report.offline_rl import load_offline_rl
+    from prefekf.offline_rl import runner
+    from prefekf.offline_rl.sweep import PlannedProgram, group_offline_rl, plan_offline_rl, run_offline_rl_sweep
+
+    planned = plan_offline_rl(world["root"] / "sweep", steps=40, eval_every=20, eval_episodes=1,
+                              iql={"hidden": [16, 16], "batch_size": 32})
+    jobs = group_offline_rl(planned, tmp_path / "tog")
+    assert len(jobs) == 1 and isinstance(jobs[0], PlannedProgram) and jobs[0].run_id.split("/")[1].startswith(".together-")
+    sep = run_offline_rl_sweep(world["root"] / "sweep", tmp_path / "sep", planned=planned, backend="serial", show_progress=False)
+    assert sep.counts["done"] == 3
+
+    save = runner._ProgramCheckpoints.save
+
+    def save_then_die(self, checkpoint):
+        save(self, checkpoint)
+        raise RuntimeError("killed after the first evaluation")
+
+    monkeypatch.setattr(runner._ProgramCheckpoints, "save", save_then_die)
+    first = run_offline_rl_sweep(world["root"] / "sweep", tmp_path / "tog", planned=planned, backend="serial",
+                                 show_progress=False, together=True)
+    assert first.counts["failed"] == 1 and "killed" in first.failures[0]["error"]
+    assert has_progress(tmp_path / "tog" / "runs" / jobs[0].run_id)  # the program's checkpoint after its first evaluation
+    assert not any(has_progress(tmp_path / "tog" / "runs" / p.run_id) for p in planned)  # the runs hold none of their own
+    monkeypatch.setattr(runner._ProgramCheckpoints, "save", save)
+    again = run_offline_rl_sweep(world["root"] / "sweep", tmp_path / "tog", planned=planned, backend="serial",
+                                 show_progress=False, together=True)
+    assert again.counts["done"] == 1 and again.counts["failed"] == 0, again.failures
+    for p in planned:
+        a, b = tmp_path / "sep" / "runs" / p.run_id, tmp_path / "tog" / "runs" / p.run_id
+        assert run_status(b) == "complete" and json.loads((b / "summary.json").read_text())["trained_together"]["runs"] == 3
+        assert [r["step"] for r in json.loads((b / "metrics.json").read_text())["rows"]] == [20, 40]
+        for (w1, b1), (w2, b2) in zip(iql.load_policy(a / "policy.npz").mlp, iql.load_policy(b / "policy.npz").mlp):
+            np.testing.assert_allclose(w1, w2, rtol=1e-4, atol=1e-5)  # vmapped program vs separate runs: float rounding
+    assert len(load_offline_rl(tmp_path / "tog")) == 3  # the program's own directory is not a run of the report

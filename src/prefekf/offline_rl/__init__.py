@@ -13,9 +13,12 @@ Typical use (the caller jits once)::
     state, info = run(key, state, data, 50_000, cfg)
     act = jax.jit(iql.act)
     res = evaluate_policy(env_id, lambda o: act(iql.policy_of(state), o), 5, seed=0)
+
+Many runs (reward sources × seeds) on one dataset train together in one vmapped program
+with :func:`train_runs` (:mod:`.multirun`: lockstep evaluations, checkpoint, resume).
 """
 
-from . import iql
+from . import iql, multirun
 from ..datasets.mujoco_rewards import (
     MUJOCO_SPECS,
     SimTransitions,
@@ -38,6 +41,7 @@ from ..reward_metrics import (
     state_reward,
 )
 from .iql import IQLConfig, IQLData, IQLInfo, IQLState, Policy
+from .multirun import KeySchedule, MultiRunResult, RunSpec, paired_schedule, run_schedule, train_runs
 from .reference_scores import ReferenceScores, compute_reference_returns, env_id_of, reference_scores, sidecar_path
 from .learned_reward import LearnedReward, RewardSourceError, load_reward
 from .reward_transform import (
@@ -61,11 +65,14 @@ __all__ = [
     "IQLData",
     "IQLInfo",
     "IQLState",
+    "KeySchedule",
     "MUJOCO_SPECS",
+    "MultiRunResult",
     "Policy",
     "REWARD_CLIP",
     "ReferenceScores",
     "RewardTransform",
+    "RunSpec",
     "SimTransitions",
     "Transitions",
     "TransitionsError",
@@ -81,13 +88,16 @@ __all__ = [
     "iql",
     "load_sim_transitions",
     "load_transitions",
+    "multirun",
     "normalized_score",
     "obs_from_state",
+    "paired_schedule",
     "pearson",
     "pearson_distance",
     "read_file_attrs",
     "reference_scores",
     "reward_quality",
+    "run_schedule",
     "sample_marginals",
     "segment_returns",
     "separable_reward",
@@ -95,6 +105,7 @@ __all__ = [
     "sim_state",
     "spearman",
     "state_reward",
+    "train_runs",
     "transform_rewards",
     "transitions_from_arrays",
     "true_reward_fn",

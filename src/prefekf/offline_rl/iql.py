@@ -56,6 +56,7 @@ __all__ = [
     "data_from_transitions",
     "init",
     "load_policy",
+    "policy_arrays",
     "policy_of",
     "save_policy",
     "train",
@@ -424,15 +425,19 @@ def data_from_transitions(transitions: Transitions, rewards: np.ndarray | None =
     return data, obs.mean(axis=0).astype(np.float32), obs.std(axis=0).astype(np.float32)
 
 
+def policy_arrays(policy: Policy) -> dict[str, np.ndarray]:
+    """``W{i}`` ``[in, out]`` and ``b{i}`` per layer, ``obs_mean``, ``obs_std``: ``policy.npz``'s layout."""
+    arrays = {f"W{i}": np.asarray(w) for i, (w, _) in enumerate(policy.mlp)}
+    arrays |= {f"b{i}": np.asarray(b) for i, (_, b) in enumerate(policy.mlp)}
+    return arrays | {"obs_mean": np.asarray(policy.obs_mean), "obs_std": np.asarray(policy.obs_std)}
+
+
 def save_policy(path: str | Path, policy: Policy) -> Path:
-    """Write the policy as ``.npz`` (``W0, b0, …, obs_mean, obs_std``)."""
-    arrays = {"obs_mean": np.asarray(policy.obs_mean), "obs_std": np.asarray(policy.obs_std)}
-    for i, (w, b) in enumerate(policy.mlp):
-        arrays[f"W{i}"], arrays[f"b{i}"] = np.asarray(w), np.asarray(b)
+    """Write the policy as ``.npz`` (:func:`policy_arrays`)."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     with open(p, "wb") as f:
-        np.savez(f, **arrays)
+        np.savez(f, **policy_arrays(policy))
     return p
 
 

@@ -10,11 +10,12 @@ rewards' floor (``IQLConfig.terminal_reward``), so GT and learned rewards are tr
 alike (a relabelled file's rewards are already transformed; transforming them again is
 the identity unless values were clipped).
 
-IQL is compiled once and trained in ``lax.scan`` chunks of ``eval_every`` steps; after
-each chunk the deterministic policy is evaluated for ``eval_episodes`` episodes
-(:func:`.evaluate_policy`, reset seeds fixed per evaluation index) and the IQL state is
-checkpointed, so a killed run resumes from its last evaluation (``resume=True``) to the
-same final result: chunk ``i`` uses the key ``fold_in(key(seed), i)``. The run
+The run is a program of one run (:func:`.multirun.train_runs`): IQL is compiled once
+and trained in ``lax.scan`` chunks of ``eval_every`` steps; after each chunk the
+deterministic policy is evaluated for ``eval_episodes`` episodes (reset seeds fixed per
+evaluation index) and the IQL state is checkpointed in the run directory, so a killed run
+resumes from its last evaluation (``resume=True``) to the same final result: chunk ``i``
+uses the key ``fold_in(key(seed), i)`` (:func:`.multirun.run_schedule`). The run
 directory (:mod:`prefekf.experiments.rundir`, kind ``offline-rl``) follows the rules of
 ``prefekf run``: ``--out`` on anything that is not a run directory is refused, a complete
 run is replaced only with ``overwrite``.
@@ -22,6 +23,7 @@ run is replaced only with ``overwrite``.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import time
@@ -29,23 +31,22 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-import jax
 import numpy as np
 
-from ..experiments.rundir import OFFLINE_RL_KIND, RunDirError, RunWriter, read_run, run_kind
+from ..config import ConfigError
+from ..experiments.rundir import OFFLINE_RL_KIND, RunDirError, RunWriter, is_run_dir, read_run, run_kind
 from ..experiments.runner import environment
 from . import iql
 from .learned_reward import RewardSourceError, load_reward
+from .multirun import CSV_COLUMNS, Checkpoint, RunSpec, run_schedule, train_runs
 from .reference_scores import env_id_of, reference_scores
 from .relabel import TRANSFORM_NAME, git_commit, learned_rewards, resolve_dataset
 from .reward_transform import transform_rewards
-from .rollouts import evaluate_policy, normalized_score
 from .transitions import Transitions, load_transitions, read_file_attrs
 
-__all__ = ["CSV_COLUMNS", "OfflineRLConfig", "OfflineRLResult", "reward_label", "run_offline_rl"]
+__all__ = ["CSV_COLUMNS", "OfflineRLConfig", "OfflineRLResult", "RunDirCheckpoints", "finish_run_dir", "load_reward_source",
+           "reward_label", "run_offline_rl", "run_offline_rl_together"]
 
-#: Columns of ``metrics.csv``; ``metrics.json`` rows add diagnostics.
-CSV_COLUMNS = ("step", "return_mean", "return_std", "normalized_score")
 _IQL_OPTIONS = {f.name for f in dataclasses.fields(iql.IQLConfig)} - {"num_steps", "terminal_reward"}
 
 
@@ -74,8 +75,6 @@ class OfflineRLConfig:
     iql: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        from ..config import ConfigError
-
         for name in ("steps", "eval_every", "eval_episodes"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"--{name.replace('_', '-')}={getattr(self, name)}: must be >= 1")
@@ -121,11 +120,20 @@ def reward_label(reward: str) -> str:
     return "file" if Path(reward).suffix.lower() in (".hdf5", ".h5") else "learned"
 
 
-def _rewards(config: OfflineRLConfig, tr: Transitions, path: Path, raw_obs: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
-    """The raw per-transition rewards of the source and a record of where they came from."""
-    src = config.reward
+def load_reward_source(reward: str, transitions: Transitions, *, dataset: str, path: str | os.PathLike[str]
+                       ) -> tuple[np.ndarray, dict[str, Any]]:
+    """The raw per-transition rewards ``[N]`` of a reward source (``gt``, ``zero``, a
+    reward-learning run directory — its posterior-mean reward — or a D4RL-schema file with
+    the same transitions) on ``transitions`` (those of ``dataset``, read from ``path``),
+    and a record of where they came from (``summary.json``'s ``reward``).
+
+    Raises:
+        RewardSourceError: an unknown source, a missing file, other transitions or
+            observation sizes (one line naming ``--reward`` / ``--dataset``).
+    """
+    tr, src = transitions, reward
     if src == "gt":
-        return tr.rewards, {"source": "gt", "what": f"the rewards of {path.name}"}
+        return tr.rewards, {"source": "gt", "what": f"the rewards of {Path(path).name}"}
     if src == "zero":
         return np.zeros(tr.size, np.float32), {"source": "zero"}
     p = Path(src).expanduser()
@@ -135,23 +143,23 @@ def _rewards(config: OfflineRLConfig, tr: Transitions, path: Path, raw_obs: np.n
         other = load_transitions(p)
         if other.obs.shape != tr.obs.shape or not np.array_equal(other.obs, tr.obs):
             raise RewardSourceError(f"--reward {src}: its {other.size} transitions (observation size {other.obs_dim}) are not "
-                                    f"those of --dataset {config.dataset} ({tr.size}, size {tr.obs_dim})")
+                                    f"those of --dataset {dataset} ({tr.size}, size {tr.obs_dim})")
         return other.rewards, {"source": "file", "path": str(p.resolve()), "attrs": read_file_attrs(p)}
     if not p.is_dir() or run_kind(p) is None:
         raise RewardSourceError(f"--reward {src}: unknown reward source (expected gt, zero, a run directory or a .hdf5 file)")
-    reward = load_reward(p)
-    r_obs = learned_rewards(reward, tr.obs, where=f"--dataset {config.dataset}")[1]
-    return r_obs, {"source": "learned", "run_dir": str(p.resolve()), "method": reward.method,
-                   "acquisition": reward.config.get("acquisition", {}).get("name"), "run_seed": reward.config.get("seed"),
-                   "run_dataset": reward.config.get("task", {}).get("dataset"), "num_models": reward.num_models,
-                   "reward_quality": (reward.summary or {}).get("reward_quality")}
+    learned = load_reward(p)
+    r_obs = learned_rewards(learned, tr.obs, where=f"--dataset {dataset}")[1]
+    return r_obs, {"source": "learned", "run_dir": str(p.resolve()), "method": learned.method,
+                   "acquisition": learned.config.get("acquisition", {}).get("name"), "run_seed": learned.config.get("seed"),
+                   "run_dataset": learned.config.get("task", {}).get("dataset"), "num_models": learned.num_models,
+                   "reward_quality": (learned.summary or {}).get("reward_quality")}
 
 
 def _prepare(config: OfflineRLConfig) -> dict[str, Any]:
     """Dataset, rewards, transform, IQL config, environment and references."""
     path = resolve_dataset(config.dataset, seed=config.dataset_seed)
     tr = load_transitions(path)
-    raw, source = _rewards(config, tr, path, tr.obs)
+    raw, source = load_reward_source(config.reward, tr, dataset=config.dataset, path=path)
     r, t = transform_rewards(raw)
     env_id = env_id_of(path)
     if not env_id:
@@ -163,15 +171,33 @@ def _prepare(config: OfflineRLConfig) -> dict[str, Any]:
             "cfg": config.iql_config(t.floor)}
 
 
-def _row(step: int, returns: np.ndarray, lengths: np.ndarray, refs: Any, info: iql.IQLInfo, train_s: float,
-         chunk: int) -> dict[str, Any]:
-    score = normalized_score(returns, refs.r_random, refs.r_best) if refs is not None else None
-    return {"step": step, "return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
-            "normalized_score": None if score is None else float(np.mean(score)),
-            "normalized_score_std": None if score is None else float(np.std(score)),
-            "episode_length_mean": float(np.mean(lengths)), "q_mean": float(info.q_mean[-1]), "v_mean": float(info.v_mean[-1]),
-            "adv_mean": float(np.mean(info.adv_mean)), "critic_loss": float(np.mean(info.critic_loss)),
-            "train_s": train_s, "steps_per_s": chunk / max(train_s, 1e-9)}
+class RunDirCheckpoints:
+    """A one-run program's checkpoint in its run directory (:meth:`RunWriter.checkpoint`,
+    meta ``{"step", "rows"}``), with ``metrics.json`` and ``metrics.csv`` rewritten before
+    each commit (a :class:`.multirun.CheckpointStore`)."""
+
+    def __init__(self, writer: RunWriter):
+        self.writer, self.where = writer, str(writer.path)
+
+    def load(self) -> Checkpoint | None:
+        saved = self.writer.read_checkpoint()
+        return None if saved is None else Checkpoint([list(saved[0]["rows"])], saved[1])
+
+    def save(self, checkpoint: Checkpoint) -> None:
+        rows = checkpoint.rows[0]
+        self.writer.write_metrics(rows, CSV_COLUMNS)
+        self.writer.write_csv(rows, CSV_COLUMNS)
+        self.writer.checkpoint(checkpoint.leaves, {"step": rows[-1]["step"], "rows": rows})
+
+
+def finish_run_dir(writer: RunWriter, config: dict[str, Any], rows: list[dict[str, Any]], summary: dict[str, Any],
+                   policy: iql.Policy | None) -> None:
+    """Complete an offline-RL run directory: config, metrics (``metrics.csv`` with
+    :data:`CSV_COLUMNS`), summary and, given a policy, ``policy.npz``
+    (:func:`.iql.policy_arrays`, readable with :func:`.iql.load_policy`)."""
+    arrays = {"policy.npz": iql.policy_arrays(policy)} if policy is not None else None
+    writer.complete(config=config, rows=rows, columns=CSV_COLUMNS, summary=summary, posterior=None, arrays=arrays,
+                    csv_columns=CSV_COLUMNS)
 
 
 def run_offline_rl(
@@ -211,53 +237,87 @@ def _run(config: OfflineRLConfig, writer: RunWriter | None, phase: Callable[[str
     t0 = time.perf_counter()
     phase("loading dataset and rewards")
     prep = _prepare(config)
-    tr, cfg = prep["transitions"], prep["cfg"]
-    data, mu, sd = iql.data_from_transitions(tr, prep["rewards"])
-    phase("compiling")
-    state = jax.jit(iql.init, static_argnums=(1, 2, 3))(jax.random.key(config.seed), tr.obs_dim, tr.act_dim, cfg,
-                                                         obs_mean=mu, obs_std=sd)
-    chunks = [config.eval_every] * (config.steps // config.eval_every)
-    if config.steps % config.eval_every:
-        chunks.append(config.steps % config.eval_every)
-    rows: list[dict[str, Any]] = []
-    if writer is not None and (saved := writer.read_checkpoint()) is not None:
-        meta, leaves = saved
-        treedef = jax.tree.structure(state)
-        if treedef.num_leaves != len(leaves):
-            raise RunDirError(f"{writer.path}: checkpoint holds {len(leaves)} arrays, IQL needs {treedef.num_leaves}; "
-                              "rerun with --overwrite")
-        state = jax.tree.unflatten(treedef, [jax.numpy.asarray(x) for x in leaves])
-        rows = list(meta["rows"])
-    train = {n: jax.jit(lambda k, s, d, n=n: iql.train(k, s, d, n, cfg)) for n in set(chunks)}
-    act = jax.jit(iql.act)
-    base = jax.random.key(config.seed)
-    phase("training")
-    for i in range(len(rows), len(chunks)):
-        t1 = time.perf_counter()
-        state, info = train[chunks[i]](jax.random.fold_in(base, i), state, data)
-        jax.block_until_ready(state)
-        train_s = time.perf_counter() - t1
-        pol = iql.policy_of(state)
-        res = evaluate_policy(prep["env_id"], lambda o: np.asarray(act(pol, o)), config.eval_episodes,
-                              seed=config.seed * 100_003 + i, max_episode_steps=prep["max_episode_steps"])
-        rows.append(_row(sum(chunks[: i + 1]), res.returns, res.lengths, prep["refs"], info, train_s, chunks[i]))
-        if writer is not None:
-            writer.write_metrics(rows, CSV_COLUMNS)
-            writer.write_csv(rows, CSV_COLUMNS)
-            writer.checkpoint(jax.tree.leaves(state), {"step": rows[-1]["step"], "rows": rows})
-        if on_eval is not None:
-            on_eval(rows[-1])
-    policy = iql.policy_of(state)
+    run = RunSpec("run", int(config.seed), prep["rewards"], prep["transform"].floor)
+    res = train_runs(prep["transitions"], [run], prep["cfg"], eval_every=config.eval_every, eval_episodes=config.eval_episodes,
+                     env_id=prep["env_id"], refs=prep["refs"], max_episode_steps=prep["max_episode_steps"],
+                     checkpoints=RunDirCheckpoints(writer) if writer is not None else None,
+                     on_eval=None if on_eval is None else lambda rows: on_eval(rows[0][-1]), on_phase=phase)
+    rows, policy = res.runs[0].rows, res.runs[0].policy
     summary = _summary(config, prep, rows, time.perf_counter() - t0)
     result = OfflineRLResult(config, rows, summary, policy)
     if writer is not None:
-        arrays = {f"W{i}": np.asarray(w) for i, (w, _) in enumerate(policy.mlp)}
-        arrays |= {f"b{i}": np.asarray(b) for i, (_, b) in enumerate(policy.mlp)}
-        arrays |= {"obs_mean": np.asarray(policy.obs_mean), "obs_std": np.asarray(policy.obs_std)}
-        writer.complete(config=config.to_dict(), rows=rows, columns=CSV_COLUMNS, summary=summary, posterior=None,
-                        arrays={"policy.npz": arrays}, csv_columns=CSV_COLUMNS)
+        finish_run_dir(writer, config.to_dict(), rows, summary, policy)
         result.out_dir = writer.path
     return result
+
+
+class _ProgramCheckpoints:
+    """The checkpoint of runs trained together, in the program's own run directory (meta
+    ``{"step", "rows"}`` with one list of rows per run; its ``metrics.json`` lists every
+    run's rows so far, with a ``run`` column)."""
+
+    def __init__(self, writer: RunWriter, names: list[str]):
+        self.writer, self.names, self.where = writer, names, str(writer.path)
+
+    def load(self) -> Checkpoint | None:
+        saved = self.writer.read_checkpoint()
+        return None if saved is None else Checkpoint([list(r) for r in saved[0]["rows"]], saved[1])
+
+    def save(self, checkpoint: Checkpoint) -> None:
+        flat = [{"run": n, **r} for n, rows in zip(self.names, checkpoint.rows) for r in rows]
+        self.writer.write_metrics(flat, ("run", *CSV_COLUMNS))
+        self.writer.checkpoint(checkpoint.leaves, {"step": checkpoint.rows[0][-1]["step"], "rows": checkpoint.rows})
+
+
+def run_offline_rl_together(configs: list[OfflineRLConfig], out_dirs: list[str | os.PathLike[str]],
+                            program_dir: str | os.PathLike[str]) -> list[OfflineRLResult]:
+    """Several runs that differ only in ``reward`` and ``seed``, trained as one vmapped
+    program (:func:`.multirun.train_runs`, each run on :func:`~.multirun.run_schedule` of
+    its seed) into their own run directories, which end as :func:`run_offline_rl` leaves
+    them (``summary.json`` adds ``trained_together``). The program's checkpoint is kept in
+    ``program_dir``, a run directory of kind ``offline-rl`` whose ``config.json`` names the
+    runs; a killed program resumes from it. A run directory resumed this way must have no
+    progress of its own (the offline-rl sweep runs those alone).
+
+    Raises:
+        ConfigError: fewer than two runs, or runs that differ in more than reward and seed.
+        RunDirError / RewardSourceError / …: as :func:`run_offline_rl`.
+    """
+    shared = [{k: v for k, v in c.to_dict().items() if k not in ("reward", "seed")} for c in configs]
+    if len(configs) < 2 or len(out_dirs) != len(configs) or any(d != shared[0] for d in shared):
+        raise ConfigError("runs trained together: need two or more configs (one output directory each) that differ "
+                          "only in reward and seed")
+    t0 = time.perf_counter()
+    record = {"runs": [{"out": os.path.relpath(d, program_dir), "config": c.to_dict()} for c, d in zip(configs, out_dirs)]}
+    with contextlib.ExitStack() as stack:
+        program = RunWriter.open(program_dir, resume=is_run_dir(program_dir), budget=configs[0].steps, kind=OFFLINE_RL_KIND)
+        stack.enter_context(RunWriter.guarding(program))
+        if (program.path / "config.json").is_file() and read_run(program.path, require_complete=False).config != record:
+            raise RunDirError(f"{program.path}: holds a program of other runs; remove it or choose another directory")
+        program.write_config(record)
+        writers = []
+        for c, d in zip(configs, out_dirs):
+            writers.append(RunWriter.open(d, resume=is_run_dir(d), budget=c.steps, kind=OFFLINE_RL_KIND))
+            stack.enter_context(RunWriter.guarding(writers[-1]))
+            if writers[-1].status == "complete":
+                raise RunDirError(f"{writers[-1].path}: the run is already complete; leave it out")
+            writers[-1].write_config(c.to_dict())
+        preps = [_prepare(c) for c in configs]
+        runs = [RunSpec(str(w.path), int(c.seed), p["rewards"], p["transform"].floor, run_schedule(c.seed))
+                for c, w, p in zip(configs, writers, preps)]
+        p0 = preps[0]
+        res = train_runs(p0["transitions"], runs, p0["cfg"], eval_every=configs[0].eval_every,
+                         eval_episodes=configs[0].eval_episodes, env_id=p0["env_id"], refs=p0["refs"],
+                         max_episode_steps=p0["max_episode_steps"], checkpoints=_ProgramCheckpoints(program, [r.name for r in runs]))
+        results = []
+        for c, w, p, out in zip(configs, writers, preps, res.runs):
+            summary = _summary(c, p, out.rows, time.perf_counter() - t0) | {"trained_together": {"runs": len(runs),
+                                                                                             "program": str(program.path)}}
+            finish_run_dir(w, c.to_dict(), out.rows, summary, out.policy)
+            results.append(OfflineRLResult(c, out.rows, summary, out.policy, w.path))
+        program.complete(config=record, rows=[], columns=["run", *CSV_COLUMNS], summary={"runs": [str(w.path) for w in writers]},
+                         posterior=None)
+        return results
 
 
 def _summary(config: OfflineRLConfig, prep: dict[str, Any], rows: list[dict[str, Any]], total_s: float) -> dict[str, Any]:

@@ -15,6 +15,14 @@ finds the same ones). :func:`run_offline_rl_sweep` runs them with
 :func:`prefekf.experiments.sweeps.run_jobs` (skips complete runs, resumes incomplete ones
 from their last evaluation, records failures). Datasets that offline RL cannot use
 (SOAR, Minari folders) are left out of the plan.
+
+Each run is one program of :mod:`.multirun` (:func:`.run_offline_rl`). With
+``together=True`` the runs that share a dataset and the IQL settings — every reward and
+seed of a task — are trained as one vmapped program instead
+(:func:`.run_offline_rl_together`, one sweep job per program; numbers then differ from
+separate runs by float rounding): the same run directories, plus the program's own
+``RESULTS_DIR/runs/<task>/.together-<hash8>`` (hidden from the report) holding its
+checkpoint. Runs that are complete, or have progress of their own, are not grouped.
 """
 
 from __future__ import annotations
@@ -27,13 +35,14 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from ..config import ConfigError
-from ..experiments.rundir import REWARD_KIND, is_run_dir, iter_run_dirs, json_safe, read_run
+from ..experiments.rundir import REWARD_KIND, has_progress, is_complete, is_run_dir, iter_run_dirs, json_safe, read_run
 from ..experiments.sweeps import RESULTS_SUBDIR, run_jobs
 from ..experiments.sweeps.execute import worker_outcome
 from ..experiments.sweeps.presets import OFFLINE_RL_PRESET, offline_rl_preset, task_label
-from .runner import OfflineRLConfig, run_offline_rl
+from .runner import OfflineRLConfig, run_offline_rl, run_offline_rl_together
 
-__all__ = ["PlannedOfflineRun", "execute_offline_rl", "plan_offline_rl", "run_offline_rl_sweep"]
+__all__ = ["PlannedOfflineRun", "PlannedProgram", "ProgramConfig", "execute_offline_rl", "group_offline_rl", "plan_offline_rl",
+           "run_offline_rl_sweep"]
 
 
 @dataclass(frozen=True)
@@ -117,10 +126,75 @@ def plan_offline_rl(
                                                 p.settings["reward"] != "zero", p.run_id))
 
 
+@dataclass(frozen=True)
+class ProgramConfig:
+    """Planned runs trained together: their run ids (under ``RESULTS_DIR/runs``) and configs."""
+
+    run_ids: tuple[str, ...]
+    configs: tuple[OfflineRLConfig, ...]
+
+    @property
+    def dataset(self) -> str:  # for the sweep's dataset preparation
+        return self.configs[0].dataset
+
+    @property
+    def dataset_seed(self) -> int:
+        return self.configs[0].dataset_seed
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"together": [{"run_id": r, "config": c.to_dict()} for r, c in zip(self.run_ids, self.configs)]}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "ProgramConfig":
+        runs = d["together"]
+        return cls(tuple(r["run_id"] for r in runs), tuple(OfflineRLConfig.from_dict(r["config"]) for r in runs))
+
+
+@dataclass(frozen=True)
+class PlannedProgram:
+    """One sweep job that trains several planned runs as one program (module docstring)."""
+
+    run_id: str
+    config: ProgramConfig
+    settings: dict[str, Any]
+
+
+def group_offline_rl(planned: list[PlannedOfflineRun], out: str | os.PathLike[str]) -> list[PlannedOfflineRun | PlannedProgram]:
+    """The sweep's jobs with runs trained together: per (task, dataset, settings) one
+    :class:`PlannedProgram` of the runs under ``out`` that are neither complete nor have
+    progress of their own; every other run stays a job of its own (a complete one is skipped)."""
+    runs_root = Path(out).expanduser().resolve() / RESULTS_SUBDIR
+    groups: dict[str, list[PlannedOfflineRun]] = {}
+    jobs: list[PlannedOfflineRun | PlannedProgram] = []
+    for p in planned:
+        d = runs_root / p.run_id
+        if is_complete(d) or (is_run_dir(d) and has_progress(d)):
+            jobs.append(p)
+            continue
+        shared = {k: v for k, v in p.config.to_dict().items() if k not in ("reward", "seed")}
+        groups.setdefault(json.dumps(json_safe({"task": p.settings["task"], **shared}), sort_keys=True), []).append(p)
+    for members in groups.values():
+        if len(members) == 1:
+            jobs.extend(members)
+            continue
+        ids = tuple(m.run_id for m in members)
+        digest = hashlib.sha1(json.dumps(ids).encode()).hexdigest()[:8]
+        task = members[0].settings["task"]
+        jobs.append(PlannedProgram(f"{task}/.together-{digest}", ProgramConfig(ids, tuple(m.config for m in members)),
+                                   {"task": task, "dataset": members[0].settings["dataset"], "runs": len(members)}))
+    return jobs
+
+
 def execute_offline_rl(config_dict: dict[str, Any], out_dir: str, jax_cache: str | None = None) -> dict[str, Any]:
-    """Run one offline-RL config into ``out_dir`` (a sweep worker; failures come back with
-    their traceback, :func:`prefekf.experiments.sweeps.execute.worker_outcome`)."""
+    """Run one offline-RL config — or, for a :class:`ProgramConfig`, its runs together —
+    into ``out_dir`` (a sweep worker; failures come back with their traceback,
+    :func:`prefekf.experiments.sweeps.execute.worker_outcome`)."""
     def job() -> dict[str, Any]:
+        if "together" in config_dict:
+            prog = ProgramConfig.from_dict(config_dict)
+            runs_root = Path(out_dir).parents[len(Path(prog.run_ids[0]).parts) - 1]
+            res = run_offline_rl_together(list(prog.configs), [runs_root / r for r in prog.run_ids], out_dir)
+            return {"normalized_score": [r.final["normalized_score"] for r in res]}
         res = run_offline_rl(OfflineRLConfig.from_dict(config_dict), out_dir, resume=is_run_dir(out_dir))
         return {"normalized_score": res.final["normalized_score"]}
 
@@ -128,19 +202,26 @@ def execute_offline_rl(config_dict: dict[str, Any], out_dir: str, jax_cache: str
 
 
 def run_offline_rl_sweep(reward_sweep: str | os.PathLike[str], out: str | os.PathLike[str], *,
-                         planned: list[PlannedOfflineRun] | None = None, paper_scale: bool = False, **kwargs: Any):
-    """Plan (unless ``planned`` is given) and run the offline-RL sweep into ``out``;
-    ``kwargs`` go to :func:`prefekf.experiments.sweeps.run_jobs` (backend, num_cpus, …).
-    Returns its :class:`~prefekf.experiments.sweeps.SweepResult`."""
+                         planned: list[PlannedOfflineRun] | None = None, paper_scale: bool = False, together: bool = False,
+                         **kwargs: Any):
+    """Plan (unless ``planned`` is given) and run the offline-RL sweep into ``out``, its
+    runs trained together per task with ``together`` (module docstring); ``kwargs`` go to
+    :func:`prefekf.experiments.sweeps.run_jobs` (backend, num_cpus, …). Returns its
+    :class:`~prefekf.experiments.sweeps.SweepResult`."""
     planned = planned if planned is not None else plan_offline_rl(reward_sweep, paper_scale=paper_scale)
     c = planned[0].config
     settings = [p.settings for p in planned]
+    jobs = group_offline_rl(planned, out) if together else planned
+    programs = sum(isinstance(j, PlannedProgram) for j in jobs)
     record = {"name": OFFLINE_RL_PRESET,
               "grid": f"{len(planned)} IQL runs: {sum(s['reward'] == 'learned' for s in settings)} learned rewards + gt and zero "
-                      f"per task and seed · {c.steps} steps, evaluated every {c.eval_every} ({c.eval_episodes} episodes)",
+                      f"per task and seed · {c.steps} steps, evaluated every {c.eval_every} ({c.eval_episodes} episodes)"
+                      + (f" · {programs} programs of runs trained together" if programs else ""),
               "spec": {"preset": OFFLINE_RL_PRESET, "paper_scale": paper_scale, "reward_sweep": str(Path(reward_sweep).resolve()),
                        "tasks": sorted({s["dataset"] for s in settings}), "seeds": sorted({s["seed"] for s in settings}),
                        "methods": sorted({s["method"] for s in settings if s["method"]}),
                        "acquisitions": sorted({s["acquisition"] for s in settings if s["acquisition"]}),
                        "base": {"steps": c.steps, "eval_every": c.eval_every, "eval_episodes": c.eval_episodes, **c.iql}}}
-    return run_jobs(planned, out, record, execute=execute_offline_rl, **kwargs)
+    if together:
+        record["spec"]["together"] = True
+    return run_jobs(jobs, out, record, execute=execute_offline_rl, **kwargs)
