@@ -1,4 +1,4 @@
-"""Annotation app benchmark (issue 12): how long after an answer the next query is there.
+"""Annotation app benchmark: how long after an answer the next query is there.
 
     python benchmarks/bench_annotate.py                      # halfcheetah-mixed, pool 150,000, M = 100
     python benchmarks/bench_annotate.py --quick              # synthetic, small, to check the script
@@ -16,7 +16,7 @@ plots) and ``render`` (MuJoCo WebM videos); ``nospec`` (no speculation, plots) s
 what the precomputation buys. Then ``prefekf run`` with the same config and seed runs,
 and its final test log-likelihood is compared with the session's (they must be equal:
 the session uses run's key schedule). Prints a table; writes
-benchmarks/results/annotate-<date>.json.
+benchmarks/results/annotate-<date>.json. Uses ``common.py`` beside it (a sibling import).
 """
 
 from __future__ import annotations
@@ -24,14 +24,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import tempfile
 import threading
 import time
 from pathlib import Path
 
+from common import Results
+
 os.environ.setdefault("MUJOCO_GL", "egl")
-HERE = Path(__file__).resolve().parent
 
 
 def _serve(session, media):
@@ -131,10 +131,9 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="synthetic task, small sizes, short think time")
     args = ap.parse_args()
 
-    import jax
-
     import prefekf
 
+    res = Results("annotate", quick=args.quick)
     if args.quick:
         config = prefekf.RunConfig(dataset="synthetic", segment_length=10, pool_size=500, test_size=200, budget=12, warmup=4,
                                    num_samples=8, subspace_dim=20)
@@ -158,10 +157,9 @@ def main() -> None:
                  "equal": all(r["final_test_loglik"] == ref.final["test_loglik"] for r in full) if full else None,
                  "digest_equal": all(r["posterior_digest"] == prefekf.app.posterior_digest(ref.state) for r in full) if full else None,
                  "run_mean_acquire_s": ref.summary["timing"]["total_acquire_s"] / max(1, config.budget)}
-    out = {"date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "machine": {"processor": platform.processor() or platform.machine(),
-           "cpu_count": os.cpu_count(), "load_avg": os.getloadavg(), "jax": jax.__version__},
-           "config": {"task": config.task.dataset, "pool_size": config.task.pool_size, "num_samples": config.method.num_samples,
-                      "budget": config.budget, "warmup": config.task.warmup, "think_s": args.think}, "modes": results, "run_check": check}
+    res.data |= {"config": {"task": config.task.dataset, "pool_size": config.task.pool_size, "num_samples": config.method.num_samples,
+                            "budget": config.budget, "warmup": config.task.warmup, "think_s": args.think},
+                 "modes": results, "run_check": check}
     print()
     print(f"{'mode':8s} {'media':6s} {'n':>4s} {'query p50':>10s} {'query p95':>10s} {'media p50':>10s} {'media p95':>10s} "
           f"{'1st query':>10s}  speculation hit/late/miss")
@@ -174,10 +172,7 @@ def main() -> None:
         print(f"final test log-lik: session {[r['final_test_loglik'] for r in results]} vs prefekf run "
               f"{check['run_final_test_loglik']} → equal: {check['equal']}, posterior digest equal: {check['digest_equal']}; "
               f"prefekf run's mean acquisition pass {check['run_mean_acquire_s']:.2f} s")
-    dest = HERE / "results" / f"annotate-{time.strftime('%Y%m%d-%H%M')}{'-quick' if args.quick else ''}.json"
-    dest.parent.mkdir(exist_ok=True)
-    dest.write_text(json.dumps(out, indent=2) + "\n")
-    print(f"→ {dest}")
+    print(f"→ {res.save()}")
 
 
 if __name__ == "__main__":

@@ -1,29 +1,28 @@
-"""Core benchmark (issue 2): paper-default PreferenceEKF runs, the acquisition kernel
-against this machine's GEMM rate, EKF update time, and scorer memory on a 2M-state
-dataset.
+"""Core benchmark: paper-default PreferenceEKF runs (active and random), the acquisition
+kernel against this machine's GEMM rate, the EKF update time in isolation, and the
+scorer's memory on a 2M-state dataset.
 
     python benchmarks/bench_core.py                # everything, paper defaults
     python benchmarks/bench_core.py --quick        # small sizes, to check the script
 
-Each measured run executes in its own subprocess so peak memory (ru_maxrss) is per run.
-Prints a table and writes benchmarks/results/core-<date>.json.
+Each measured run executes in its own subprocess so peak memory (ru_maxrss) is per run;
+``measured_run`` (the ``run`` child) is also what ``bench_methods.py`` spawns. Prints the
+tables and writes benchmarks/results/core-<date>.json. Uses ``common.py`` beside it (a
+sibling import).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import subprocess
 import sys
 import time
-from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
+from common import Results, best_of, child_main, gemm_gflops, markdown_table, run_child
 
 
-def _child_run(args: dict) -> dict:
+def measured_run(args: dict) -> dict:
+    """One ``prefekf.run`` of ``args["config"]``: timings per phase, peak RSS, test metrics."""
     import resource
 
     import prefekf
@@ -65,7 +64,6 @@ def _child_kernel(args: dict) -> dict:
     """Pool-scoring throughput (useful model FLOPs / s) vs a 2048³ float32 GEMM."""
     import jax
     import jax.numpy as jnp
-    import numpy as np
 
     import prefekf
     from prefekf.acquisition import infogain
@@ -78,19 +76,7 @@ def _child_kernel(args: dict) -> dict:
     m = args["num_samples"]
     thetas = jax.vmap(model.init)(jax.random.split(jax.random.key(0), m))
 
-    def best_of(f, *a, n=5):
-        jax.block_until_ready(f(*a))
-        ts = []
-        for _ in range(n):
-            t0 = time.perf_counter()
-            jax.block_until_ready(f(*a))
-            ts.append(time.perf_counter() - t0)
-        return min(ts)
-
-    a = jnp.asarray(np.random.default_rng(0).standard_normal((2048, 2048), dtype=np.float32))
-    gemm = jax.jit(lambda x: x @ x)
-    t_gemm = best_of(gemm, a)
-    gemm_rate = 2 * 2048**3 / t_gemm
+    gemm_rate = gemm_gflops("float32") * 1e9
     sizes = model.layer_sizes
     flops_per_state = 2 * sum(i * o for i, o in zip(sizes[:-1], sizes[1:]))
     s = idx.states.shape[0]
@@ -177,11 +163,14 @@ def _child_memory(args: dict) -> dict:
 
 
 def _spawn(kind: str, args: dict) -> dict:
-    env = dict(os.environ)
-    out = subprocess.run([sys.executable, __file__, "--child", kind, json.dumps(args)], capture_output=True, text=True, env=env)
-    if out.returncode != 0:
-        raise RuntimeError(f"{kind} child failed:\n{out.stderr[-3000:]}")
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    return run_child(__file__, kind, args)
+
+
+RUN_COLUMNS = [("acquisition", "acquisition", "s"), ("total s", "total_s", ".1f"), ("compile s", "compile_s", ".1f"),
+               ("update ms/label", "update_ms_per_label", ".2f"), ("acquire ms/label", "acquire_ms_per_label", ".0f"),
+               ("eval ms/step", "eval_ms_per_step", ".0f"), ("peak RSS MB", "peak_rss_mb", ".0f"),
+               ("warm-up LL", "warmup_loglik", ".4f"), ("final LL", "final_loglik", ".4f"), ("final ECE", "final_ece", ".3f"),
+               ("flip rate", "flip_rate", ".3f")]
 
 
 def main() -> None:
@@ -190,16 +179,15 @@ def main() -> None:
     ap.add_argument("--dataset", default="default")
     ap.add_argument("--child", nargs=2)
     a = ap.parse_args()
-    if a.child:
-        fn = {"run": _child_run, "kernel": _child_kernel, "memory": _child_memory, "update": _child_update}[a.child[0]]
-        print(json.dumps(fn(json.loads(a.child[1]))))
+    if child_main(a.child, {"run": measured_run, "kernel": _child_kernel, "memory": _child_memory, "update": _child_update}):
         return
 
     base = {"dataset": a.dataset}
     if a.quick:
         base.update(pool_size=5000, test_size=500, budget=10, num_samples=20)
-    results = {"machine": {"platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count()},
-               "date": time.strftime("%Y-%m-%d %H:%M"), "runs": []}
+    out = Results("core", quick=a.quick)
+    results = out.data
+    results["runs"] = []
     # generate/cache the dataset outside the timed runs
     subprocess.run([sys.executable, "-m", "prefekf.cli", "datasets", a.dataset if a.dataset != "default" else "halfcheetah-mixed"],
                    check=True, capture_output=True)
@@ -211,14 +199,9 @@ def main() -> None:
     results["ekf_update"] = _spawn("update", {"config": {**base, "pool_size": 2000, "test_size": 200}, "n": 20 if a.quick else 200})
     results["memory"] = _spawn("memory", {"n_traj": 50 if a.quick else 2000, "pool": 5000 if a.quick else 150_000})
 
-    print(f"\nprefekf core benchmark — {results['date']} — {results['machine']['processor']} × {results['machine']['cpus']} cores\n")
-    hdr = ("acquisition", "total s", "compile s", "update ms/label", "acquire ms/label", "eval ms/step", "peak RSS MB",
-           "warm-up LL", "final LL", "final ECE", "flip rate")
-    print(" | ".join(hdr))
-    for r in results["runs"]:
-        print(" | ".join([r["acquisition"], f"{r['total_s']:.1f}", f"{r['compile_s']:.1f}", f"{r['update_ms_per_label']:.2f}",
-                          f"{r['acquire_ms_per_label']:.0f}", f"{r['eval_ms_per_step']:.0f}", f"{r['peak_rss_mb']:.0f}",
-                          f"{r['warmup_loglik']:.4f}", f"{r['final_loglik']:.4f}", f"{r['final_ece']:.3f}", f"{r['flip_rate']:.3f}"]))
+    m = results["machine"]
+    print(f"\nprefekf core benchmark — {m['date']} — {m['cpu']} × {m['cpu_count']} cores\n")
+    print(markdown_table(results["runs"], RUN_COLUMNS))
     k = results["kernel"]
     print(f"\nGEMM 2048³ float32: {k['gemm_gflops']:.0f} GFLOP/s; pool {k['pool']} pairs over {k['states']} states, M={k['num_samples']}")
     for key, v in k.items():
@@ -233,11 +216,7 @@ def main() -> None:
           f"(after data+setup {mm['rss_after_setup_mb']:.0f} MB; scoring adds {mm['scoring_extra_mb']:.0f} MB; "
           f"an [M, S] reward matrix alone would be {mm['naive_M_by_S_rewards_mb']:.0f} MB, vmap-over-models activations {mm['naive_vmap_hidden_mb']:.0f} MB); "
           f"one scoring pass {mm['second_call_s']:.2f} s")
-    out_dir = HERE / "results"
-    out_dir.mkdir(exist_ok=True)
-    path = out_dir / f"core-{time.strftime('%Y%m%d-%H%M')}{'-quick' if a.quick else ''}.json"
-    path.write_text(json.dumps(results, indent=2))
-    print(f"\nwritten {path}")
+    print(f"\nwritten {out.save()}")
 
 
 if __name__ == "__main__":

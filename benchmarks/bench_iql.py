@@ -1,4 +1,5 @@
-"""IQL benchmark (issue 13): training speed, and whether the data discriminates rewards.
+"""IQL benchmark: training speed of one run, and whether a dataset discriminates rewards
+(GT vs Zero IQL, one run at a time).
 
     python benchmarks/bench_iql.py speed                      # steps/s, jitted scan of K steps
     python benchmarks/bench_iql.py gt-vs-zero                 # GT vs Zero IQL, normalised scores
@@ -9,7 +10,8 @@
 Both modes use the paper's IQL settings (2×256 networks, batch 256, ...) with the cosine
 schedule over the steps actually run, the z-score reward transform for GT (zeros stay
 zeros), and the built-in datasets from the cache ($PREFEKF_CACHE_DIR). Prints a table
-and writes benchmarks/results/iql-<mode>-<date>.json.
+and writes benchmarks/results/iql-<mode>-<date>.json. Uses ``common.py`` beside it (a
+sibling import).
 """
 
 from __future__ import annotations
@@ -17,14 +19,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
-import json
 import os
-import platform
 import time
-from pathlib import Path
 
 import jax
 import numpy as np
+
+from common import Results, markdown_table
 
 from prefekf.datasets import generate_builtin
 from prefekf.offline_rl import (
@@ -36,19 +37,6 @@ from prefekf.offline_rl import (
     reference_scores,
     transform_rewards,
 )
-
-HERE = Path(__file__).resolve().parent
-
-
-def _machine() -> dict:
-    return {
-        "date": time.strftime("%Y-%m-%d %H:%M"),
-        "platform": platform.platform(),
-        "cpu_count": os.cpu_count(),
-        "jax": jax.__version__,
-        "backend": jax.default_backend(),
-        "loadavg_start": os.getloadavg()[0],
-    }
 
 
 def _setup(task: str, reward: str, seed: int, cfg: iql.IQLConfig, floor: bool = True):
@@ -159,12 +147,18 @@ def bench_gt_vs_zero(args: argparse.Namespace, save) -> list[dict]:
 
 
 def _table_gt_vs_zero(rows: list[dict]) -> str:
-    lines = ["| task | reward | seed | " + " | ".join(f"{c['step'] // 1000}K" for c in rows[0]["curve"]) + " | steps/s |"]
-    lines.append("|" + "---|" * (len(rows[0]["curve"]) + 4))
-    for r in rows:
-        cells = [f"{c['normalized_score']:.1f}" if c["normalized_score"] is not None else f"{c['return_mean']:.0f}" for c in r["curve"]]
-        lines.append(f"| {r['task']} | {r['reward']} | {r['seed']} | " + " | ".join(cells) + f" | {r['steps_per_s']} |")
-    return "\n".join(lines)
+    steps = [c["step"] for c in rows[0]["curve"]]
+    flat = [{"task": r["task"], "reward": r["reward"], "seed": r["seed"], "steps_per_s": r["steps_per_s"],
+             **{f"s{c['step']}": c["normalized_score"] if c["normalized_score"] is not None else c["return_mean"]
+                for c in r["curve"]}} for r in rows]
+    cols = [("task", "task", "s"), ("reward", "reward", "s"), ("seed", "seed", "d"),
+            *[(f"{s // 1000}K", f"s{s}", ".1f") for s in steps], ("steps/s", "steps_per_s", "")]
+    return markdown_table(flat, cols)
+
+
+SPEED_COLUMNS = [("task", "task", "s"), ("networks", "hidden", "s"), ("batch", "batch", "d"), ("K", "K", "d"),
+                 ("compile s", "compile_s", ""), ("steps/s (best)", "steps_per_s_best", ""),
+                 ("steps/s (median)", "steps_per_s_median", "")]
 
 
 def main() -> None:
@@ -185,24 +179,21 @@ def main() -> None:
     if args.quick:
         args.steps, args.eval_every, args.episodes, args.seeds, args.k, args.reps = 400, 200, 2, [0], 200, 1
     os.environ.setdefault("MPLBACKEND", "Agg")
-    machine = _machine()
-    out = HERE / "results" / f"iql-{args.mode}-{time.strftime('%Y%m%d-%H%M')}{'-quick' if args.quick else ''}.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
+    out = Results(f"iql-{args.mode}", quick=args.quick)
+    out.data["args"] = vars(args)
 
     def save(rows: list[dict]) -> None:
-        machine["loadavg_end"] = os.getloadavg()[0]
-        out.write_text(json.dumps({"machine": machine, "args": vars(args), "rows": rows}, indent=1))
+        out.data["rows"] = rows
+        out.save()
 
     rows = bench_speed(args) if args.mode == "speed" else bench_gt_vs_zero(args, save)
     if args.mode == "speed":
-        print("\n| task | networks | batch | K | compile s | steps/s (best) | steps/s (median) |\n|---|---|---|---|---|---|---|")
-        for r in rows:
-            print(f"| {r['task']} | {r['hidden']} | {r['batch']} | {r['K']} | {r['compile_s']} | {r['steps_per_s_best']} | {r['steps_per_s_median']} |")
+        print("\n" + markdown_table(rows, SPEED_COLUMNS))
     else:
         print("\nnormalised score (100 = the generator's pi_best, 0 = uniform random) at each evaluation")
         print(_table_gt_vs_zero(rows))
     save(rows)
-    print(f"\nwrote {out}")
+    print(f"\nwrote {out.path}")
 
 
 if __name__ == "__main__":

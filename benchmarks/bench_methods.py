@@ -1,29 +1,28 @@
-"""Method benchmark (issue 3): all five posterior methods × {random, active} on a built-in
-MuJoCo task and a SOAR task, in one run; then scaling with M and with network size.
+"""Method benchmark: all five posterior methods × {random, active} on a built-in MuJoCo
+task and a SOAR task, in one invocation; then scaling with M and with network size.
 
     python benchmarks/bench_methods.py                  # comparison + scaling
     python benchmarks/bench_methods.py --part compare   # only the comparison table
     python benchmarks/bench_methods.py --part scaling   # only the scaling tables
     python benchmarks/bench_methods.py --quick          # tiny sizes, to check the script
 
-Every run executes in its own subprocess (peak RSS per run; see bench_core.py). Ratios
-are each baseline's total time over PreferenceEKF's, same task and variant, same run of
-this script. Writes benchmarks/results/methods-<date>.json and prints the tables.
+Every run executes in its own subprocess: ``bench_core.py``'s measured run (peak RSS per
+run). Ratios are each baseline's total time over PreferenceEKF's, same task and variant,
+same invocation of this script. Writes benchmarks/results/methods-<date>.json (and .md)
+and prints the tables. Uses ``common.py`` beside it (a sibling import).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
+import subprocess
 import sys
-import time
 from pathlib import Path
 
+from common import Results, markdown_table, run_child
+
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-from bench_core import _spawn  # noqa: E402  (one subprocess per measured run)
+CORE = HERE / "bench_core.py"  # its "run" child: one prefekf.run, timed
 
 METHODS = ("ekf", "ensemble", "dropout", "laplace", "llmcmc")
 SOAR_ROOT = HERE.parents[1] / "shared" / "data" / "soar"
@@ -44,7 +43,7 @@ def _soar_task() -> str | None:
 
 def _run(config: dict) -> dict:
     try:
-        return _spawn("run", {"config": config})
+        return run_child(CORE, "run", {"config": config})
     except RuntimeError as e:  # keep going; the table shows the failure
         return {"error": str(e)[-500:], **{k: config.get(k) for k in ("method", "acquisition", "dataset")}}
 
@@ -57,13 +56,10 @@ def _ratio(rows: list[dict], key: str = "total_s") -> None:
 
 
 def _table(title: str, rows: list[dict], cols: list[tuple[str, str, str]]) -> str:
-    lines = [f"\n{title}", "| " + " | ".join(h for h, _, _ in cols) + " |", "|" + "---|" * len(cols)]
-    for r in rows:
-        if "error" in r:
-            lines.append(f"| {r.get('dataset')} | {r.get('method')} | {r.get('acquisition')} | FAILED: {r['error'].splitlines()[-1][:120]} |")
-            continue
-        lines.append("| " + " | ".join(("{:" + f + "}").format(r[k]) if k in r else "—" for _, k, f in cols) + " |")
-    return "\n".join(lines)
+    ok = [r for r in rows if "error" not in r]
+    failed = [f"FAILED {r.get('dataset')} {r.get('method')}/{r.get('acquisition')}: {r['error'].splitlines()[-1][:120]}"
+              for r in rows if "error" in r]
+    return "\n".join([f"\n{title}", markdown_table(ok, cols), *failed])
 
 
 def compare(quick: bool, mujoco: str) -> list[dict]:
@@ -116,12 +112,11 @@ def main() -> None:
     ap.add_argument("--dataset", default="halfcheetah-mixed", help="built-in MuJoCo task for the comparison")
     ap.add_argument("--scaling-dataset", default="walker2d-mixed", help="task for the scaling runs (paper: Walker)")
     a = ap.parse_args()
-    import subprocess
-
     for name in {a.dataset, a.scaling_dataset}:  # generate/cache outside the timed runs
         subprocess.run([sys.executable, "-m", "prefekf.cli", "datasets", name], check=True, capture_output=True)
-    results = {"machine": {"platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count()},
-               "date": time.strftime("%Y-%m-%d %H:%M"), "quick": a.quick}
+    res = Results("methods", quick=a.quick)
+    results = res.data
+    results["quick"] = a.quick
     out = []
     if a.part in ("compare", "all"):
         results["compare"] = compare(a.quick, a.dataset)
@@ -141,13 +136,11 @@ def main() -> None:
             ("method", "method", "s"), ("hidden", "hidden", "s"), ("params", "num_params", "d"), ("total s", "total_s", ".1f"),
             ("update ms/label", "update_ms_per_label", ".1f"), ("acquire ms/label", "acquire_ms_per_label", ".0f"),
             ("peak RSS MB", "peak_rss_mb", ".0f"), ("final LL", "final_loglik", ".4f")]))
-    text = f"prefekf method benchmark — {results['date']} — {results['machine']['processor']} × {results['machine']['cpus']} cores\n" + "\n".join(out)
+    m = results["machine"]
+    text = f"prefekf method benchmark — {m['date']} — {m['cpu']} × {m['cpu_count']} cores\n" + "\n".join(out)
     print(text)
-    d = HERE / "results"
-    d.mkdir(exist_ok=True)
-    path = d / f"methods-{time.strftime('%Y%m%d-%H%M')}{'-quick' if a.quick else ''}.json"
-    path.write_text(json.dumps(results, indent=2))
-    (path.with_suffix(".md")).write_text(text + "\n")
+    path = res.save()
+    path.with_suffix(".md").write_text(text + "\n")
     print(f"\nwritten {path}")
 
 

@@ -1,5 +1,5 @@
-"""Scoring benchmark (issue 11): reward-kernel layouts and precisions, bf16's effect on the
-chosen query, and how fast importance weights of reused posterior draws degrade.
+"""Scoring benchmark: reward-kernel layouts and precisions, bf16's effect on the chosen
+query, and how fast importance weights of reused posterior draws degrade.
 
     python benchmarks/bench_scoring.py                  # all parts, default task, paper defaults
     python benchmarks/bench_scoring.py --part kernel    # kernel table + GEMM rates only
@@ -12,20 +12,19 @@ on one shared state index (as the active loop scores them), M = 100 models of th
 17→64→64→1 reward MLP. Timings: wall and process-CPU seconds per call, best of
 ``--rounds`` rounds that interleave every variant (the machine is shared, so the best of
 interleaved rounds is the least-disturbed view), with the 2048³ float32 and bfloat16 GEMM
-rates of the same rounds. Useful FLOPs = 2·(17·64 + 64·64 + 64)·S·M.
-Writes ``benchmarks/results/scoring-<date>.json``.
+rates of the same rounds. Useful FLOPs = 2·(17·64 + 64·64 + 64)·S·M. The reference
+layout of each table (``reference: …``) is a vmap over groups of 10 models through
+``prefekf.predictive.state_rewards``, the layout the kernels of ``prefekf.kernels``
+are measured against. Writes ``benchmarks/results/scoring-<date>.json``. Uses
+``common.py`` beside it (a sibling import).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import time
-from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
+from common import Results, gemm_program
 
 
 def _task(quick: bool):
@@ -62,6 +61,11 @@ def _interleaved(timers: dict, rounds: int) -> dict:
     return best
 
 
+def _unflatten(model, theta):
+    """(W ``[in, out]``, b ``[out]``) per layer of one flat θ ``[P]`` (``model.layer_slices``)."""
+    return [(theta[w:b].reshape(i, o), theta[b : b + o]) for w, b, i, o in model.layer_slices]
+
+
 def _explored(model, states, kind: str, group: int, dtype):
     """Layouts measured and rejected (kept here for the record, not in the library):
 
@@ -73,12 +77,10 @@ def _explored(model, states, kind: str, group: int, dtype):
     import jax
     import jax.numpy as jnp
 
-    from prefekf.kernels import _layers
-
     x = states.astype(dtype)
 
     def grp(tg):
-        ls = [_layers(model, tg[i]) for i in range(group)]
+        ls = [_unflatten(model, tg[i]) for i in range(group)]
         w1 = jnp.concatenate([l[0][0] for l in ls], axis=1).astype(dtype)
         b1 = jnp.concatenate([l[0][1] for l in ls])
         h = jnp.dot(x, w1, preferred_element_type=jnp.float32) + b1
@@ -119,13 +121,11 @@ def _allbf16(model, states, c):
     import jax
     import jax.numpy as jnp
 
-    from prefekf.kernels import _layers
-
     bf = jnp.bfloat16
     blocks = states.astype(bf).reshape(states.shape[0] // c, c, -1)
 
     def one(t):
-        (w1, b1), (w2, b2), (w3, b3) = _layers(model, t)
+        (w1, b1), (w2, b2), (w3, b3) = _unflatten(model, t)
 
         def blk(x):
             h = jax.nn.relu(jnp.dot(x, w1.astype(bf), preferred_element_type=jnp.float32) + b1).astype(bf)
@@ -156,7 +156,7 @@ def part_kernel(args, task_bits) -> dict:
         c, n = kernels.plan_blocks(s, chunk)
         return jnp.asarray(np.pad(idx.states, ((0, n - s), (0, 0)), mode="edge")), c
 
-    def reference(chunk):  # the scorer before this change: vmap over groups of 10, padded to the chunk
+    def reference(chunk):  # vmap over groups of 10 models, states padded to the chunk
         c = min(chunk, s)
         x = jnp.asarray(np.pad(idx.states, ((0, (-s) % c), (0, 0)), mode="edge"))
         return lambda th: jax.lax.map(lambda t: predictive.state_rewards(model, t, x, c), th.reshape(m // 10, 10, -1)).reshape(m, -1)[:, :s]
@@ -174,7 +174,7 @@ def part_kernel(args, task_bits) -> dict:
         return lambda th: f(th)[:, :s]
 
     ynn = {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_DOT,LIBRARY_FUSION_TYPE_ELTWISE"}
-    variants = {"before: vmap groups of 10, C=4096, f32 (predictive.state_rewards)": (reference(4096), {})}
+    variants = {"reference: vmap groups of 10, C=4096, f32 (predictive.state_rewards)": (reference(4096), {})}
     chunks = (4096,) if args.quick else (1552, 3104, 4096, 6208, 12416, s)
     for prec in ("float32", "bfloat16"):
         dt = jnp.float32 if prec == "float32" else jnp.bfloat16
@@ -188,7 +188,7 @@ def part_kernel(args, task_bits) -> dict:
             variants[f"[explored] {kind} G={g} C≈3104 {prec}"] = (explored(kind, g, dt), {})
     variants["[explored] rows C≈3104 all products bf16"] = (explored("allbf16", 1, jnp.bfloat16), {})
     if args.only:
-        variants = {k: v for k, v in variants.items() if any(o in k for o in args.only) or k.startswith("before")}
+        variants = {k: v for k, v in variants.items() if any(o in k for o in args.only) or k.startswith("reference")}
 
     ref_out = None
     timers, errs = {}, {}
@@ -216,22 +216,18 @@ def part_kernel(args, task_bits) -> dict:
 
 def _with_gemm(timers: dict, rounds: int):
     """Interleave the timers with 2048³ GEMMs; returns (best, f32 GFLOP/s, bf16 GFLOP/s)."""
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-
-    a = jnp.asarray(np.random.default_rng(0).standard_normal((2048, 2048), dtype=np.float32))
     timers = dict(timers)
-    timers["GEMM f32"] = _timer(jax.jit(lambda x: x @ x), a)
-    timers["GEMM bf16"] = _timer(jax.jit(lambda x: jnp.dot(x, x, preferred_element_type=jnp.float32)), a.astype(jnp.bfloat16))
+    timers["GEMM f32"] = _timer(*gemm_program("float32"))
+    timers["GEMM bf16"] = _timer(*gemm_program("bfloat16"))
     best = _interleaved(timers, rounds)
     g32 = 2 * 2048**3 / best.pop("GEMM f32")[0] / 1e9
     g16 = 2 * 2048**3 / best.pop("GEMM bf16")[0] / 1e9
     return best, g32, g16
 
 
-def _old_pair_prob_fn(model, index, beta, model_chunk=10, state_chunk=4096):
-    """``make_pair_prob_fn`` as it was before this change (commit 287e2fd), for the table."""
+def _reference_pair_prob_fn(model, index, beta, model_chunk=10, state_chunk=4096):
+    """The reference pass: pair probabilities through ``predictive.state_rewards`` with
+    a vmap over groups of ``model_chunk`` models (what the kernels are measured against)."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -276,7 +272,7 @@ def part_pass(args, task_bits) -> dict:
     n_pool = task.pool.size
     state = jax.jit(lambda k, w: method.init(k, w, 0))(jax.random.key(0), task.warmup_pairs())
     thetas = jax.jit(lambda k, st: method.sample(k, st, m), static_argnums=())(jax.random.key(1), state)
-    fns = {"before (vmap groups, f32)": _old_pair_prob_fn(model, idx, beta, cfg.model_chunk, cfg.state_chunk)}
+    fns = {"reference (vmap groups, f32)": _reference_pair_prob_fn(model, idx, beta, cfg.model_chunk, cfg.state_chunk)}
     for prec in ("float32", "bfloat16"):
         fns[f"kernels rows {prec}"] = make_pair_prob_fn(model, idx, beta=beta, model_chunk=cfg.model_chunk,
                                                          state_chunk=cfg.state_chunk, precision=prec)
@@ -296,9 +292,9 @@ def part_pass(args, task_bits) -> dict:
     for k, (w, c) in best.items():
         print(f"{k:58s} {w:7.3f} {c:6.2f}")
     print("compile s (probs + InfoGain): " + ", ".join(f"{k}: {v:.2f}" for k, v in compile_s.items()))
-    ref = outs["before (vmap groups, f32)"]
+    ref = outs["reference (vmap groups, f32)"]
     diffs = {k: float(np.max(np.abs(v - ref))) for k, v in outs.items()}
-    print("max |Δp| against before: " + ", ".join(f"{k}: {v:.1e}" for k, v in diffs.items()))
+    print("max |Δp| against the reference: " + ", ".join(f"{k}: {v:.1e}" for k, v in diffs.items()))
     return {"gemm_f32_gflops": g32, "gemm_bf16_gflops": g16, "best": best, "max_abs_dp": diffs, "compile_s": compile_s}
 
 
@@ -479,11 +475,9 @@ def main() -> None:
     args = ap.parse_args()
     if args.quick:
         args.rounds, args.budget, args.obs_vars, args.ess_seeds = min(args.rounds, 2), min(args.budget, 6), [0.07], [0]
-    import jax
-
     bits = _task(args.quick)
-    out = {"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(), "jax": jax.__version__,
-           "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+    res = Results("scoring", quick=args.quick)
+    out = res.data
     from prefekf.kernels import cpu_has_bf16_matmul
 
     out["cpu_has_bf16_matmul"] = cpu_has_bf16_matmul()
@@ -497,11 +491,7 @@ def main() -> None:
         active = out["bf16"].pop("beliefs")
     if args.part in ("all", "ess"):
         out["ess"] = part_ess(args, bits, active)
-    res = HERE / "results"
-    res.mkdir(exist_ok=True)
-    path = res / f"scoring-{time.strftime('%Y%m%d-%H%M', time.gmtime())}.json"
-    path.write_text(json.dumps(out, indent=1))
-    print(f"\nwrote {path}")
+    print(f"\nwrote {res.save()}")
 
 
 if __name__ == "__main__":

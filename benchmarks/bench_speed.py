@@ -1,4 +1,4 @@
-"""Speed benchmark (issue 11): exact vs amortised scoring and float32 vs bfloat16 on this CPU.
+"""Speed benchmark: exact vs amortised scoring and float32 vs bfloat16 on this CPU.
 
     python benchmarks/bench_speed.py                    # every part
     python benchmarks/bench_speed.py --part paired      # one part: default, paired, quality, ratios, soar, kernel
@@ -19,7 +19,8 @@ Parts (each measured run in its own process, so compile caches and memory do not
 - ``kernel``: 2048³ GEMM rates (float32, bfloat16 → float32) and the scoring pass's share
   of each, in the same process.
 
-Prints tables; writes benchmarks/results/speed-<date>.json.
+Prints tables; writes benchmarks/results/speed-<date>.json. Uses ``common.py`` beside it
+(a sibling import).
 """
 
 from __future__ import annotations
@@ -27,12 +28,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from common import Results, best_of, child_main, gemm_gflops, run_child
 
 HERE = Path(__file__).resolve().parent
 SOAR = os.environ.get("PREFEKF_SOAR_ROOT", str(HERE.parents[1] / "shared" / "data" / "soar"))
@@ -41,8 +43,7 @@ VARIANTS = {"exact/float32": dict(scoring="exact", precision="float32"),
             "amortised/float32": dict(scoring="amortised", precision="float32"),
             "amortised/auto": dict(scoring="amortised", precision="auto"),
             "exact/auto": dict(scoring="exact", precision="auto"),
-            # the default before 2026-12-15 18:00: a quarter of the draws refreshed per label
-            # (results files of 17:46 and 17:53 name the new default "amortised-r10/auto")
+            # a quarter of the draws refreshed per label instead of the default tenth
             "amortised-r4/auto": dict(scoring="amortised", precision="auto", refresh_groups=4)}
 
 
@@ -104,26 +105,13 @@ def _child_quality(args: dict) -> dict:
 
 def _child_kernel(args: dict) -> dict:
     import jax
-    import jax.numpy as jnp
 
     import prefekf
+    from prefekf.kernels import cpu_has_bf16_matmul
     from prefekf.predictive import build_pair_index, make_pair_prob_fn
     from prefekf.queries import QuerySet
 
-    def best(fn, *a, reps=5):
-        jax.block_until_ready(fn(*a))
-        ts = []
-        for _ in range(reps):
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn(*a))
-            ts.append(time.perf_counter() - t0)
-        return min(ts)
-
-    n = 2048
-    a32 = jax.random.normal(jax.random.key(0), (n, n))
-    gemm = {"float32": 2 * n**3 / best(jax.jit(lambda x: x @ x), a32) / 1e9,
-            "bfloat16": 2 * n**3 / best(jax.jit(lambda x: jnp.matmul(x, x, preferred_element_type=jnp.float32)),
-                                        a32.astype(jnp.bfloat16)) / 1e9}
+    gemm = {p: gemm_gflops(p) for p in ("float32", "bfloat16")}
     cfg = prefekf.RunConfig(**args["config"])
     task = prefekf.prepare_task(cfg)
     model, _ = prefekf.build_method(cfg, task.dataset.obs_dim, task.max_len)
@@ -132,21 +120,16 @@ def _child_kernel(args: dict) -> dict:
     flops = 2 * (model.num_params - sum(b[3] for b in model.layer_slices)) * index.states.shape[0] * 100
     out = {"gemm_gflops": gemm, "states": int(index.states.shape[0]), "pairs": int(index.a_first.shape[0]), "useful_gflop": flops / 1e9}
     for precision in ("float32", "bfloat16"):
-        s = best(jax.jit(make_pair_prob_fn(model, index, beta=0.02, precision=precision)), thetas)
+        s = best_of(jax.jit(make_pair_prob_fn(model, index, beta=0.02, precision=precision)), thetas)
         out[precision] = {"pass_s": s, "gflops": flops / s / 1e9, "share_f32_gemm": flops / s / 1e9 / gemm["float32"],
                           "share_bf16_gemm": flops / s / 1e9 / gemm["bfloat16"]}
-    out["cpu_has_bf16"] = __import__("prefekf.kernels", fromlist=["x"]).cpu_has_bf16_matmul()
+    out["cpu_has_bf16"] = cpu_has_bf16_matmul()
     return out
 
 
 def _spawn(kind: str, args: dict, env: dict | None = None) -> dict:
     # measured runs compile from scratch: a warm cache would favour whichever variant ran later
-    args = {**args, "config": {"compile_cache": False, **args.get("config", {})}}
-    out = subprocess.run([sys.executable, __file__, "--child", kind, json.dumps(args)], capture_output=True, text=True,
-                         env={**os.environ, **(env or {})})
-    if out.returncode != 0:
-        raise RuntimeError(f"{kind} child failed:\n{out.stderr[-3000:]}")
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    return run_child(__file__, kind, {**args, "config": {"compile_cache": False, **args.get("config", {})}}, env)
 
 
 def part_default(quick: bool) -> dict:
@@ -202,7 +185,8 @@ def _mean(rows, key):
 
 
 def _print(results: dict) -> None:
-    print(f"\nprefekf speed benchmark — {results['date']} — {results['machine']['processor']} × {results['machine']['cpus']} cores")
+    m = results["machine"]
+    print(f"\nprefekf speed benchmark — {m['date']} — {m['cpu']} × {m['cpu_count']} cores")
     if "default" in results:
         for k, v in results["default"].items():
             print(f"README command, {k} compile cache: wall {v['wall_s']:.1f} s (run {v['total_s']:.1f} s, compile {v['compile_s']:.1f} s), "
@@ -249,19 +233,14 @@ def main() -> None:
     ap.add_argument("--ratio-scoring", default="amortised/auto", choices=list(VARIANTS))
     ap.add_argument("--child", nargs=2)
     a = ap.parse_args()
-    if a.child:
-        fn = {"run": _child_run, "quality": _child_quality, "kernel": _child_kernel}[a.child[0]]
-        print(json.dumps(fn(json.loads(a.child[1]))))
+    if child_main(a.child, {"run": _child_run, "quality": _child_quality, "kernel": _child_kernel}):
         return
     parts = a.part or ["kernel", "default", "paired", "quality", "ratios", "soar"]
     seeds = list(range(2 if a.quick else a.seeds))
     variants = a.variants.split(",")
     subprocess.run([sys.executable, "-m", "prefekf.cli", "datasets", "halfcheetah-mixed"], check=True, capture_output=True)
-    results = {"machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
-                           "load_avg_start": os.getloadavg()}, "date": time.strftime("%Y-%m-%d %H:%M")}
-    out_dir = HERE / "results"
-    out_dir.mkdir(exist_ok=True)
-    path = out_dir / f"speed-{time.strftime('%Y%m%d-%H%M')}{'-quick' if a.quick else ''}.json"
+    res = Results("speed", quick=a.quick)
+    results = res.data
     for part in parts:
         t0 = time.perf_counter()
         if part == "default":
@@ -277,11 +256,9 @@ def main() -> None:
         elif part == "kernel":
             results["kernel"] = _spawn("kernel", {"config": dict(budget=10, pool_size=5000, test_size=500) if a.quick else {}})
         print(f"[{part}: {time.perf_counter() - t0:.0f} s]", flush=True)
-        path.write_text(json.dumps(results, indent=2))  # after every part: a killed benchmark keeps what it measured
-    results["machine"]["load_avg_end"] = os.getloadavg()
+        res.save()  # after every part: a killed benchmark keeps what it measured
     _print(results)
-    path.write_text(json.dumps(results, indent=2))
-    print(f"\nwritten {path}")
+    print(f"\nwritten {res.save()}")
 
 
 if __name__ == "__main__":

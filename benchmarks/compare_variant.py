@@ -1,4 +1,4 @@
-"""A PreferenceEKF variant's sweep against a full comparison sweep (issue 9).
+"""A PreferenceEKF variant's sweep against a full comparison sweep.
 
     python benchmarks/compare_variant.py --main RESULTS_DIR --variant VARIANT_DIR \
         --label refit20 [--seeds 0 1 2] [--out FILE.json]
@@ -9,17 +9,19 @@ final test log-likelihood of every method of the main sweep and of the variant, 
 and random; then the pooled (tasks × seeds) one-sided bootstrap tests of the active
 variant against each active method of the main sweep (final value and normalised AUC,
 :func:`prefekf.stats.one_sided_bootstrap_test`, :func:`prefekf.stats.normalized_auc`).
-Only (task, seed) cells the variant has finished count, for every method alike.
+Only (task, seed) cells the variant has finished count, for every method alike. Uses
+``common.py`` beside it (a sibling import).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+
+from common import Results, markdown_table
 
 from prefekf.experiments.report import RunRecord, load_results
 from prefekf.stats import normalized_auc, one_sided_bootstrap_test
@@ -60,28 +62,29 @@ def main() -> None:
     tasks = sorted({t for t, _ in cells})
     cols = [label, *methods]
     print(f"Final test log-likelihood, mean over seeds (active / random); cells: {len(cells)} (task, seed)\n")
-    print("| task | " + " | ".join(cols) + " | seeds |\n|" + "---|" * (len(cols) + 2))
     table = []
+    fmt = lambda p: " / ".join("–" if x is None else f"{x:.3f}" for x in p)  # noqa: E731
     for t in tasks:
         row = {"task": t}
         for c in cols:
             row[c] = [float(np.mean([x[0] for x in vals[(t, c, a)]])) if vals[(t, c, a)] else None for a in ("infogain", "random")]
-        n = len(vals[(t, label, "infogain")])
-        table.append({**row, "seeds": n})
-        fmt = lambda p: " / ".join("–" if x is None else f"{x:.3f}" for x in p)  # noqa: E731
-        print(f"| {t} | " + " | ".join(fmt(row[c]) for c in cols) + f" | {n} |")
+        table.append({**row, "seeds": len(vals[(t, label, "infogain")])})
+    print(markdown_table([{**r, **{c: fmt(r[c]) for c in cols}} for r in table],
+                         [("task", "task", "s"), *[(c, c, "s") for c in cols], ("seeds", "seeds", "d")]))
     print("\nPooled one-sided bootstrap tests, active variant > active method (final; AUC):\n")
-    print("| vs | Δ final | p | Δ AUC | p | n |\n|---|---|---|---|---|---|")
-    tests = []
+    tests, flat = [], []
     pooled = lambda c, i: np.array([x[i] for t in tasks for x in vals[(t, c, "infogain")]])  # noqa: E731
     for m in methods:
         f = one_sided_bootstrap_test(pooled(label, 0), pooled(m, 0))
         a = one_sided_bootstrap_test(pooled(label, 1), pooled(m, 1))
         tests.append({"vs": m, "final": f._asdict(), "auc": a._asdict()})
-        print(f"| {m} | {f.mean_diff:+.3f} | {f.p_value:.3f} | {a.mean_diff:+.3f} | {a.p_value:.3f} | {f.n_a} |")
+        flat.append({"vs": m, "df": f.mean_diff, "pf": f.p_value, "da": a.mean_diff, "pa": a.p_value, "n": f.n_a})
+    print(markdown_table(flat, [("vs", "vs", "s"), ("Δ final", "df", "+.3f"), ("p", "pf", ".3f"), ("Δ AUC", "da", "+.3f"),
+                                ("p", "pa", ".3f"), ("n", "n", "d")]))
     if args.out is not None:
-        args.out.write_text(json.dumps({"main": str(args.main), "variant": str(args.variant), "label": label,
-                                        "table": table, "tests": tests}, indent=1))
+        res = Results("compare-variant", path=args.out)
+        res.data |= {"main": str(args.main), "variant": str(args.variant), "label": label, "table": table, "tests": tests}
+        res.save()
 
 
 if __name__ == "__main__":

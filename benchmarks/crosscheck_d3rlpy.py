@@ -1,7 +1,7 @@
-"""Independent cross-check of prefekf's IQL with d3rlpy's (issue 13), in a separate venv.
+"""Independent cross-check of prefekf's IQL with d3rlpy's, in a separate venv.
 
 d3rlpy is PyTorch and pins gymnasium 1.0.0, so it is not a dependency; this script does
-not import prefekf. It trains d3rlpy's IQL on a prefekf-generated D4RL-schema file with the
+not import prefekf (nor ``common.py``, which needs JAX). It trains d3rlpy's IQL on a prefekf-generated D4RL-schema file with the
 paper's settings (Adam 3e-4, batch 256, γ 0.99, τ 0.005, expectile 0.7, temperature 3.0,
 exp-advantage clip 100, 2×256 MLPs, twin Q, cosine decay of every learning rate as
 prefekf's default ``lr_decay="all"``), on the same reward transform (z-score over the

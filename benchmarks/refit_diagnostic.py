@@ -1,4 +1,4 @@
-"""Is PreferenceEKF's fixed warm-up subspace what holds it back late in a run? (issue 9)
+"""Is PreferenceEKF's fixed warm-up subspace what holds it back late in a run?
 
     python benchmarks/refit_diagnostic.py RESULTS_DIR [--steps 20 40 60] [--out FILE.json] [-o KEY=VALUE]
 
@@ -12,7 +12,7 @@ subspace at step k (and filtered nothing after) would report. Printed next to th
 own value at step k and, where the sweep has them, the same-seed Dropout and PreferenceEKF
 runs of the other acquisition. Nothing is trained or filtered beyond the library's own
 ``init`` and ``evaluate`` steps; the asked pairs are the run's, so label selection is held
-fixed and only the subspace differs.
+fixed and only the subspace differs. Uses ``common.py`` beside it (a sibling import).
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from common import Results, markdown_table
 from prefekf.datasets import load_dataset
 from prefekf.experiments.report import RunRecord, load_results
 from prefekf.loop import build_method, make_steps, pass_keys, step_keys
@@ -102,17 +103,20 @@ def main() -> None:
             print(f"{task} seed {seed} {acq}: " + " | ".join(
                 f"k={k}: ekf {own.get(k, float('nan')):.3f} refit {refit[k]:.3f} dropout {drop.get(k, float('nan')):.3f}"
                 for k in args.steps), flush=True)
-    print(f"\nmean over seeds ({time.time() - t0:.0f} s)\n"
-          "| task | acquisition | step | EKF | EKF re-fitted at the step | Dropout | runs |\n|---|---|---|---|---|---|---|")
+    print(f"\nmean over seeds ({time.time() - t0:.0f} s)\n")
     groups = defaultdict(list)
     for row in table:
         groups[(row["task"], row["acquisition"], row["step"])].append(row)
-    for (task, acq, k), rows in sorted(groups.items()):
-        means = [np.mean([r[c] for r in rows if r[c] is not None]) for c in ("ekf", "ekf_refit", "dropout")]
-        print(f"| {task} | {acq} | {k} | " + " | ".join(f"{m:.3f}" for m in means) + f" | {len(rows)} |")
+    means = [{"task": task, "acquisition": acq, "step": k, "runs": len(rows),
+              **{c: np.mean([r[c] for r in rows if r[c] is not None]) for c in ("ekf", "ekf_refit", "dropout")}}
+             for (task, acq, k), rows in sorted(groups.items())]
+    print(markdown_table(means, [("task", "task", "s"), ("acquisition", "acquisition", "s"), ("step", "step", "d"),
+                                 ("EKF", "ekf", ".3f"), ("EKF re-fitted at the step", "ekf_refit", ".3f"),
+                                 ("Dropout", "dropout", ".3f"), ("runs", "runs", "d")]))
     if args.out is not None:
-        args.out.write_text(json.dumps({"date": time.strftime("%Y-%m-%d %H:%M"), "results": str(args.results), "overrides": overrides,
-                                        "rows": table}, indent=1))
+        res = Results("refit-diagnostic", path=args.out)
+        res.data |= {"results": str(args.results), "overrides": overrides, "rows": table}
+        res.save()
 
 
 if __name__ == "__main__":

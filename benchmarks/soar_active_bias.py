@@ -1,5 +1,5 @@
 """SOAR: why arg-max active querying ends below chance on one task, and what a stochastic
-selection rule changes (issue 2's SOAR criterion).
+selection rule changes.
 
     python benchmarks/soar_active_bias.py                 # both SOAR tasks, both test splits, 5 seeds, B = 60
     python benchmarks/soar_active_bias.py --no-ekf        # reference model only (seconds)
@@ -20,7 +20,8 @@ warm-up and test pairs ``prefekf run`` builds (same split for the same seed):
 2. PreferenceEKF with the defaults, ``--selection argmax`` (the paper), ``--selection
    power`` and random querying.
 
-Writes benchmarks/results/soar-<date>.json and prints the tables.
+Writes benchmarks/results/soar-<date>.json and prints the tables. Uses ``common.py``
+beside it (a sibling import).
 """
 
 from __future__ import annotations
@@ -28,12 +29,13 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing
-import platform
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
+
+from common import Results
 
 HERE = Path(__file__).resolve().parent
 SOAR_ROOT = HERE.parents[1] / "shared" / "data" / "soar"
@@ -161,8 +163,9 @@ def main() -> None:
     if not SOAR_ROOT.is_dir():
         raise SystemExit(f"{SOAR_ROOT}: SOAR data not found (this benchmark needs ../shared/data/soar)")
 
-    results: dict = {"machine": platform.processor() or platform.machine(), "date": time.strftime("%Y-%m-%d %H:%M"),
-                     "budget": args.budget, "seeds": args.seeds, "rows": []}
+    out = Results("soar", quick=args.quick)
+    results = out.data
+    results |= {"budget": args.budget, "seeds": args.seeds, "rows": []}
     jobs = [(name, split, seed) for name in TASKS for split in SPLITS for seed in range(args.seeds)]
     ctx = multiprocessing.get_context("spawn")  # fresh JAX per worker
     with ProcessPoolExecutor(max_workers=args.jobs, mp_context=ctx) as pool:
@@ -187,9 +190,7 @@ def main() -> None:
             print(f"{head} linear reference | " + " | ".join(_summary([x[r]["test_loglik"] for x in ref]) for r in RULES)
                   + f" | {amb} (pool {np.mean([x['pool_ambiguous'] for x in ref]):.2f}) |")
             print(f"{head} linear ceiling (all pool pairs) | {_summary([x['ceiling']['test_loglik'] for x in ref])} | | | |")
-    out = HERE / "results" / f"soar-{time.strftime('%Y%m%d-%H%M')}.json"
-    out.write_text(json.dumps(results, indent=1, default=float))
-    print(f"\nwrote {out}")
+    print(f"\nwrote {out.save()}")
 
 
 if __name__ == "__main__":

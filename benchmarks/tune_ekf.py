@@ -1,4 +1,4 @@
-"""Tuning PreferenceEKF's defaults on tuning data (issue 9), and the table BENCHMARKS.md shows.
+"""Tuning PreferenceEKF's defaults on tuning data, and the table BENCHMARKS.md shows.
 
 Tuning tasks (not the reported data): the built-in halfcheetah-mixed, hopper-mixed and
 walker2d-mixed generated with dataset seed 1, plus the SOAR drawer task. Protocol per run:
@@ -12,7 +12,7 @@ final test log-likelihood over tasks × seeds × {InfoGain, random}; the AUC is 
 beside it):
 
     A  SGD learning rate {1e-4, 1e-3, 3e-3, 1e-2} with the paper's V (obs_var 0.07),
-       and the old defaults (lr 1e-4, obs_var 0.14 = the scalar V 0.07 used before the fix)
+       and ``old``: lr 1e-4 with obs_var 0.14 (twice the paper's V)
     B  centred vs uncentred SVD of the iterates (``subspace_center``)
     C  input normalisation: z-score vs z-score clipped at ±5σ (``--normalize clip``)
     D  re-fitting the subspace on all labels every 20 labels (``refit_every=20``,
@@ -25,6 +25,8 @@ rewritten after every run; one run takes ~2–6 min on a 2-core CPU):
 
     python benchmarks/tune_ekf.py --report                     # the BENCHMARKS.md table, from the JSON
     nice -n 10 python benchmarks/tune_ekf.py --run A B C D     # run (or resume) stages
+
+Uses ``common.py`` beside it (a sibling import).
 """
 
 from __future__ import annotations
@@ -39,6 +41,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from common import markdown_table
 
 RESULTS = Path(__file__).parent / "results" / "tune-20261215.json"
 SOAR = Path(os.environ.get("PREFEKF_SOAR_DIR", Path(__file__).resolve().parents[2] / "shared" / "data" / "soar"))
@@ -65,8 +69,8 @@ def run_config(dataset: str, dataset_seed: int, acq: str, seed: int, variant: di
     flat = {f"task.{k}": v for k, v in variant.items() if k in _TASK_KEYS}
     flat.update({f"acquisition.{k}": v for k, v in variant.items() if k in _ACQ_KEYS})
     flat.update({f"method.options.{k}": v for k, v in variant.items() if k not in _TASK_KEYS + _ACQ_KEYS})
-    # refresh_groups 4: the amortised-scoring default when stages A and B ran, kept so every
-    # stage compares like with like (the default became 10 later; BENCHMARKS.md, issue 11)
+    # refresh_groups 4 (a quarter of the draws refreshed per label; the library's default is 10)
+    # in every stage, so that all stages compare like with like
     return prefekf.RunConfig(dataset=dataset, dataset_seed=dataset_seed, method="ekf", acquisition=acq, budget=60,
                              pool_size=20_000, test_size=1_000, warmup=8, test_split="pairs", seed=seed, refresh_groups=4, **flat)
 
@@ -151,7 +155,7 @@ def search(store: Store, stages: list[str]) -> None:
     if "D" in stages:  # C changed nothing measurable; D starts from the shipped defaults (lr 3e-3)
         base = "lr0.003"
         refit = {**store.data["variants"].get(base, STAGE_A[base]), "refit_every": 20, "refit_steps": 2000}
-        # first run with exact scoring (before amortised scoring could follow a re-fit), then amortised
+        # the re-fit with exact and with amortised scoring
         store.ensure(f"{base}+refit20", {**refit, "scoring": "exact"})
         store.ensure(f"{base}+refit20+amortised", {**refit, "scoring": "amortised"})
         pick(store, "D_refit", [base, f"{base}+refit20", f"{base}+refit20+amortised"])
@@ -160,8 +164,7 @@ def search(store: Store, stages: list[str]) -> None:
 def report(store: Store) -> str:
     """Markdown: per variant × acquisition, mean over seeds of the final test log-lik and
     (in brackets) the normalised AUC per task, their means over tasks, and the runs done."""
-    lines = ["| variant | acquisition | " + " | ".join(TUNING) + " | mean final | mean AUC | runs |",
-             "|" + "---|" * (len(TUNING) + 5)]
+    rows, ranking = [], []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         for n in store.data.get("variants", {}):
@@ -170,20 +173,18 @@ def report(store: Store) -> str:
                 a = [store.values(n, t, acq, "auc") for t in TUNING]
                 if np.all(np.isnan(f)):
                     continue
-                cells = ["–" if np.all(np.isnan(fi)) else f"{np.nanmean(fi):.3f} ({np.nanmean(ai):.3f})" for fi, ai in zip(f, a)]
-                done = int(np.sum(np.isfinite(f)))
-                lines.append(f"| {n} | {acq} | " + " | ".join(cells) +
-                             f" | {np.nanmean([np.nanmean(x) for x in f]):.3f} | {np.nanmean([np.nanmean(x) for x in a]):.3f} | {done} |")
-        lines.append("")
-        lines.append("Ranking score (mean over InfoGain and random of the mean over tasks × seeds; "
-                     "complete variants only):")
-        lines.append("")
-        lines.append("| variant | final test log-lik | AUC |")
-        lines.append("|---|---|---|")
+                cells = {t: "–" if np.all(np.isnan(fi)) else f"{np.nanmean(fi):.3f} ({np.nanmean(ai):.3f})"
+                         for t, fi, ai in zip(TUNING, f, a)}
+                rows.append({"variant": n, "acquisition": acq, **cells, "final": np.nanmean([np.nanmean(x) for x in f]),
+                             "auc": np.nanmean([np.nanmean(x) for x in a]), "runs": int(np.sum(np.isfinite(f)))})
         for n in store.data.get("variants", {}):
             if store.complete(n):
-                lines.append(f"| {n} | {store.score(n):.4f} | {store.score(n, 'auc'):.4f} |")
-    return "\n".join(lines)
+                ranking.append({"variant": n, "final": store.score(n), "auc": store.score(n, "auc")})
+    table = markdown_table(rows, [("variant", "variant", "s"), ("acquisition", "acquisition", "s"), *[(t, t, "s") for t in TUNING],
+                                  ("mean final", "final", ".3f"), ("mean AUC", "auc", ".3f"), ("runs", "runs", "d")])
+    rank = markdown_table(ranking, [("variant", "variant", "s"), ("final test log-lik", "final", ".4f"), ("AUC", "auc", ".4f")])
+    return (f"{table}\n\nRanking score (mean over InfoGain and random of the mean over tasks × seeds; "
+            f"complete variants only):\n\n{rank}")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -194,7 +195,6 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     store = Store(args.results)
     if args.run:
-        os.environ.setdefault("PREFEKF_CACHE_DIR", "/work/cache")
         search(store, args.run)
     print(report(store))
 
