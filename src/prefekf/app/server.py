@@ -68,11 +68,21 @@ def query_json(session: AnnotationSession, media: Media | None, q: Query) -> dic
 
 def create_app(session: AnnotationSession, media: Media | None = None, *, token: str | None = None, title: str | None = None):
     """The FastAPI application serving ``session`` (and ``media``, if given)."""
-    fastapi = require("fastapi", "app", "prefekf annotate")
-    from fastapi import Body, FastAPI, HTTPException, Query as Q, Request
-    from fastapi.exceptions import RequestValidationError
-    from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, PlainTextResponse, RedirectResponse
+    require("fastapi", "app", "prefekf annotate")
+    from fastapi import FastAPI
     from fastapi.staticfiles import StaticFiles
+
+    app = FastAPI(title="prefekf annotate", docs_url=None, redoc_url=None, openapi_url=None)
+    _guard(app, check_token(token))
+    _error_handlers(app)
+    _api_routes(app, session, media)
+    _page_route(app, session, media, title)
+    app.mount("/static", StaticFiles(directory=str(_STATIC)), name="static")
+    return app
+
+
+def _bodies():
+    """The request bodies of POST /api/answer and /api/undo (pydantic models)."""
     from pydantic import BaseModel, ConfigDict, Field
 
     class AnswerBody(BaseModel):
@@ -86,9 +96,14 @@ def create_app(session: AnnotationSession, media: Media | None = None, *, token:
         model_config = ConfigDict(extra="forbid")
         annotator: Optional[str] = Field(default=None, pattern=f"^{ANNOTATOR_PATTERN}$")
 
-    token = check_token(token)
-    app = FastAPI(title="prefekf annotate", docs_url=None, redoc_url=None, openapi_url=None)
-    annotator_q = Q(None, pattern=f"^{ANNOTATOR_PATTERN}$")
+    return AnswerBody, UndoBody
+
+
+def _guard(app: Any, token: str | None) -> None:
+    """The access token (``?token=`` once, answered with a cookie and a redirect to a
+    local path; then the cookie or ``Authorization: Bearer``) and, outermost, the body cap."""
+    from fastapi import Request
+    from fastapi.responses import JSONResponse, RedirectResponse
 
     @app.middleware("http")
     async def token_gate(request: Request, call_next):
@@ -111,6 +126,14 @@ def create_app(session: AnnotationSession, media: Media | None = None, *, token:
 
     app.add_middleware(BodyLimit)  # outermost: no body over the cap reaches anything else
 
+
+def _error_handlers(app: Any) -> None:
+    """Invalid input → 422 naming the field, never its value; session errors → 422 / 409 /
+    503; a store that cannot take the answer → 503 (retry)."""
+    from fastapi import Request
+    from fastapi.exceptions import RequestValidationError
+    from fastapi.responses import JSONResponse
+
     @app.exception_handler(RequestValidationError)
     async def invalid_request(request: Request, exc: RequestValidationError):
         return JSONResponse({"detail": describe_invalid(exc.errors(), _FIELDS)}, status_code=422)
@@ -126,6 +149,15 @@ def create_app(session: AnnotationSession, media: Media | None = None, *, token:
     @app.exception_handler(StoreError)
     async def store_error(request: Request, exc: StoreError):
         return JSONResponse({"detail": clip(exc, 500)}, status_code=503, headers={"Retry-After": "1"})
+
+
+def _api_routes(app: Any, session: AnnotationSession, media: Media | None) -> None:
+    """The JSON API and the media files (routes in the module docstring)."""
+    from fastapi import Body, HTTPException, Query as Q
+    from fastapi.responses import FileResponse, PlainTextResponse
+
+    AnswerBody, UndoBody = _bodies()
+    annotator_q = Q(None, pattern=f"^{ANNOTATOR_PATTERN}$")
 
     @app.get("/api/query")
     def get_query(annotator: Optional[str] = annotator_q):
@@ -164,8 +196,14 @@ def create_app(session: AnnotationSession, media: Media | None = None, *, token:
             return media.plot(seg)
         return FileResponse(media.video(seg), media_type="video/webm", headers={"Cache-Control": "max-age=86400"})
 
+
+def _page_route(app: Any, session: AnnotationSession, media: Media | None, title: str | None) -> None:
+    """GET /: the page, server-rendered from static/index.html with the session's boot data."""
+    from fastapi import Query as Q
+    from fastapi.responses import HTMLResponse
+
     @app.get("/", response_class=HTMLResponse)
-    def page(annotator: Optional[str] = annotator_q):
+    def page(annotator: Optional[str] = Q(None, pattern=f"^{ANNOTATOR_PATTERN}$")):
         who = annotator or session.default_annotator
         boot = {"annotator": who, "budget": session.total, "warmup": session.engine.num_warmup,
                 "media_kind": media.kind if media is not None else "plot", "shared": session.shared,
@@ -177,7 +215,3 @@ def create_app(session: AnnotationSession, media: Media | None = None, *, token:
                            "boot": json.dumps(boot).replace("</", "<\\/")}.items():
             text = text.replace("{{" + key + "}}", value)
         return HTMLResponse(text, headers={"Cache-Control": "no-store"})
-
-    app.mount("/static", StaticFiles(directory=str(_STATIC)), name="static")
-    del fastapi
-    return app

@@ -262,76 +262,88 @@ def _generate_arrays_impl(
     t0 = time.perf_counter()
     env = make_env(recipe.env_id, recipe.max_episode_steps)
     try:
-        nj = env.action_space.shape[0]
-        dt = float(env.unwrapped.dt)
         ss_search, ss_data = np.random.SeedSequence(int(seed)).spawn(2)
         rng_search, rng = np.random.default_rng(ss_search), np.random.default_rng(ss_data)
-        iterates, best, search_scores, mean_scores, cands = _cem_search(env, recipe, rng_search)
+        search = _cem_search(env, recipe, rng_search)
         t_search = time.perf_counter() - t0
-        pi_best = GaitController(best, nj, dt)
-        K = len(iterates)
-        shares = MIXES[recipe.mix]
-        flat_cands = cands.reshape(-1, cands.shape[-1])
-        n_cand_eps = max(1, int(round(dict(shares).get("candidate", 0.0) * num_states / recipe.max_episode_steps)))
-        stride = max(1, flat_cands.shape[0] // n_cand_eps)
-
-        chunks: list[dict[str, np.ndarray]] = []
-        labels: list[tuple[str, int, float, int]] = []  # (group, policy id, eps, n steps)
-        total = 0
-        target = 0.0
-        counters = {"iterate": 0, "mixture": 0, "candidate": 0}
-        for group, share in shares:
-            target += share * num_states
-            limit = num_states if group == shares[-1][0] else int(round(target))
-            while total < limit:
-                if group == "random":
-                    policy, pid, eps = None, -1, 1.0
-                elif group == "iterate":
-                    k = counters["iterate"] % K
-                    policy, pid, eps = GaitController(iterates[k], nj, dt), k, float(rng.uniform(0.0, 0.2))
-                elif group == "mixture":
-                    k = counters["mixture"]
-                    policy, pid, eps = pi_best, K, float((k * _GOLDEN) % 1.0)
-                elif group == "candidate":
-                    c = (counters["candidate"] * stride) % flat_cands.shape[0]
-                    policy, pid = GaitController(flat_cands[c], nj, dt), c // cands.shape[1]
-                    eps = float(rng.uniform(0.0, _REPLAY_NOISE))
-                else:  # "best"
-                    policy, pid, eps = pi_best, K, float(rng.uniform(0.0, _REPLAY_NOISE))
-                if group in counters:
-                    counters[group] += 1
-                reset_seed = int(rng.integers(0, 2**31 - 1))
-                _, ep = run_episode(env, policy, eps, reset_seed, rng, recipe.max_episode_steps, record=True)
-                assert ep is not None
-                n = int(ep["rew"].shape[0])
-                if total + n > num_states:  # cut the last episode to hit num_states exactly
-                    n = num_states - total
-                    ep = {k2: v[:n] for k2, v in ep.items()}
-                    ep["trunc"] = ep["trunc"].copy()
-                    ep["trunc"][-1] = True
-                chunks.append(ep)
-                labels.append((group, pid, eps, n))
-                total += n
+        chunks, labels = _record_episodes(env, recipe, num_states, search, rng)
     finally:
         env.close()
+    arrays = _stack(chunks, labels)
+    md = _metadata(name, seed, num_states, recipe, arrays, labels, search, t_search, time.perf_counter() - t0)
+    return arrays, md
 
+
+def _record_episodes(env: Any, recipe: GenRecipe, num_states: int, search: tuple, rng: np.random.Generator
+                     ) -> tuple[list[dict[str, np.ndarray]], list[tuple[str, int, float, int]]]:
+    """The data episodes of the mix's groups in order (step 3 of the module docstring);
+    returns their per-step arrays and (group, policy id, eps, steps) per episode."""
+    iterates, best, _, _, cands = search
+    nj = env.action_space.shape[0]
+    dt = float(env.unwrapped.dt)
+    pi_best = GaitController(best, nj, dt)
+    K = len(iterates)
+    shares = MIXES[recipe.mix]
+    flat_cands = cands.reshape(-1, cands.shape[-1])
+    n_cand_eps = max(1, int(round(dict(shares).get("candidate", 0.0) * num_states / recipe.max_episode_steps)))
+    stride = max(1, flat_cands.shape[0] // n_cand_eps)
+    chunks: list[dict[str, np.ndarray]] = []
+    labels: list[tuple[str, int, float, int]] = []
+    total, target = 0, 0.0
+    counters = {"iterate": 0, "mixture": 0, "candidate": 0}
+    for group, share in shares:
+        target += share * num_states
+        limit = num_states if group == shares[-1][0] else int(round(target))
+        while total < limit:
+            if group == "random":
+                policy, pid, eps = None, -1, 1.0
+            elif group == "iterate":
+                k = counters["iterate"] % K
+                policy, pid, eps = GaitController(iterates[k], nj, dt), k, float(rng.uniform(0.0, 0.2))
+            elif group == "mixture":
+                k = counters["mixture"]
+                policy, pid, eps = pi_best, K, float((k * _GOLDEN) % 1.0)
+            elif group == "candidate":
+                c = (counters["candidate"] * stride) % flat_cands.shape[0]
+                policy, pid = GaitController(flat_cands[c], nj, dt), c // cands.shape[1]
+                eps = float(rng.uniform(0.0, _REPLAY_NOISE))
+            else:  # "best"
+                policy, pid, eps = pi_best, K, float(rng.uniform(0.0, _REPLAY_NOISE))
+            if group in counters:
+                counters[group] += 1
+            reset_seed = int(rng.integers(0, 2**31 - 1))
+            _, ep = run_episode(env, policy, eps, reset_seed, rng, recipe.max_episode_steps, record=True)
+            assert ep is not None
+            n = int(ep["rew"].shape[0])
+            if total + n > num_states:  # cut the last episode to hit num_states exactly
+                n = num_states - total
+                ep = {k2: v[:n] for k2, v in ep.items()}
+                ep["trunc"] = ep["trunc"].copy()
+                ep["trunc"][-1] = True
+            chunks.append(ep)
+            labels.append((group, pid, eps, n))
+            total += n
+    return chunks, labels
+
+
+def _stack(chunks: list[dict[str, np.ndarray]], labels: list[tuple[str, int, float, int]]) -> dict[str, np.ndarray]:
+    """The episodes' arrays concatenated under their D4RL names."""
     cat = {k: np.concatenate([c[k] for c in chunks], axis=0) for k in chunks[0]}
-    eps_steps = np.concatenate([np.full(n, e, dtype=np.float32) for _, _, e, n in labels])
-    pid_steps = np.concatenate([np.full(n, p, dtype=np.int32) for _, p, _, n in labels])
-    arrays = {
-        "observations": cat["obs"],
-        "actions": cat["act"],
-        "rewards": cat["rew"],
-        "terminals": cat["term"],
-        "timeouts": cat["trunc"],
-        "next_observations": cat["next"],
-        "qpos": cat["qpos"],
-        "qvel": cat["qvel"],
-        "epsilon": eps_steps,
-        "policy": pid_steps,
+    return {
+        "observations": cat["obs"], "actions": cat["act"], "rewards": cat["rew"], "terminals": cat["term"],
+        "timeouts": cat["trunc"], "next_observations": cat["next"], "qpos": cat["qpos"], "qvel": cat["qvel"],
+        "epsilon": np.concatenate([np.full(n, e, dtype=np.float32) for _, _, e, n in labels]),
+        "policy": np.concatenate([np.full(n, p, dtype=np.int32) for _, p, _, n in labels]),
     }
-    starts, lengths = split_episodes(cat["term"] | cat["trunc"])
-    csum = np.concatenate([[0.0], np.cumsum(cat["rew"], dtype=np.float64)])
+
+
+def _metadata(name: str, seed: int, num_states: int, recipe: GenRecipe, arrays: dict[str, np.ndarray],
+              labels: list[tuple[str, int, float, int]], search: tuple, t_search: float, t_total: float) -> dict[str, Any]:
+    """The file's metadata: identity, the search's scores, composition and return statistics."""
+    _, best, search_scores, mean_scores, _ = search
+    shares = MIXES[recipe.mix]
+    starts, lengths = split_episodes(arrays["terminals"] | arrays["timeouts"])
+    csum = np.concatenate([[0.0], np.cumsum(arrays["rewards"], dtype=np.float64)])
     rets = csum[starts + lengths] - csum[starts]
     groups = np.array([g for g, *_ in labels])
     q = np.quantile(rets, [0.0, 0.1, 0.5, 0.9, 1.0])
@@ -340,7 +352,7 @@ def _generate_arrays_impl(
         for g, _ in shares
     }
     random_rets = rets[groups == "random"] if len(rets) == len(groups) else np.array([])
-    md: dict[str, Any] = {
+    return {
         **recipe_identity(name, seed, num_states, recipe),
         "description": recipe.description,
         "recipe": ("cem-pd-sinusoid-gait + eps-mixture" if recipe.mix == "mixed" else
@@ -350,16 +362,9 @@ def _generate_arrays_impl(
         "best_params": [round(float(x), 6) for x in best],
         "composition": composition,
         "num_trajectories": int(len(rets)),
-        "return_quantiles": {
-            "min": float(q[0]),
-            "p10": float(q[1]),
-            "p50": float(q[2]),
-            "p90": float(q[3]),
-            "max": float(q[4]),
-        },
+        "return_quantiles": {"min": float(q[0]), "p10": float(q[1]), "p50": float(q[2]), "p90": float(q[3]), "max": float(q[4])},
         "return_mean": float(rets.mean()),
         "random_return_mean": float(random_rets.mean()) if random_rets.size else None,
         "search_seconds": round(t_search, 3),
-        "generation_seconds": round(time.perf_counter() - t0, 3),
+        "generation_seconds": round(t_total, 3),
     }
-    return arrays, md
