@@ -60,6 +60,11 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "epigq": ("epig", {**FIXED, "epig_estimator": "quadratic"}),
     "moment+epigq": ("epig", {**MOMENT, "epig_estimator": "quadratic"}),
     "moment+epigq+refit": ("epig", {**MOMENT, **REFIT, "epig_estimator": "quadratic"}),
+    "momentW0.2": ("infogain", {**MOMENT, "method.options.prior_var": 0.2}),
+    "momentW0.2+epigq": ("epig", {**MOMENT, "method.options.prior_var": 0.2, "epig_estimator": "quadratic"}),
+    "energy0.99": ("infogain", {**FIXED, "method.options.subspace_energy": 0.99}),
+    "energy0.99+epigq": ("epig", {**FIXED, "method.options.subspace_energy": 0.99, "epig_estimator": "quadratic"}),
+    "epigq+power": ("epig", {**FIXED, "epig_estimator": "quadratic", "selection": "power"}),
 }
 
 
@@ -94,7 +99,7 @@ def config_of(variant: str, task: str, acq: str, seed: int):
 def one_run(key: str) -> dict[str, Any]:
     """One run and its diagnostics (in a worker process)."""
     import prefekf
-    from prefekf.oracles import fit_bt_oracle, segment_true_returns
+    from prefekf.data.oracles import fit_bt_oracle, segment_true_returns
 
     variant, task_name, acq, seed = key.split("|")
     cfg = config_of(variant, task_name, acq, int(seed))
@@ -151,7 +156,7 @@ def run_stages(variants: list[str], workers: int) -> None:
 
 
 def _auc(curve: list[float]) -> float:
-    from prefekf.stats import normalized_auc
+    from prefekf.maths.evaluation.stats import normalized_auc
 
     return float(normalized_auc(np.asarray(curve)))  # every step, as prefekf report
 

@@ -63,7 +63,7 @@ def session_mode(config, mode: str, think: float, answers: int | None) -> dict:
 
     from prefekf.app import AnnotationSession, Media
     from prefekf.app.records import dataset_fingerprint
-    from prefekf.datasets import load_dataset
+    from prefekf.data.datasets import load_dataset
 
     ds = load_dataset(config.task.dataset, seed=config.task.dataset_seed, require_rewards=False)
     tmp = tempfile.mkdtemp(prefix="bench-annotate-")

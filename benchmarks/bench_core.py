@@ -66,8 +66,8 @@ def _child_kernel(args: dict) -> dict:
     import jax.numpy as jnp
 
     import prefekf
-    from prefekf.acquisition import infogain
-    from prefekf.predictive import build_pair_index, make_pair_prob_fn
+    from prefekf.maths.scoring.acquisition import infogain
+    from prefekf.data.pair_scoring import build_pair_index, make_pair_prob_fn
 
     cfg = prefekf.RunConfig(**args["config"])
     task = prefekf.prepare_task(cfg)
@@ -132,8 +132,8 @@ def _child_memory(args: dict) -> dict:
     import numpy as np
 
     import prefekf
-    from prefekf.datasets import TrajectoryDataset
-    from prefekf.predictive import build_pair_index, make_pair_prob_fn
+    from prefekf.data.datasets import TrajectoryDataset
+    from prefekf.data.pair_scoring import build_pair_index, make_pair_prob_fn
 
     n_traj, length, dim = args["n_traj"], 1000, 17
     rng = np.random.default_rng(0)

@@ -27,7 +27,7 @@ import numpy as np
 
 from common import Results, markdown_table
 
-from prefekf.datasets import generate_builtin
+from prefekf.data.datasets import generate_builtin
 from prefekf.offline_rl import (
     env_id_of,
     evaluate_policy,

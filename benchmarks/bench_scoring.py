@@ -14,7 +14,7 @@ on one shared state index (as the active loop scores them), M = 100 models of th
 interleaved rounds is the least-disturbed view), with the 2048³ float32 and bfloat16 GEMM
 rates of the same rounds. Useful FLOPs = 2·(17·64 + 64·64 + 64)·S·M. The reference
 layout of each table (``reference: …``) is a vmap over groups of 10 models through
-``prefekf.predictive.state_rewards``, the layout the kernels of ``prefekf.kernels``
+``prefekf.data.pair_scoring.state_rewards``, the layout the kernels of ``prefekf.maths.scoring.state_rewards``
 are measured against. Writes ``benchmarks/results/scoring-<date>.json``. Uses
 ``common.py`` beside it (a sibling import).
 """
@@ -29,8 +29,8 @@ from common import Results, gemm_program
 
 def _task(quick: bool):
     import prefekf
-    from prefekf.predictive import build_pair_index
-    from prefekf.queries import QuerySet
+    from prefekf.data.pair_scoring import build_pair_index
+    from prefekf.data.pairs import QuerySet
 
     cfg = prefekf.RunConfig(pool_size=5000, test_size=500, budget=10) if quick else prefekf.RunConfig()
     task = prefekf.prepare_task(cfg)
@@ -142,7 +142,8 @@ def part_kernel(args, task_bits) -> dict:
     import jax.numpy as jnp
     import numpy as np
 
-    from prefekf import kernels, predictive
+    from prefekf.data import pair_scoring as predictive
+    from prefekf.maths.scoring import state_rewards as kernels
 
     _, _, model, _, idx = task_bits
     m = args.num_samples
@@ -232,7 +233,7 @@ def _reference_pair_prob_fn(model, index, beta, model_chunk=10, state_chunk=4096
     import jax.numpy as jnp
     import numpy as np
 
-    from prefekf.predictive import segmented_cumsum, state_rewards
+    from prefekf.data.pair_scoring import segmented_cumsum, state_rewards
 
     s = index.states.shape[0]
     state_chunk = int(min(state_chunk, max(s, 1)))
@@ -262,9 +263,9 @@ def part_pass(args, task_bits) -> dict:
     import jax
     import numpy as np
 
-    from prefekf.acquisition import infogain
-    from prefekf.loop import resolve_beta
-    from prefekf.predictive import make_pair_prob_fn
+    from prefekf.maths.scoring.acquisition import infogain
+    from prefekf.learning.loop import resolve_beta
+    from prefekf.data.pair_scoring import make_pair_prob_fn
 
     cfg, task, model, method, idx = task_bits
     m = args.num_samples
@@ -323,10 +324,10 @@ def part_bf16(args, task_bits) -> dict:
     import jax.numpy as jnp
     import numpy as np
 
-    from prefekf.acquisition import infogain, select
-    from prefekf.loop import resolve_beta
-    from prefekf.metrics import log_likelihood
-    from prefekf.predictive import make_pair_prob_fn
+    from prefekf.maths.scoring.acquisition import infogain, select
+    from prefekf.learning.loop import resolve_beta
+    from prefekf.maths.evaluation.metrics import log_likelihood
+    from prefekf.data.pair_scoring import make_pair_prob_fn
 
     cfg, task, model, method, idx = task_bits
     m, n_pool, budget = args.num_samples, task.pool.size, args.budget
@@ -389,7 +390,7 @@ def _ess_table(beliefs, m: int, lags=(1, 2, 5, 10), thresholds=(0.5, 0.3), rolli
     import jax.numpy as jnp
     import numpy as np
 
-    from prefekf import amortised as am
+    from prefekf.maths.scoring import amortised as am
 
     steps = len(beliefs)
     means = jnp.asarray(np.stack([b[0] for b in beliefs]))
@@ -478,7 +479,7 @@ def main() -> None:
     bits = _task(args.quick)
     res = Results("scoring", quick=args.quick)
     out = res.data
-    from prefekf.kernels import cpu_has_bf16_matmul
+    from prefekf.maths.scoring.state_rewards import cpu_has_bf16_matmul
 
     out["cpu_has_bf16_matmul"] = cpu_has_bf16_matmul()
     if args.part in ("all", "kernel"):

@@ -53,7 +53,7 @@ def _child_run(args: dict) -> dict:
     import numpy as np
 
     import prefekf
-    from prefekf.stats import normalized_auc
+    from prefekf.maths.evaluation.stats import normalized_auc
 
     res = prefekf.run(prefekf.RunConfig(**args["config"]))
     t = res.summary["timing"]
@@ -72,9 +72,9 @@ def _child_quality(args: dict) -> dict:
     import numpy as np
 
     import prefekf
-    from prefekf.acquisition import infogain
-    from prefekf.loop import pass_keys, step_keys
-    from prefekf.predictive import build_pair_index, make_pair_prob_fn
+    from prefekf.maths.scoring.acquisition import infogain
+    from prefekf.learning.loop import pass_keys, step_keys
+    from prefekf.data.pair_scoring import build_pair_index, make_pair_prob_fn
 
     cfg = prefekf.RunConfig(**args["config"])
     task = prefekf.prepare_task(cfg)
@@ -107,9 +107,9 @@ def _child_kernel(args: dict) -> dict:
     import jax
 
     import prefekf
-    from prefekf.kernels import cpu_has_bf16_matmul
-    from prefekf.predictive import build_pair_index, make_pair_prob_fn
-    from prefekf.queries import QuerySet
+    from prefekf.maths.scoring.state_rewards import cpu_has_bf16_matmul
+    from prefekf.data.pair_scoring import build_pair_index, make_pair_prob_fn
+    from prefekf.data.pairs import QuerySet
 
     gemm = {p: gemm_gflops(p) for p in ("float32", "bfloat16")}
     cfg = prefekf.RunConfig(**args["config"])

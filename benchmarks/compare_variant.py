@@ -8,7 +8,7 @@ sweep runs only ``ekf`` with extra method options). Per task: the mean over seed
 final test log-likelihood of every method of the main sweep and of the variant, active
 and random; then the pooled (tasks × seeds) one-sided bootstrap tests of the active
 variant against each active method of the main sweep (final value and normalised AUC,
-:func:`prefekf.stats.one_sided_bootstrap_test`, :func:`prefekf.stats.normalized_auc`).
+:func:`prefekf.maths.evaluation.stats.one_sided_bootstrap_test`, :func:`prefekf.maths.evaluation.stats.normalized_auc`).
 Only (task, seed) cells the variant has finished count, for every method alike. Uses
 ``common.py`` beside it (a sibling import).
 """
@@ -24,7 +24,7 @@ import numpy as np
 from common import Results, markdown_table
 
 from prefekf.experiments.report import RunRecord, load_results
-from prefekf.stats import normalized_auc, one_sided_bootstrap_test
+from prefekf.maths.evaluation.stats import normalized_auc, one_sided_bootstrap_test
 
 
 def _runs(folder: Path) -> dict[tuple[str, str, str, int], RunRecord]:

@@ -28,12 +28,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from common import Results, markdown_table
-from prefekf.datasets import load_dataset
+from prefekf.data.datasets import load_dataset
 from prefekf.experiments.report import RunRecord, load_results
-from prefekf.loop import build_method, make_steps, pass_keys, step_keys
-from prefekf.metrics import evaluate
-from prefekf.models import LabelledPairs
-from prefekf.task import prepare_task
+from prefekf.learning.loop import build_method, make_steps, pass_keys, step_keys
+from prefekf.maths.evaluation.metrics import evaluate
+from prefekf.maths.reward_model import LabelledPairs
+from prefekf.learning.task import prepare_task
 
 
 def _refit_loglik(run: RunRecord, ks: list[int], datasets: dict, overrides: dict) -> dict[int, float]:

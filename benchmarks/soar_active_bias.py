@@ -101,7 +101,7 @@ def reference(task, budget: int, seed: int, prior_var: float = 1.0, m: int = 100
                 score = _bits(probs.mean(1)) - _bits(probs).mean(1)
                 if rule == "argmax":
                     i = int(np.argmax(np.where(asked, -np.inf, score)))
-                else:  # Gumbel-max draw ∝ score, as prefekf.acquisition.select_power
+                else:  # Gumbel-max draw ∝ score, as prefekf.maths.scoring.acquisition.select_power
                     logit = np.where(asked | (score <= 0), -np.inf, np.log(np.maximum(score, 1e-300)))
                     i = int(np.argmax(logit + rng.gumbel(size=score.size)))
             asked[i] = True

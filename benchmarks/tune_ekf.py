@@ -5,7 +5,7 @@ walker2d-mixed generated with dataset seed 1, plus the SOAR drawer task. Protoco
 PreferenceEKF, active InfoGain and random querying, warm-up 8, B = 60, held-out test pairs,
 pool 20,000, test 1,000, M = 100, seeds 0–2. Scores per run: the final test
 log-likelihood and the normalised AUC (mean height of the test log-likelihood curve,
-trapezoid rule on steps 0, 10, …, 60; see :func:`prefekf.stats.normalized_auc`).
+trapezoid rule on steps 0, 10, …, 60; see :func:`prefekf.maths.evaluation.stats.normalized_auc`).
 
 Sequential search, one axis at a time from the best setting so far ("best" = highest mean
 final test log-likelihood over tasks × seeds × {InfoGain, random}; the AUC is reported

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from prefekf.datasets import make_synthetic
+from prefekf.data.datasets import make_synthetic
 
 
 @pytest.fixture(scope="session")

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy import integrate
 
-from prefekf.acquisition import (
+from prefekf.maths.scoring.acquisition import (
     ACQUISITIONS,
     binary_entropy,
     disagreement,
@@ -18,7 +18,7 @@ from prefekf.acquisition import (
     select,
     select_power,
 )
-from prefekf.metrics import accuracy, brier, ece, evaluate, log_likelihood, reliability
+from prefekf.maths.evaluation.metrics import accuracy, brier, ece, evaluate, log_likelihood, reliability
 
 
 def test_infogain_hand_computed():
@@ -167,7 +167,7 @@ def _epig_double_sum(probs, targets, weights):
 
 @pytest.mark.parametrize("weighted", [False, True])
 def test_epig_matches_a_float64_double_sum(weighted):
-    from prefekf.acquisition import epig
+    from prefekf.maths.scoring.acquisition import epig
 
     rng = np.random.default_rng(3)
     n, m, k = 37, 9, 11
@@ -196,7 +196,7 @@ def test_epig_matches_a_float64_double_sum(weighted):
 def test_epig_is_bounded_by_infogain():
     """I(y; y*) ≤ I(y; θ) for every target (data processing: y* depends on x only through
     θ), so EPIG ≤ InfoGain row by row."""
-    from prefekf.acquisition import epig
+    from prefekf.maths.scoring.acquisition import epig
 
     probs = jax.random.uniform(jax.random.key(0), (500, 30), minval=0.01, maxval=0.99)
     e = np.asarray(epig(jax.random.key(1), probs, num_targets=64))
@@ -208,7 +208,7 @@ def test_epig_quadratic_matches_its_double_sum_and_the_exact_information(weighte
     """The quadratic estimator is Σ_k C_k² / (2 v v_k) / K over every target row (a float64
     double sum checks the matrix form), and for weakly dependent labels it approaches the
     exact mutual information averaged over the same targets."""
-    from prefekf.acquisition import epig_quadratic
+    from prefekf.maths.scoring.acquisition import epig_quadratic
 
     rng = np.random.default_rng(11)
     n, m, k = 25, 7, 15

@@ -9,8 +9,8 @@ import pytest
 from scipy import stats
 from scipy.special import logsumexp
 
-from prefekf.acquisition import ACQUISITIONS, disagreement, entropy, infogain
-from prefekf.amortised import (
+from prefekf.maths.scoring.acquisition import ACQUISITIONS, disagreement, entropy, infogain
+from prefekf.maths.scoring.amortised import (
     WEIGHTED_ACQUISITIONS,
     draw,
     effective_sample_size,
@@ -29,7 +29,7 @@ from prefekf.amortised import (
     weighted_infogain_from_entropies,
     weighted_mean,
 )
-from prefekf.linalg import sample_mvn
+from prefekf.maths.linalg import sample_mvn
 
 
 @jax.jit
@@ -143,7 +143,7 @@ def test_weighted_scores_hand_computed():
 
 
 def test_infogain_from_cached_entropies():
-    from prefekf.acquisition import binary_entropy
+    from prefekf.maths.scoring.acquisition import binary_entropy
 
     p = jax.random.uniform(jax.random.key(12), (40, 8))
     w = jax.nn.softmax(jax.random.normal(jax.random.key(13), (8,)))

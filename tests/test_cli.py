@@ -189,7 +189,7 @@ def test_a_missing_extra_is_named_in_one_line(tmp_path, monkeypatch):
 
 
 def test_a_run_whose_metrics_turn_non_finite_stops_failed(tmp_path, monkeypatch):
-    import prefekf.loop as loop
+    import prefekf.learning.loop as loop
 
     real = loop.evaluate
 

@@ -11,7 +11,7 @@ import h5py
 import numpy as np
 import pytest
 
-from prefekf.datasets import (
+from prefekf.data.datasets import (
     BUILTIN_TASKS,
     DEFAULT_TASK,
     DatasetError,
@@ -29,7 +29,7 @@ from prefekf.datasets import (
     synthetic_reward,
     write_d4rl_hdf5,
 )
-from prefekf.datasets import minari_dataset
+from prefekf.data.datasets import minari_dataset
 
 # SOAR data is not part of the repository: tests read it from $PREFEKF_SOAR_DIR or a
 # shared/ folder beside the checkout, and skip when it is absent.

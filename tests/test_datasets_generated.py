@@ -11,8 +11,8 @@ import pytest
 pytest.importorskip("gymnasium")
 pytest.importorskip("mujoco")
 
-from prefekf.datasets import DatasetError, load_d4rl_hdf5  # noqa: E402
-from prefekf.datasets import mujoco_generated as mg  # noqa: E402
+from prefekf.data.datasets import DatasetError, load_d4rl_hdf5  # noqa: E402
+from prefekf.data.datasets import mujoco_generated as mg  # noqa: E402
 
 # a small search keeps each generation around a second
 SMALL = dict(search_iters=3, search_pop=8, search_horizon=200)
@@ -149,7 +149,7 @@ def test_cache_checksum_catches_changed_flags_and_missing_checksum(
         _flip_byte(path, field, 10)
         assert load_d4rl_hdf5(path).num_trajectories == 7  # what an unchecked reader sees
         caplog.clear()
-        with caplog.at_level("WARNING", logger="prefekf.datasets"):
+        with caplog.at_level("WARNING", logger="prefekf.data.datasets"):
             again = mg.load_generated("halfcheetah-mixed", **kw)
         assert f"field '{field}' does not match its checksum" in caplog.text and "regenerating" in caplog.text
         assert again.num_trajectories == 6
@@ -160,7 +160,7 @@ def test_cache_checksum_catches_changed_flags_and_missing_checksum(
     with h5py.File(path, "r+") as f:
         del f.attrs["prefekf_checksums"]
     caplog.clear()
-    with caplog.at_level("WARNING", logger="prefekf.datasets"):
+    with caplog.at_level("WARNING", logger="prefekf.data.datasets"):
         mg.load_generated("halfcheetah-mixed", **kw)
     assert "no checksum" in caplog.text and len(counter) == 4
     mg.load_generated("halfcheetah-mixed", **kw)
@@ -188,8 +188,8 @@ def test_reference_build_record_and_comparison(tmp_path: Path, monkeypatch: pyte
     checksum record, naming the fields that differ."""
     import json
 
-    from prefekf.datasets import list_builtin
-    from prefekf.datasets import reference_builds as rb
+    from prefekf.data.datasets import list_builtin
+    from prefekf.data.datasets import reference_builds as rb
 
     recorded = rb._recorded()
     assert recorded["recipe_version"] == mg.RECIPE_VERSION

@@ -16,9 +16,9 @@ import h5py
 import numpy as np
 import pytest
 
-from prefekf.datasets import BUILTIN_TASKS, list_builtin
-from prefekf.datasets import mujoco_generated as mg
-from prefekf.datasets.mujoco_recipe import MIXES, RECIPE_VERSION, generate_arrays, recipe_identity
+from prefekf.data.datasets import BUILTIN_TASKS, list_builtin
+from prefekf.data.datasets import mujoco_generated as mg
+from prefekf.data.datasets.mujoco_recipe import MIXES, RECIPE_VERSION, generate_arrays, recipe_identity
 
 SMALL = dict(search_iters=3, search_pop=4, search_horizon=30, max_episode_steps=100)
 PINNED = dict(search_iters=2, search_pop=4, search_horizon=30, max_episode_steps=60)

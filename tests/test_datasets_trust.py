@@ -15,7 +15,7 @@ import h5py
 import numpy as np
 import pytest
 
-from prefekf.datasets import (
+from prefekf.data.datasets import (
     DatasetError,
     TrajectoryDataset,
     generate_builtin,
@@ -26,12 +26,12 @@ from prefekf.datasets import (
     make_synthetic,
     write_d4rl_hdf5,
 )
-from prefekf.datasets import cache as cache_mod
-from prefekf.datasets import minari_dataset
-from prefekf.datasets.d4rl_hdf5 import CHECKSUM_ATTR, dataset_sha256
+from prefekf.data.datasets import cache as cache_mod
+from prefekf.data.datasets import minari_dataset
+from prefekf.data.datasets.d4rl_hdf5 import CHECKSUM_ATTR, dataset_sha256
 
 SRC = Path(__file__).resolve().parents[1] / "src"
-# Subprocess prelude: load prefekf.datasets without running prefekf/__init__.py (which
+# Subprocess prelude: load prefekf.data.datasets without running prefekf/__init__.py (which
 # imports JAX and every posterior method: slow, and not what the data layer needs).
 _STUB_PARENT = (
     "import sys, types\n"
@@ -133,7 +133,7 @@ def test_synthetic_export_rewritten_when_its_bytes_change(
     ref = make_synthetic(seed=0)
     _flip_bytes(path, "timeouts", 5)
     assert load_d4rl_hdf5(path).num_trajectories == ref.num_trajectories + 1
-    with caplog.at_level(logging.WARNING, logger="prefekf.datasets"):
+    with caplog.at_level(logging.WARNING, logger="prefekf.data.datasets"):
         again = generate_builtin("synthetic", seed=0, cache_dir=tmp_path)
     assert "field 'timeouts' does not match its checksum" in caplog.text
     back = load_d4rl_hdf5(again, verify_checksum=True)
@@ -214,7 +214,7 @@ def test_os_errors_while_writing_are_one_line(tmp_path: Path, monkeypatch: pytes
         def write(self, _data):
             raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr("prefekf.datasets.d4rl_hdf5.os.fdopen", lambda fd, mode: _Full(fd))
+    monkeypatch.setattr("prefekf.data.datasets.d4rl_hdf5.os.fdopen", lambda fd, mode: _Full(fd))
     with pytest.raises(DatasetError, match=r"full\.hdf5: cannot write the file \(No space left on device\)") as e:
         write_d4rl_hdf5(tmp_path / "full.hdf5", **f)
     _one_line(e)
@@ -227,7 +227,7 @@ def test_file_size_limit_is_a_real_os_error_on_write(tmp_path: Path) -> None:
         f"""
         import resource, signal
         import numpy as np
-        from prefekf.datasets import DatasetError, write_d4rl_hdf5
+        from prefekf.data.datasets import DatasetError, write_d4rl_hdf5
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
         resource.setrlimit(resource.RLIMIT_FSIZE, (8192, 8192))
         T = 4000
@@ -335,7 +335,7 @@ def test_soar_returns_holding_strings(tmp_path: Path) -> None:
 def test_soar_meta_counts_that_are_not_numbers_are_only_logged(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     task = _soar(tmp_path / "t")
     (task / "meta.json").write_text(json.dumps({"task_slug": "toy", "counts": {"success": "abc"}}))
-    with caplog.at_level(logging.WARNING, logger="prefekf.datasets"):
+    with caplog.at_level(logging.WARNING, logger="prefekf.data.datasets"):
         assert load_soar(task).num_trajectories == 4
     assert "counts success=abc" in caplog.text
 
@@ -424,7 +424,7 @@ def test_minari_without_rewards_written_by_minari(tmp_path: Path, monkeypatch: p
 
 
 def test_require_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
-    from prefekf._optional import MissingExtraError, require
+    from prefekf.common.extras import MissingExtraError, require
 
     assert require("json", "x", "y") is json
     monkeypatch.setitem(sys.modules, "ray", None)  # makes `import ray` fail like a missing package
@@ -437,7 +437,7 @@ def test_require_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def test_require_reports_a_broken_dependency(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from prefekf._optional import MissingExtraError, require
+    from prefekf.common.extras import MissingExtraError, require
 
     (tmp_path / "brokenpkg_for_test.py").write_text("import prefekf_missing_dependency_xyz\n")
     monkeypatch.syspath_prepend(str(tmp_path))
@@ -467,8 +467,8 @@ def test_data_layer_imports_no_optional_package(tmp_path: Path) -> None:
         """
     ) + _STUB_PARENT + textwrap.dedent(
         f"""
-        import prefekf._optional
-        import prefekf.datasets as d
+        import prefekf.common.extras
+        import prefekf.data.datasets as d
         loaded = sorted(m for m in sys.modules if m.split(".")[0] in BLOCKED | {{"h5py", "gymnasium", "mujoco"}})
         print("at-import", loaded)
         ds = d.load_dataset({str(root)!r})

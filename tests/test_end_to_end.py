@@ -8,7 +8,7 @@ import pytest
 import prefekf
 from testkit import SOAR_TASKS as SOAR_DIRS, needs_soar
 from prefekf import build_method, prepare_task, run_loop
-from prefekf.datasets import make_synthetic
+from prefekf.data.datasets import make_synthetic
 
 
 @pytest.mark.slow

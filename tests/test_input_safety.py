@@ -22,7 +22,7 @@ S = ["--segment-length", "10", "--budget", "2", "--pool-size", "500", "--test-si
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     """A complete run on a D4RL file (a copy of the synthetic task's export)."""
-    from prefekf.datasets import generate_builtin
+    from prefekf.data.datasets import generate_builtin
 
     d = tmp_path_factory.mktemp("world")
     data = d / "data.hdf5"

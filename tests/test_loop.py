@@ -5,7 +5,7 @@ import jax
 import numpy as np
 
 from prefekf import build_method, compile_steps, make_steps, prepare_task, run_loop
-from prefekf.config import RunConfig
+from prefekf.learning.config import RunConfig
 
 CFG = RunConfig(dataset="synthetic", segment_length=10, pool_size=2000, test_size=500, budget=10, num_samples=8,
                 subspace_dim=20, warmup=8)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from prefekf.stats import bootstrap_ci, cohens_d, effect_size_label, normalized_auc, one_sided_bootstrap_test
+from prefekf.maths.evaluation.stats import bootstrap_ci, cohens_d, effect_size_label, normalized_auc, one_sided_bootstrap_test
 
 
 def test_bootstrap_ci_matches_scipy_percentile():

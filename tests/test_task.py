@@ -7,13 +7,13 @@ import jax
 import numpy as np
 import pytest
 
-from prefekf.config import RunConfig
-from prefekf.datasets import TrajectoryDataset, make_synthetic
+from prefekf.learning.config import RunConfig
+from prefekf.data.datasets import TrajectoryDataset, make_synthetic
 from prefekf import prepare_task
-from prefekf.models import RewardMLP, segment_returns
-from prefekf.oracles import BTOracle, bt_labels, flip_rate
-from prefekf.predictive import build_pair_index, make_pair_prob_fn
-from prefekf.queries import QueryError, QuerySet, gather_segments, touched_states
+from prefekf.maths.reward_model import RewardMLP, segment_returns
+from prefekf.data.oracles import BTOracle, bt_labels, flip_rate
+from prefekf.data.pair_scoring import build_pair_index, make_pair_prob_fn
+from prefekf.data.pairs import QueryError, QuerySet, gather_segments, touched_states
 
 CFG = RunConfig(dataset="synthetic", segment_length=10, pool_size=2000, test_size=500, budget=10, num_samples=8,
                 subspace_dim=20, warmup=8)
@@ -175,7 +175,7 @@ def test_oracle_labels_follow_bradley_terry():
 
 
 def test_oracle_normalisation():
-    from prefekf.oracles import fit_bt_oracle
+    from prefekf.data.oracles import fit_bt_oracle
 
     ra, rb = np.array([0.0, 2.0, 4.0]), np.array([6.0, 8.0, 10.0])
     z = fit_bt_oracle(ra, rb, 7.0, "zscore")

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from prefekf.models import LabelledPairs, RewardMLP
+from prefekf.maths.reward_model import LabelledPairs, RewardMLP
 from prefekf.posteriors import METHODS, PosteriorMethod, make_method
 
 #: The SOAR tasks beside this checkout (../shared/data/soar); absent on a plain clone.

@@ -7,18 +7,22 @@ Quick start::
     print(result.final["test_loglik"])
 """
 
-from .app import AnnotationSession
-from .acquisition import ACQUISITIONS, disagreement, entropy, infogain, random_scores, select
-from .config import AcquisitionConfig, ConfigError, MethodConfig, ModelConfig, RunConfig, RuntimeConfig, TaskConfig
-from .datasets import DatasetError, TrajectoryDataset, list_builtin, load_dataset
+from ._moved import install as _install_moved_paths
+
+_install_moved_paths()  # before anything imports an old module path (prefekf.models, prefekf.datasets, …)
+
+from .app import AnnotationSession  # noqa: E402
+from .maths.scoring.acquisition import ACQUISITIONS, disagreement, entropy, infogain, random_scores, select
+from .learning.config import AcquisitionConfig, ConfigError, MethodConfig, ModelConfig, RunConfig, RuntimeConfig, TaskConfig
+from .data.datasets import DatasetError, TrajectoryDataset, list_builtin, load_dataset
 from .experiments import LoadedRun, Result, RunDirError, load_run, run, write_run
-from .loop import Steps, build_method, compile_steps, make_steps, run_loop
-from .metrics import accuracy, brier, ece, evaluate, log_likelihood, reliability
-from .models import LabelledPairs, RewardMLP
+from .learning.loop import Steps, build_method, compile_steps, make_steps, run_loop
+from .maths.evaluation.metrics import accuracy, brier, ece, evaluate, log_likelihood, reliability
+from .maths.reward_model import LabelledPairs, RewardMLP
 from .offline_rl import load_reward
 from .posteriors import METHODS, PosteriorMethod, make_method
-from .queries import QueryError
-from .task import Task, prepare_task
+from .data.pairs import QueryError
+from .learning.task import Task, prepare_task
 
 __version__ = "0.1.0"
 

@@ -16,7 +16,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports MuJoCo (the
 from prefekf import RunConfig  # noqa: E402
 from prefekf.app import AnnotationSession, Engine  # noqa: E402
 from prefekf.app.records import annotation_task  # noqa: E402
-from prefekf.datasets import make_synthetic, write_d4rl_hdf5  # noqa: E402
+from prefekf.data.datasets import make_synthetic, write_d4rl_hdf5  # noqa: E402
 
 from apphelpers import TINY  # noqa: E402
 

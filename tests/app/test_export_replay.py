@@ -236,7 +236,7 @@ def test_run_labels_names_a_changed_subspace_flag(recorded, tmp_path):
 
 def test_the_run_fingerprint_is_the_stores():
     from prefekf.app.records import dataset_fingerprint as store_fp
-    from prefekf.datasets import make_synthetic
+    from prefekf.data.datasets import make_synthetic
     from prefekf.experiments.fingerprint import dataset_fingerprint as run_fp
 
     ds = make_synthetic(seed=0)

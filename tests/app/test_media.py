@@ -7,7 +7,7 @@ import pytest
 
 from prefekf.app import Media
 from prefekf.app.records import Segment, dataset_fingerprint
-from prefekf.datasets import load_dataset, make_synthetic
+from prefekf.data.datasets import load_dataset, make_synthetic
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,7 @@ import pytest
 from prefekf import run
 from prefekf.app import AnnotationSession, Conflict, InvalidRequest, StoreError, posterior_digest
 from prefekf.app.records import annotation_task
-from prefekf.datasets import load_dataset, make_synthetic
+from prefekf.data.datasets import load_dataset, make_synthetic
 
 from apphelpers import TINY, answer_all
 

@@ -6,14 +6,14 @@ from __future__ import annotations
 import pytest
 
 from prefekf import RunConfig
-from prefekf.config import ConfigError
+from prefekf.learning.config import ConfigError
 from prefekf.experiments.memory import check_memory, estimate_memory, mlp_num_params, physical_memory
 
 GB = 1e9
 
 
 def test_parameter_count_is_the_reward_mlps():
-    from prefekf.models import RewardMLP
+    from prefekf.maths.reward_model import RewardMLP
 
     for obs_dim, hidden in ((17, (64, 64)), (4, (1024, 1024, 1024)), (3, (7,))):
         assert mlp_num_params(obs_dim, hidden) == RewardMLP(obs_dim=obs_dim, hidden=hidden).num_params

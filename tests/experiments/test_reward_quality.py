@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 from scipy.stats import spearmanr
 
-from prefekf.datasets import make_synthetic, synthetic_reward
-from prefekf.datasets.mujoco_rewards import true_reward_fn
+from prefekf.data.datasets import make_synthetic, synthetic_reward
+from prefekf.data.datasets.mujoco_rewards import true_reward_fn
 from prefekf.experiments.reward_quality import QUALITY_KEYS, run_reward_quality
-from prefekf.queries import QuerySet
-from prefekf.reward_metrics import canonicalize
+from prefekf.data.pairs import QuerySet
+from prefekf.maths.evaluation.reward_metrics import canonicalize
 
 
 @pytest.fixture

@@ -15,7 +15,7 @@ import pytest
 from typer.testing import CliRunner
 
 from prefekf.cli import app
-from prefekf.config import ConfigError
+from prefekf.learning.config import ConfigError
 from prefekf.experiments import sweeps
 from prefekf.experiments.rundir import FINAL_FILES, is_complete, run_status
 from prefekf.experiments.sweeps.presets import SMALL_BASE
@@ -223,7 +223,7 @@ def test_sweep_killed_mid_way_resumes_each_run_once_with_identical_results(tmp_p
 @pytest.mark.slow
 @pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")  # Ray starts its processes with fork + exec
 def test_tiny_preset_on_local_ray_then_report(tmp_path, monkeypatch):
-    from prefekf.datasets import generate_builtin
+    from prefekf.data.datasets import generate_builtin
 
     monkeypatch.setenv("PREFEKF_CACHE_DIR", str(tmp_path / "cache"))
     monkeypatch.setenv("MPLBACKEND", "Agg")
@@ -279,7 +279,7 @@ def test_tiny_preset_on_local_ray_then_report(tmp_path, monkeypatch):
 def test_ray_starts_runs_in_plan_order_when_some_wait_for_a_dataset(tmp_path, monkeypatch):
     # A run that waits for its dataset's preparation used to queue behind every run that
     # did not, so a sweep stopped midway held whole tasks rather than whole seeds.
-    from prefekf.datasets import generate_builtin
+    from prefekf.data.datasets import generate_builtin
     from prefekf.experiments.sweeps import execute as ex
 
     monkeypatch.setenv("PREFEKF_CACHE_DIR", str(tmp_path / "cache"))

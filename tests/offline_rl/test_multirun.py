@@ -10,7 +10,7 @@ import jax
 import numpy as np
 import pytest
 
-from prefekf.config import ConfigError
+from prefekf.learning.config import ConfigError
 from prefekf.experiments.rundir import RunDirError
 from prefekf.offline_rl import absorbing_rewards, episode_seeds, iql, transform_rewards, transitions_from_arrays
 from prefekf.offline_rl.multirun import (

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 import prefekf
-from prefekf.datasets import write_d4rl_hdf5
-from prefekf.datasets.mujoco_generated import generate_mujoco
+from prefekf.data.datasets import write_d4rl_hdf5
+from prefekf.data.datasets.mujoco_generated import generate_mujoco
 from prefekf.experiments.rundir import has_progress, run_kind, run_status
 from prefekf.offline_rl import iql, read_file_attrs, reference_scores
 from prefekf.offline_rl.relabel import learned_rewards

@@ -13,8 +13,8 @@ import jax
 import numpy as np
 import pytest
 
-from prefekf.datasets import write_d4rl_hdf5
-from prefekf.datasets.mujoco_generated import generate_mujoco
+from prefekf.data.datasets import write_d4rl_hdf5
+from prefekf.data.datasets.mujoco_generated import generate_mujoco
 from prefekf.offline_rl import (
     episode_seeds,
     epic_to_true_reward,

@@ -6,7 +6,7 @@ import h5py
 import numpy as np
 import pytest
 
-from prefekf.datasets import DatasetError, write_d4rl_hdf5
+from prefekf.data.datasets import DatasetError, write_d4rl_hdf5
 from prefekf.offline_rl import (
     apply_reward_transform,
     fit_reward_transform,

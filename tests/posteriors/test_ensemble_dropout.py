@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from testkit import CAPACITY, MODEL, WARM_N, built, random_pairs
-from prefekf.models import bt_loss
+from prefekf.maths.reward_model import bt_loss
 from prefekf.posteriors.dropout import dropout_params
 from prefekf.posteriors.retraining import make_buffer, make_optimizer, make_trainer
 

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from testkit import BETA, CAPACITY, MODEL, SHARED_OVERRIDES, WARM_N, built, random_pairs, row
-from prefekf.models import pair_logits, pair_probs
+from prefekf.maths.reward_model import pair_logits, pair_probs
 from prefekf.posteriors import make_method
 from prefekf.posteriors.retraining import make_buffer
 from prefekf.posteriors.laplace import (bt_curvature, ggn_precision, laplace_samples, lowrank_factor, lowrank_precision,

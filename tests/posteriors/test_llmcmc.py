@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from testkit import MODEL, SEG_LEN, random_pairs
-from prefekf.models import bt_loss, pair_logits
+from prefekf.maths.reward_model import bt_loss, pair_logits
 from prefekf.posteriors.llmcmc import last_layer_design, last_layer_logdensity, run_nuts
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from testkit import BETA, CAPACITY, MODEL, built, concat, random_pairs, row
-from prefekf.models import pair_probs
+from prefekf.maths.reward_model import pair_probs
 from prefekf.posteriors.retraining import append_pair, make_buffer, sample_minibatch
 
 

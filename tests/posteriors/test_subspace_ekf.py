@@ -6,8 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from prefekf.linalg import joseph_update
-from prefekf.models import LabelledPairs, RewardMLP, pair_probs
+from prefekf.maths.linalg import joseph_update
+from prefekf.maths.reward_model import LabelledPairs, RewardMLP, pair_probs
 from prefekf.posteriors.subspace_ekf import EKFConfig, EKFState, iterated_update, make_ekf, predict
 from prefekf.posteriors.subspace import SGDConfig, energy_rank, random_subspace, sgd_iterates, svd_subspace
 
@@ -407,7 +407,7 @@ def test_refit_compiles_once_is_deterministic_and_scores_exactly():
     """Under jit the re-fitting update traces once for both branches, gives the same state
     for the same keys, and the method says it re-bases (amortised scoring then redraws
     after a re-fit); combined with obs_noise='vb' it is refused."""
-    from prefekf._fields import ConfigError
+    from prefekf.common.fields import ConfigError
 
     _, plain, refit, warm, new = _refit_case(3)
     traces = []

@@ -3,7 +3,7 @@ posterior learns after every answer (``prefekf annotate``).
 
 Layers: :class:`AnnotationSession` (the loop as a library object, over
 :class:`~prefekf.app.engine.Engine`, which drives the step functions of
-:mod:`prefekf.loop`), :class:`AnswerStore` (SQLite), :class:`Media` (videos or plots),
+:mod:`prefekf.learning.loop`), :class:`AnswerStore` (SQLite), :class:`Media` (videos or plots),
 :func:`create_app` (FastAPI, thin), exports and :func:`replay_labels` (answers → run
 directory). See docs/annotate.md.
 """

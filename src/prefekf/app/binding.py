@@ -7,8 +7,8 @@ import json
 import os
 from pathlib import Path
 
-from ..config import RunConfig
-from ..datasets import TrajectoryDataset
+from ..learning.config import RunConfig
+from ..data.datasets import TrajectoryDataset
 from .records import config_differences, learner_record
 from .store import AnswerStore, StoreClaim, StoreError
 

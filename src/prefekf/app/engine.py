@@ -1,11 +1,11 @@
 """One posterior driven by the loop's step functions, one answer at a time.
 
-:class:`Engine` compiles :func:`prefekf.loop.make_steps` once (:func:`prefekf.loop.compile_steps`)
+:class:`Engine` compiles :func:`prefekf.learning.loop.make_steps` once (:func:`prefekf.learning.loop.compile_steps`)
 and moves a :class:`Position` — where a posterior stands — by one answer
 (:meth:`Engine.advance`). It follows ``prefekf run``'s key schedule
-(:func:`prefekf.schedule.step_keys`): the warm-up answers initialise the belief with
+(:func:`prefekf.learning.schedule.step_keys`): the warm-up answers initialise the belief with
 ``k_init``; the update that makes step t uses ``keys[t, 2]``; the pass after step t
-(next query and test predictive) is the one :func:`prefekf.schedule.plan_pass` plans for step t, as in
+(next query and test predictive) is the one :func:`prefekf.learning.schedule.plan_pass` plans for step t, as in
 ``prefekf run``. So the same answers give the same
 posterior as ``prefekf run``, bit for bit, and a replay of the recorded answers gives the
 live posterior.
@@ -35,13 +35,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..config import RunConfig
-from ..loop import build_method, compile_steps, make_steps, resolve_beta
-from ..schedule import plan_pass, run_pass, step_keys
-from ..scoring import resolved_scoring
-from ..metrics import evaluate
-from ..models import pair_probs
-from ..task import Task
+from ..learning.config import RunConfig
+from ..learning.loop import build_method, compile_steps, make_steps, resolve_beta
+from ..learning.schedule import plan_pass, run_pass, step_keys
+from ..learning.passes import resolved_scoring
+from ..maths.evaluation.metrics import evaluate
+from ..maths.reward_model import pair_probs
+from ..learning.task import Task
 
 __all__ = ["Engine", "Position", "Candidate", "posterior_digest", "PHASES"]
 
@@ -154,7 +154,7 @@ class Engine:
 
     def predict_and_next(self, u: int, belief: Any, asked: np.ndarray, cache: Any = None) -> tuple[np.ndarray, Candidate | None, Any]:
         """Test predictive after step u and, while labels remain, the next query: the pass
-        of :func:`prefekf.schedule.plan_pass`, as in ``prefekf run`` (amortised scoring's
+        of :func:`prefekf.learning.schedule.plan_pass`, as in ``prefekf run`` (amortised scoring's
         cache included); returns (test predictive, candidate, cache after the pass)."""
         plan = plan_pass(u, self.keys, budget=self.budget, amortised=self.amortised, scores_pool=self.scores_pool,
                          has_cache=cache is not None)

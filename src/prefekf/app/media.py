@@ -29,7 +29,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from ..datasets import TrajectoryDataset, cache_root
+from ..data.datasets import TrajectoryDataset, cache_root
 from .records import Segment
 
 __all__ = ["Media", "VideoSource", "video_source", "MEDIA_NAME"]

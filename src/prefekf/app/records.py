@@ -12,10 +12,10 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from ..config import FLAT_NAMES, RunConfig
-from ..datasets import TrajectoryDataset
-from ..queries import QuerySet
-from ..task import Task, prepare_task
+from ..learning.config import FLAT_NAMES, RunConfig
+from ..data.datasets import TrajectoryDataset
+from ..data.pairs import QuerySet
+from ..learning.task import Task, prepare_task
 
 __all__ = [
     "SessionError", "InvalidRequest", "Conflict", "QueryTimeout", "Segment", "Query", "ANSWERS", "ANNOTATOR_PATTERN",
@@ -177,7 +177,7 @@ def _show(v: Any) -> str:
 
 def _option_default(record: dict[str, Any], path: tuple[str, ...]) -> str:
     """``default`` for an unset method option, with the method's value where it has one."""
-    from .._fields import to_dict
+    from ..common.fields import to_dict
     from ..posteriors import method_config
 
     try:
@@ -210,7 +210,7 @@ def config_differences(recorded: dict[str, Any], given: dict[str, Any]) -> list[
 
 
 def annotation_task(config: RunConfig, dataset: TrajectoryDataset) -> Task:
-    """:func:`prefekf.task.prepare_task` for a person to label. A dataset without rewards
+    """:func:`prefekf.learning.task.prepare_task` for a person to label. A dataset without rewards
     (and without success flags) has no synthetic annotator: the pairs are drawn as usual
     (the draw does not use rewards) from a copy with zero rewards, then every synthetic
     label is set to NaN — no autopilot, no test curve."""

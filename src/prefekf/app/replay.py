@@ -23,15 +23,15 @@ from typing import Any, Callable
 import jax
 import numpy as np
 
-from ..config import ConfigError, RunConfig, config_from_dict
-from ..datasets import load_dataset
+from ..learning.config import ConfigError, RunConfig, config_from_dict
+from ..data.datasets import load_dataset
 from ..experiments.figures import plot_metrics
 from ..experiments.fingerprint import dataset_fingerprint
 from ..experiments.memory import check_memory
 from ..experiments.rundir import RunWriter, check_target
 from ..experiments.runner import config_record, posterior_arrays, environment
-from ..loop import METRIC_COLUMNS
-from ..metrics import evaluate, reliability
+from ..learning.loop import METRIC_COLUMNS
+from ..maths.evaluation.metrics import evaluate, reliability
 from .engine import Engine, posterior_digest
 from .export import read_labels
 from .records import annotation_task, config_differences, learner_record, segments_of

@@ -25,7 +25,7 @@ import secrets
 from importlib import resources
 from typing import Any, Literal, Optional
 
-from .._optional import require
+from ..common.extras import require
 from .export import EXPORT_FORMATS, export_text
 from .guard import BodyLimit, check_token, clip, describe_invalid, local_target, same_secret
 from .media import Media

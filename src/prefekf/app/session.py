@@ -38,8 +38,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ..config import RunConfig
-from ..datasets import TrajectoryDataset, load_dataset
+from ..learning.config import RunConfig
+from ..data.datasets import TrajectoryDataset, load_dataset
 from .binding import claim_store, store_meta
 from .engine import Engine, Position
 from .records import (Conflict, InvalidRequest, Query, QueryTimeout, annotation_task, canonical_answer, check_annotator,

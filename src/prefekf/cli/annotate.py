@@ -47,7 +47,7 @@ def annotate(
     quiet_third_party()
     from urllib.parse import quote
 
-    from .._optional import require
+    from ..common.extras import require
 
     sock = None
     try:
@@ -57,8 +57,8 @@ def annotate(
         from ..app.guard import bind_socket
         from ..app.records import check_annotator, dataset_fingerprint
         from ..app.server import LOCAL_HOSTS, access_token
-        from ..config import RunConfig
-        from ..datasets import load_dataset
+        from ..learning.config import RunConfig
+        from ..data.datasets import load_dataset
 
         check_annotator(annotator)
         opts = parse_options(option)

@@ -1,5 +1,5 @@
 """What every command shares: the consoles, one-line user errors, and the run-setting
-flags generated from the config dataclasses (:mod:`prefekf.config`), so each setting's
+flags generated from the config dataclasses (:mod:`prefekf.learning.config`), so each setting's
 flag, help and default are written once, in its field."""
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ from typing import Any, Callable, Optional
 import typer
 from rich.console import Console
 
-from .._fields import describe
-from ..config import FLAT_NAMES, SECTIONS
+from ..common.fields import describe
+from ..learning.config import FLAT_NAMES, SECTIONS
 
 __all__ = ["console", "out", "fail", "user_errors", "run_setting_flags", "parse_options", "parse_hidden", "quiet_third_party"]
 
@@ -26,11 +26,11 @@ out = Console()                  # results
 def user_errors() -> tuple[type[BaseException], ...]:
     """Errors that are the user's input: reported in one line, exit 2 (``--debug`` shows
     the traceback)."""
-    from .._optional import MissingExtraError
-    from ..config import ConfigError
-    from ..datasets import DatasetError
+    from ..common.extras import MissingExtraError
+    from ..learning.config import ConfigError
+    from ..data.datasets import DatasetError
     from ..experiments.rundir import RunDirError
-    from ..queries import QueryError
+    from ..data.pairs import QueryError
 
     return (ConfigError, DatasetError, QueryError, RunDirError, MissingExtraError)
 
@@ -128,7 +128,7 @@ def run_setting_flags(fn: Callable[..., Any]) -> Callable[..., Any]:
 
 def parse_hidden(text: str, flag: str) -> tuple[int, ...]:
     """``"64,64"`` (or ``64x64``) → ``(64, 64)``; one-line error naming ``flag`` otherwise."""
-    from ..config import ConfigError
+    from ..learning.config import ConfigError
 
     parts = [p.strip() for p in str(text).replace("x", ",").split(",")]
     if not parts or any(not p.isdigit() or int(p) < 1 for p in parts):
@@ -139,7 +139,7 @@ def parse_hidden(text: str, flag: str) -> tuple[int, ...]:
 def parse_options(items: list[str], flag: str = "--option") -> dict[str, Any]:
     """``KEY=VALUE`` items (VALUE JSON-parsed where possible; dotted keys nest:
     ``sgd.learning_rate=3e-3`` → ``{"sgd": {"learning_rate": 0.003}}``)."""
-    from ..config import ConfigError
+    from ..learning.config import ConfigError
 
     out: dict[str, Any] = {}
     for it in items:

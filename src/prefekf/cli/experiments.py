@@ -69,7 +69,7 @@ def _parse_grid(items: list[str]) -> dict[str, list[Any]]:
     grid: dict[str, list[Any]] = {}
     for it in items:
         if "=" not in it:
-            from ..config import ConfigError
+            from ..learning.config import ConfigError
 
             raise ConfigError(f"--grid {it!r}: expected KEY=V1,V2,… or KEY=[JSON list]")
         k, v = it.split("=", 1)
@@ -177,7 +177,7 @@ def _print_counts(name: str, result: Any) -> None:
 
 def _offline_rl_sweep(reward_sweep: Optional[Path], out_dir: Path, preset_name: Optional[str], *, paper_scale: bool, steps, eval_every,
                       tasks, seeds, methods, acquisitions, dry_run: bool, debug: bool, run_kwargs: dict) -> None:
-    from ..config import ConfigError
+    from ..learning.config import ConfigError
     from ..experiments import sweeps
     from ..experiments.rundir import run_status
     from ..offline_rl.sweep import plan_offline_rl, run_offline_rl_sweep
@@ -229,7 +229,7 @@ def datasets(
     debug: bool = typer.Option(False, help="Show tracebacks."),
 ) -> None:
     """List built-in tasks; with names, generate and cache them."""
-    from ..datasets import generate_builtin, list_builtin, load_dataset
+    from ..data.datasets import generate_builtin, list_builtin, load_dataset
 
     quiet_third_party()
     try:

@@ -16,14 +16,14 @@ __all__ = ["run"]
 
 def _first_use_note(dataset: str, seed: int) -> str:
     """'generating dataset' when a built-in MuJoCo task is not cached yet."""
-    from ..datasets import builtin_cached
+    from ..data.datasets import builtin_cached
 
     cached = builtin_cached(dataset, seed=seed)
-    return "generating dataset (first use, 10–25 s)" if cached is False else "loading dataset"
+    return "generating dataset (first use; cached afterwards)" if cached is False else "loading dataset"
 
 
 def _config(settings: dict[str, Any], options: list[str], resume: Optional[Path]):
-    from ..config import ConfigError, RunConfig, config_from_dict
+    from ..learning.config import ConfigError, RunConfig, config_from_dict
     from ..experiments.rundir import read_run
 
     if resume is not None:

@@ -22,9 +22,9 @@ from typing import Any
 import jax
 import numpy as np
 
-from ..config import RunConfig
-from ..loop import build_method
-from ..task import Task
+from ..learning.config import RunConfig
+from ..learning.loop import build_method
+from ..learning.task import Task
 
 __all__ = ["matched_update_steps"]
 

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from ..datasets import DatasetError
+from ..data.datasets import DatasetError
 
 __all__ = ["dataset_fingerprint", "recorded_fingerprint", "check_fingerprint", "FingerprintError"]
 

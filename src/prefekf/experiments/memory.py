@@ -28,7 +28,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ..config import ConfigError, RunConfig
+from ..learning.config import ConfigError, RunConfig
 
 __all__ = ["MemoryEstimate", "physical_memory", "mlp_num_params", "estimate_memory", "check_memory"]
 
@@ -99,8 +99,8 @@ def estimate_memory(config: RunConfig, obs_dim: int, max_len: int, *, exact: boo
     import jax
     import jax.numpy as jnp
 
-    from ..loop import build_method
-    from ..models import LabelledPairs
+    from ..learning.loop import build_method
+    from ..maths.reward_model import LabelledPairs
 
     model, method = build_method(config, obs_dim, max_len)
     n, L, D = config.task.warmup, int(max_len), int(obs_dim)

@@ -23,11 +23,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..config import ConfigError, RunConfig
-from ..loop import build_method
-from ..models import LabelledPairs, RewardMLP
+from ..learning.config import ConfigError, RunConfig
+from ..learning.loop import build_method
+from ..maths.reward_model import LabelledPairs, RewardMLP
 from ..posteriors import PosteriorMethod
-from ..queries import Normalizer
+from ..data.pairs import Normalizer
 from .rundir import RunDirError, load_arrays
 
 __all__ = ["posterior_arrays", "state_layout", "read_posterior"]

@@ -9,11 +9,11 @@ segments** (both slots of every test pair):
   states those segments cover;
 * ``segment_return_pearson`` / ``segment_return_spearman``: correlations of the segments'
   learned and true returns ``Σ_t r̄(s_t)`` vs ``Σ_t r_t``;
-* ``epic``: the EPIC distance (Gleave et al. 2021; :mod:`prefekf.reward_metrics`) between
+* ``epic``: the EPIC distance (Gleave et al. 2021; :mod:`prefekf.maths.evaluation.reward_metrics`) between
   ``R(s, a, s') = r̄(s)`` and the true reward, where the true reward is a function of
   ``(s, a, s')``: the built-in MuJoCo tasks (and D4RL files naming a v5 env with stored
   ``infos/qpos`` / ``infos/qvel``), from the simulator state
-  (:func:`prefekf.datasets.mujoco_rewards.epic_to_true_reward`: 10,000 coverage
+  (:func:`prefekf.data.datasets.mujoco_rewards.epic_to_true_reward`: 10,000 coverage
   transitions, 256 state / action samples from the dataset), and the synthetic task,
   whose reward is a known function of the state. None elsewhere.
 
@@ -28,10 +28,10 @@ from typing import Any, Callable
 import jax
 import numpy as np
 
-from ..datasets import TrajectoryDataset
-from ..queries import covered_rows
-from ..reward_metrics import epic_distance, host_rng, pearson, sample_from_marginals, segment_returns, spearman, state_reward
-from ..task import Task
+from ..data.datasets import TrajectoryDataset
+from ..data.pairs import covered_rows
+from ..maths.evaluation.reward_metrics import epic_distance, host_rng, pearson, sample_from_marginals, segment_returns, spearman, state_reward
+from ..learning.task import Task
 
 __all__ = ["QUALITY_KEYS", "run_reward_quality", "true_reward_epic"]
 
@@ -51,7 +51,7 @@ def _finite(x: float | None) -> float | None:
 def _synthetic_epic(key: jax.Array, reward: Callable[[np.ndarray], np.ndarray], ds: TrajectoryDataset, gamma: float) -> float:
     """EPIC between two state rewards on the synthetic task: coverage ``(s_t, s_{t+1})``
     within trajectories, ``D_S`` the stored states (actions are unused by both)."""
-    from ..datasets import synthetic_reward
+    from ..data.datasets import synthetic_reward
 
     last = np.zeros(ds.num_states, bool)
     last[ds.starts + ds.lengths - 1] = True
@@ -74,7 +74,7 @@ def true_reward_epic(key: jax.Array, reward: Callable[[np.ndarray], np.ndarray],
     path = ds.metadata.get("path")
     if not path:
         return None
-    from ..datasets.mujoco_rewards import MUJOCO_SPECS, epic_to_true_reward
+    from ..data.datasets.mujoco_rewards import MUJOCO_SPECS, epic_to_true_reward
 
     env_id = ds.metadata.get("env_id") or (ds.metadata.get("attrs") or {}).get("env_id")
     if env_id not in MUJOCO_SPECS:

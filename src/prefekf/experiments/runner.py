@@ -19,13 +19,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..config import ConfigError, RunConfig, config_from_dict
-from ..datasets import load_dataset
-from ..loop import METRIC_COLUMNS, LoopCheckpoint, LoopResult, build_method, resolve_beta, run_loop
-from ..models import RewardMLP
+from ..learning.config import ConfigError, RunConfig, config_from_dict
+from ..data.datasets import load_dataset
+from ..learning.loop import METRIC_COLUMNS, LoopCheckpoint, LoopResult, build_method, resolve_beta, run_loop
+from ..maths.reward_model import RewardMLP
 from ..posteriors import PosteriorMethod
-from ..queries import Normalizer
-from ..task import Task, prepare_task
+from ..data.pairs import Normalizer
+from ..learning.task import Task, prepare_task
 from .figures import plot_metrics
 from .fingerprint import dataset_fingerprint
 from .memory import check_memory
@@ -145,10 +145,10 @@ def environment() -> dict[str, Any]:
 
 
 def _resolved(config: RunConfig, task: Task, method: PosteriorMethod) -> dict[str, Any]:
-    from .._fields import to_dict
+    from ..common.fields import to_dict
 
-    from ..kernels import resolve_precision
-    from ..scoring import refresh_group_count, resolved_scoring
+    from ..maths.scoring.state_rewards import resolve_precision
+    from ..learning.passes import refresh_group_count, resolved_scoring
 
     scoring = resolved_scoring(config, method)
     return {"pool_size": task.pool.size, "test_size": task.test.size, "num_samples": method.num_samples,
@@ -253,7 +253,7 @@ def enable_compile_cache(folder: str | os.PathLike | None = None) -> Path | None
     """Turn on JAX's persistent compilation cache in ``folder`` (default: the prefekf cache
     folder's ``jax/``) unless a cache folder is already configured; returns the folder in
     use. A second run with the same shapes then loads its programs instead of compiling."""
-    from ..datasets import cache_root
+    from ..data.datasets import cache_root
 
     current = jax.config.jax_compilation_cache_dir
     if current:

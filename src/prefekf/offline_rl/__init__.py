@@ -19,7 +19,7 @@ with :func:`train_runs` (:mod:`.multirun`: lockstep evaluations, checkpoint, res
 """
 
 from . import iql, multirun
-from ..datasets.mujoco_rewards import (
+from ..data.datasets.mujoco_rewards import (
     MUJOCO_SPECS,
     SimTransitions,
     epic_to_true_reward,
@@ -28,7 +28,7 @@ from ..datasets.mujoco_rewards import (
     sim_state,
     true_reward_fn,
 )
-from ..reward_metrics import (
+from ..maths.evaluation.reward_metrics import (
     canonicalize,
     epic_distance,
     pearson,

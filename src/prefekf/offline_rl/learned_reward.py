@@ -19,7 +19,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from ..config import ConfigError
+from ..learning.config import ConfigError
 from ..experiments import load_run
 from ..experiments.fingerprint import check_fingerprint, recorded_fingerprint
 from ..experiments.rundir import REWARD_KIND, RunDirError, run_kind

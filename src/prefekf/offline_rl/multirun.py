@@ -54,7 +54,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..config import ConfigError
+from ..learning.config import ConfigError
 from ..experiments.rundir import Checkpoints, RunDirError, json_safe
 from . import iql
 from .reward_transform import absorbing_rewards

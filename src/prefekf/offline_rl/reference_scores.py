@@ -5,7 +5,7 @@ Lookup order for a D4RL-schema file:
 1. the file's attributes :data:`REF_MIN_ATTR` / :data:`REF_MAX_ATTR` (``ref_min_score``
    / ``ref_max_score``, D4RL's names), when both are present;
 2. a built-in generated task (its metadata names a task of
-   :data:`prefekf.datasets.mujoco_generated.GENERATED_TASKS` and stores ``best_params``):
+   :data:`prefekf.data.datasets.mujoco_generated.GENERATED_TASKS` and stores ``best_params``):
    the generator's own controllers — uniform random actions in [−1, 1] for
    ``R_random``, the noise-free ``pi_best`` gait controller for ``R_best`` — each
    averaged over ``E`` seeded episodes of the recipe's length, computed once and cached
@@ -27,8 +27,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from ..datasets.mujoco_generated import GENERATED_TASKS
-from ..datasets.mujoco_recipe import GaitController, make_env, mujoco_warnings_to_log, run_episode
+from ..data.datasets.mujoco_generated import GENERATED_TASKS
+from ..data.datasets.mujoco_recipe import GaitController, make_env, mujoco_warnings_to_log, run_episode
 from .rollouts import episode_seeds
 from .transitions import read_file_attrs
 

@@ -8,7 +8,7 @@ dataset and reward source of an offline-RL run.
 the posterior mean of the run's ``M`` models (:func:`.load_reward`, with the run's own
 feature normalisation) passed through the one transform of :mod:`.reward_transform`
 (``μ``, ``σ`` over the dataset's transitions), and writes it in the D4RL schema
-(:func:`prefekf.datasets.write_d4rl_hdf5`) with the dataset's actions, terminals,
+(:func:`prefekf.data.datasets.write_d4rl_hdf5`) with the dataset's actions, terminals,
 timeouts, next observations and ``infos/*`` (``qpos``, ``qvel``, ...) copied, the raw
 ``r̄`` and the models' std as ``infos/learned_reward_mean`` / ``infos/learned_reward_std``,
 and the provenance in the file's attributes: the run's config, method and acquisition,
@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from ..datasets import DatasetError, builtin_cached, detect_kind, generate_builtin, load_d4rl_hdf5, load_dataset, write_d4rl_hdf5
+from ..data.datasets import DatasetError, builtin_cached, detect_kind, generate_builtin, load_d4rl_hdf5, load_dataset, write_d4rl_hdf5
 from .learned_reward import LearnedReward, RewardSourceError, load_reward
 from .reference_scores import ENV_ID_ATTR, REF_MAX_ATTR, REF_MIN_ATTR, reference_scores
 from .reward_transform import REWARD_CLIP, RewardTransform, transform_rewards
@@ -41,7 +41,7 @@ _COPIED = ("actions", "terminals", "timeouts", "next_observations")
 
 def resolve_dataset(name_or_path: str | os.PathLike[str], *, seed: int = 0, flag: str = "--dataset") -> Path:
     """The D4RL-schema file of a built-in task (generated / exported once into the cache,
-    :func:`prefekf.datasets.generate_builtin`) or of a path.
+    :func:`prefekf.data.datasets.generate_builtin`) or of a path.
 
     Raises:
         DatasetError: unknown name or missing path; a Minari or SOAR folder (offline RL

@@ -15,7 +15,7 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
-from ..datasets.mujoco_recipe import mujoco_warnings_to_log
+from ..data.datasets.mujoco_recipe import mujoco_warnings_to_log
 
 __all__ = ["EvalResult", "episode_seeds", "evaluate_policy", "normalized_score"]
 

@@ -33,7 +33,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ..config import ConfigError
+from ..learning.config import ConfigError
 from ..experiments.rundir import OFFLINE_RL_KIND, RunDirError, RunWriter, is_run_dir, read_run, run_kind
 from ..experiments.runner import environment
 from . import iql

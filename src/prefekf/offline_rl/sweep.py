@@ -34,7 +34,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
-from ..config import ConfigError
+from ..learning.config import ConfigError
 from ..experiments.rundir import REWARD_KIND, has_progress, is_complete, is_run_dir, iter_run_dirs, json_safe, read_run
 from ..experiments.sweeps import RESULTS_SUBDIR, run_jobs
 from ..experiments.sweeps.execute import worker_outcome
@@ -56,7 +56,7 @@ class PlannedOfflineRun:
 
 
 def _usable(dataset: str) -> bool:
-    from ..datasets import detect_kind
+    from ..data.datasets import detect_kind
 
     try:
         kind = detect_kind(dataset)

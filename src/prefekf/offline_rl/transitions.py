@@ -1,6 +1,6 @@
 """Offline-RL transitions ``(s, a, r, s', done)`` from a D4RL-schema HDF5 file.
 
-The file format is the one of :mod:`prefekf.datasets.d4rl_hdf5` (the built-in MuJoCo
+The file format is the one of :mod:`prefekf.data.datasets.d4rl_hdf5` (the built-in MuJoCo
 datasets are such files in the cache). Semantics follow D4RL's ``qlearning_dataset``:
 
 * ``terminals`` is the bootstrapping mask: a terminal step's target is ``r`` alone
@@ -23,8 +23,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from ..datasets.base import DatasetError
-from ..datasets.d4rl_hdf5 import METADATA_ATTR, load_d4rl_hdf5, split_episodes
+from ..data.datasets.base import DatasetError
+from ..data.datasets.d4rl_hdf5 import METADATA_ATTR, load_d4rl_hdf5, split_episodes
 
 __all__ = [
     "Transitions",
@@ -135,7 +135,7 @@ def transitions_from_arrays(
 
 def read_file_attrs(path: str | os.PathLike[str]) -> dict[str, Any]:
     """The HDF5 root attributes of ``path`` as plain Python, with the JSON metadata that
-    :func:`prefekf.datasets.write_d4rl_hdf5` stores merged in (file attributes win)."""
+    :func:`prefekf.data.datasets.write_d4rl_hdf5` stores merged in (file attributes win)."""
     import h5py
 
     out: dict[str, Any] = {}
@@ -165,7 +165,7 @@ def load_transitions(path: str | os.PathLike[str]) -> Transitions:
     """Load the transitions of a D4RL-schema HDF5 file.
 
     Args:
-        path: the ``.hdf5`` file (e.g. ``prefekf.datasets.generate_builtin(name)``).
+        path: the ``.hdf5`` file (e.g. ``prefekf.data.datasets.generate_builtin(name)``).
 
     Returns:
         :class:`Transitions` with the file's rewards (ground truth for the built-in

@@ -16,8 +16,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Callable
 
-from .._fields import ConfigError, build
-from ..models import RewardMLP
+from ..common.fields import ConfigError, build
+from ..maths.reward_model import RewardMLP
 from .base import InitFn, PosteriorMethod, SampleFn, UpdateFn
 from .dropout import DropoutConfig, make_dropout
 from .ensemble import EnsembleConfig, make_ensemble

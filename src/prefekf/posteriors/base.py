@@ -6,7 +6,7 @@ method (in the spirit of blackjax's ``SamplingAlgorithm`` and optax's
 ``GradientTransformation``):
 
 - ``init(key, warmup, capacity) -> state``: ``warmup`` is a batched
-  :class:`~prefekf.models.LabelledPairs` (``n >= 0`` rows); ``capacity`` is the maximum
+  :class:`~prefekf.maths.reward_model.LabelledPairs` (``n >= 0`` rows); ``capacity`` is the maximum
   number of labelled pairs the run will ever hold (warm-up + budget), so methods that
   keep all data can preallocate fixed-shape buffers and compile once.
 - ``update(key, state, pair) -> (state, info)``: condition on one new labelled pair
@@ -23,7 +23,7 @@ from typing import Any, Callable, NamedTuple, Protocol
 
 from jax import Array
 
-from ..models import LabelledPairs
+from ..maths.reward_model import LabelledPairs
 
 __all__ = ["PosteriorMethod", "InitFn", "UpdateFn", "SampleFn"]
 
@@ -47,7 +47,7 @@ class PosteriorMethod(NamedTuple):
     the registry name. ``subspace_gaussian(state) -> (mean [d], cov [d, d], basis [P, d],
     offset [P])`` is set by methods whose posterior is a Gaussian over subspace coordinates
     (θ = basis z + offset; PreferenceEKF), which lets the loop reuse draws between labels
-    (:mod:`prefekf.scoring`); None for the others. ``rebases``: True when ``update`` can
+    (:mod:`prefekf.learning.passes`); None for the others. ``rebases``: True when ``update`` can
     replace that basis and offset (PreferenceEKF with ``refit_every``); amortised scoring
     then redraws all its models whenever the offset changes.
     """

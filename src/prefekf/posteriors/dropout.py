@@ -28,8 +28,8 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from .._fields import setting
-from ..models import RewardMLP, bt_loss
+from ..common.fields import setting
+from ..maths.reward_model import RewardMLP, bt_loss
 from .base import PosteriorMethod
 from .retraining import Retraining, RetrainState, TrainingConfig, make_optimizer, make_retraining_method, make_trainer
 

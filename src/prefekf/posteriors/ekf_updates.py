@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from ..linalg import joseph_update, symmetrize
+from ..maths.linalg import joseph_update, symmetrize
 
 __all__ = ["predict", "iterated_update", "moment_variance", "moment_update", "vb_noise_update", "warmup_log_evidence",
            "LINE_SEARCH_STEPS"]

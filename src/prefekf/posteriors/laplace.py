@@ -58,9 +58,9 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 from jax import Array
 
-from .._fields import setting
-from ..linalg import add_jitter, symmetrize
-from ..models import LabelledPairs, RewardMLP, bt_loss, pair_logits
+from ..common.fields import setting
+from ..maths.linalg import add_jitter, symmetrize
+from ..maths.reward_model import LabelledPairs, RewardMLP, bt_loss, pair_logits
 from .base import PosteriorMethod
 from .retraining import Retraining, RetrainState, TrainingConfig, make_optimizer, make_retraining_method, make_trainer
 
@@ -127,7 +127,7 @@ def bt_curvature(logit_fn: Callable[[Array, LabelledPairs], Array], theta: Array
 
 
 def precision_cholesky(precision: Array) -> Array:
-    """Lower L with L Lᵀ = Λ (jittered by :data:`~prefekf.linalg.JITTER`)."""
+    """Lower L with L Lᵀ = Λ (jittered by :data:`~prefekf.maths.linalg.JITTER`)."""
     return jnp.linalg.cholesky(add_jitter(symmetrize(precision)))
 
 

@@ -45,9 +45,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from .._fields import setting
-from .._optional import require
-from ..models import LabelledPairs, RewardMLP, bt_log_likelihood, bt_loss
+from ..common.fields import setting
+from ..common.extras import require
+from ..maths.reward_model import LabelledPairs, RewardMLP, bt_log_likelihood, bt_loss
 from .base import PosteriorMethod
 from .retraining import Retraining, RetrainState, TrainingConfig, make_optimizer, make_retraining_method, make_trainer
 

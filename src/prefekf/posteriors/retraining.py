@@ -5,7 +5,7 @@ on them (420 steps on the warm-up pairs; ``update_steps`` more after each label,
 continuing from the current weights and optimiser state), then fits its posterior on
 top of the trained network. :func:`make_retraining_method` owns everything they share:
 
-- a fixed-capacity padded buffer of :class:`~prefekf.models.LabelledPairs` (``capacity``
+- a fixed-capacity padded buffer of :class:`~prefekf.maths.reward_model.LabelledPairs` (``capacity``
   rows, ``w = 0`` on empty rows, a row count), so ``update`` has the same shapes at every
   step and the loop compiles it once;
 - the warm-up rule (no training without warm-up data) and the key schedule;
@@ -29,8 +29,8 @@ import jax.numpy as jnp
 import optax
 from jax import Array
 
-from .._fields import check, setting
-from ..models import LabelledPairs
+from ..common.fields import check, setting
+from ..maths.reward_model import LabelledPairs
 from .base import PosteriorMethod
 
 __all__ = [

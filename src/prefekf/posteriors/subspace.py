@@ -36,8 +36,8 @@ import jax.numpy as jnp
 import optax
 from jax import Array
 
-from .._fields import ConfigError, check, setting
-from ..models import LabelledPairs, RewardMLP, bt_loss
+from ..common.fields import ConfigError, check, setting
+from ..maths.reward_model import LabelledPairs, RewardMLP, bt_loss
 
 __all__ = ["SGDConfig", "Subspace", "sgd_iterates", "energy_rank", "svd_subspace", "random_subspace", "SUBSPACES", "build_subspace"]
 

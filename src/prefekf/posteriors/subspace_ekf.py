@@ -61,9 +61,9 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from .._fields import ConfigError, check, setting
-from ..linalg import sample_mvn, symmetrize
-from ..models import LabelledPairs, RewardMLP, pair_probs
+from ..common.fields import ConfigError, check, setting
+from ..maths.linalg import sample_mvn, symmetrize
+from ..maths.reward_model import LabelledPairs, RewardMLP, pair_probs
 from .base import PosteriorMethod
 from .ekf_updates import iterated_update, moment_update, moment_variance, predict, vb_noise_update, warmup_log_evidence
 from .retraining import PairBuffer, append_pair, make_buffer

@@ -6,7 +6,7 @@ Within a group, runs are pooled across tasks × seeds (paper appendix "Statistic
 testing"): per-step mean with a 95 % percentile-bootstrap CI and the standard error; each
 run's summary statistic is the normalised AUC of its test log-likelihood curve (mean
 height over steps 0…B) or its final value. ``n`` always counts the finite values used.
-Tests are one-sided bootstrap tests (:func:`prefekf.stats.one_sided_bootstrap_test`).
+Tests are one-sided bootstrap tests (:func:`prefekf.maths.evaluation.stats.one_sided_bootstrap_test`).
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
-from ...stats import BootstrapCI, bootstrap_ci, normalized_auc, one_sided_bootstrap_test
+from ...maths.evaluation.stats import BootstrapCI, bootstrap_ci, normalized_auc, one_sided_bootstrap_test
 from .records import (METHOD_NAMES, GroupKey, RunRecord, comparable, factor_label, fmt_value, group_label, method_rank, sort_key,
                       stack_curves)
 

@@ -1,5 +1,5 @@
 """The report's offline-RL section: IQL on learned rewards against the GT and Zero
-references (issue 13), from the offline-RL run directories under RESULTS_DIR.
+references, from the offline-RL run directories under RESULTS_DIR.
 
 Per run, the score at each evaluation is the normalised score (100 = the generator's
 best controller, 0 = uniform random actions; the undiscounted return where a dataset
@@ -11,7 +11,7 @@ method / acquisition. Tables and figures:
 * return curves: per task, mean ± 95 % percentile-bootstrap CI over seeds;
 * final scores per group with CIs, the difference to GT and the fraction of the
   GT − Zero gap the learned reward recovers, ``(L − Z) / (G − Z)``;
-* one-sided bootstrap tests (:func:`prefekf.stats.one_sided_bootstrap_test`): learned >
+* one-sided bootstrap tests (:func:`prefekf.maths.evaluation.stats.one_sided_bootstrap_test`): learned >
   Zero, GT > learned;
 * rliable aggregates over tasks (Agarwal et al. 2021): IQM and mean with stratified
   bootstrap CIs (``rliable.library.get_interval_estimates``) and performance profiles
@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from ...stats import one_sided_bootstrap_test
+from ...maths.evaluation.stats import one_sided_bootstrap_test
 from ..rundir import OFFLINE_RL_KIND, RunDirError, iter_run_dirs, read_run
 from .records import METHOD_NAMES, method_rank
 
@@ -172,7 +172,7 @@ def rliable_aggregates(records: list[OfflineRecord], n_resamples: int, seed: int
     Returns ``(rows, profiles)``: rows ``{group, iqm, iqm_low, iqm_high, mean, …, runs}``;
     profiles ``{"tau": [...], group: {"fraction", "low", "high"}}``.
     """
-    from ..._optional import require
+    from ...common.extras import require
 
     rly = require("rliable.library", "offline-rl", "the offline-RL report's rliable aggregates")
     metrics = require("rliable.metrics", "offline-rl", "the offline-RL report's rliable aggregates")

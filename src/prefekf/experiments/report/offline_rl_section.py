@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from ..._optional import MissingExtraError
+from ...common.extras import MissingExtraError
 from .offline_rl import WINDOW, curves, final_scores, load_offline_rl, rliable_aggregates, tests
 
 __all__ = ["offline_rl_section", "offline_rl_header"]

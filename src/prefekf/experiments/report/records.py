@@ -18,7 +18,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from ...config import ConfigError, RunConfig, config_from_dict
+from ...learning.config import ConfigError, RunConfig, config_from_dict
 from ...posteriors import METHODS
 from ..rundir import RunDirError, iter_run_dirs, read_run
 from ..sweeps.presets import task_label

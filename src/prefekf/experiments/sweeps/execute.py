@@ -31,8 +31,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from ..._optional import require
-from ...config import ConfigError, RunConfig
+from ...common.extras import require
+from ...learning.config import ConfigError, RunConfig
 from ..runner import environment
 from ..rundir import RunDirError, is_complete, is_run_dir, read_json, write_json
 from .plan import RESULTS_SUBDIR, PlannedRun, plan
@@ -85,7 +85,7 @@ def _prepare_dataset(dataset: str, seed: int) -> str | None:
     """Generate (and cache) a built-in dataset once before its runs start, so concurrent
     runs of the same task and seed do not all generate it. Returns an error or None."""
     try:
-        from ...datasets import load_dataset
+        from ...data.datasets import load_dataset
 
         load_dataset(dataset, seed=seed)
         return None
@@ -397,6 +397,6 @@ def _wait_all(ray: Any, refs: list[Any], tr: _Tracker) -> None:
 
 
 def _generated_builtin_names() -> set[str]:
-    from ...datasets import list_builtin
+    from ...data.datasets import list_builtin
 
     return {b["name"] for b in list_builtin() if b.get("kind") == "generated"}

@@ -18,7 +18,7 @@ import json
 from dataclasses import dataclass
 from typing import Any
 
-from ...config import ConfigError, RunConfig, resolve_flat
+from ...learning.config import ConfigError, RunConfig, resolve_flat
 from ...posteriors import METHODS
 from ..rundir import json_safe
 from .presets import canonical_task, task_label
@@ -75,7 +75,7 @@ def plan(spec: SweepSpec) -> list[PlannedRun]:
     """Every run of the sweep, in execution order (seed, task, method, extra axes,
     acquisition), without duplicates. Validates every config up front (ConfigError /
     DatasetError naming the field or task)."""
-    from ...acquisition import ACQUISITIONS
+    from ...maths.scoring.acquisition import ACQUISITIONS
 
     for a in spec.all_acquisitions:
         if a not in ACQUISITIONS:

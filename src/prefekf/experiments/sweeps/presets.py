@@ -17,7 +17,7 @@ import re
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
-from ...config import ConfigError
+from ...learning.config import ConfigError
 from ...posteriors import METHODS
 from .spec import SweepSpec, load_spec_file, merge_spec
 
@@ -43,7 +43,7 @@ def canonical_task(task: str) -> str:
 
     Raises DatasetError (naming the task) if it is neither a built-in name nor a path.
     """
-    from ...datasets import DEFAULT_TASK, detect_kind
+    from ...data.datasets import DEFAULT_TASK, detect_kind
 
     kind = detect_kind(task)
     if kind == "builtin":
@@ -55,7 +55,7 @@ def canonical_task(task: str) -> str:
 def task_label(dataset: str) -> str:
     """A short, file-name-safe label for a task: the built-in name, or the file stem /
     folder name of a dataset path (for SOAR, the task folder's name)."""
-    from ...datasets import DEFAULT_TASK
+    from ...data.datasets import DEFAULT_TASK
 
     key = str(dataset).strip()
     if key.lower() == "default":
@@ -69,7 +69,7 @@ def task_label(dataset: str) -> str:
 def find_soar_tasks(root: str | os.PathLike) -> list[str]:
     """Every SOAR task folder (with ``success/`` and ``failure/``) under ``root``, up to
     three levels deep (``<scene>/<task>/``), sorted."""
-    from ...datasets import is_soar_dir
+    from ...data.datasets import is_soar_dir
 
     root = Path(root).expanduser()
     found: list[str] = []
@@ -155,7 +155,7 @@ PRESETS: dict[str, Callable[[dict], dict]] = {
 }
 
 
-#: The ``offline-rl`` preset (issue 13; the paper's downstream test): IQL on the reward of
+#: The ``offline-rl`` preset (the paper's downstream test): IQL on the reward of
 #: every complete run of a reward-learning sweep (all its methods × InfoGain and random
 #: querying), plus the ``gt`` and ``zero`` references per task and seed, each IQL run with
 #: the seed of its reward run. It refers to the reward sweep by its RESULTS_DIR

@@ -4,7 +4,7 @@ file, then flags).
 A :class:`SweepSpec` is a grid over tasks × seeds × methods × acquisition functions, plus
 optional extra axes over any run setting — flat names (``num_samples``, ``hidden``,
 ``subspace_dim``), dotted paths (``task.pool_size``) or method options
-(``method_options.update_steps``, as in :mod:`prefekf.config`) — and base settings
+(``method_options.update_steps``, as in :mod:`prefekf.learning.config`) — and base settings
 applied to every run. **Random querying is part of the grid by default**: ``methods=["ekf"]``
 with ``acquisitions=["infogain"]`` yields an InfoGain run *and* a random run per task and
 seed, unless ``include_random=False``.
@@ -20,8 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
-from ..._optional import require
-from ...config import ConfigError
+from ...common.extras import require
+from ...learning.config import ConfigError
 
 __all__ = ["SweepSpec", "load_spec_file", "parse_seeds", "merge_spec", "spec_summary", "fmt_value", "SPEC_KEYS"]
 

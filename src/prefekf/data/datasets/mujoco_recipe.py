@@ -51,7 +51,7 @@ Each step stores ``observations``, ``actions``, ``rewards`` (env reward), ``term
 ``timeouts``, ``next_observations``, and ``infos/qpos`` / ``infos/qvel`` (the simulator
 state before the step, from ``env.unwrapped.data``), plus ``infos/epsilon`` (noise
 level) and ``infos/policy`` (-1 random, k = search iterate k, ``search_iters`` = ``pi_best``), in the
-D4RL schema. :mod:`prefekf.datasets.mujoco_generated` names the tasks and caches the results.
+D4RL schema. :mod:`prefekf.data.datasets.mujoco_generated` names the tasks and caches the results.
 """
 
 from __future__ import annotations
@@ -356,7 +356,7 @@ def _metadata(name: str, seed: int, num_states: int, recipe: GenRecipe, arrays: 
         **recipe_identity(name, seed, num_states, recipe),
         "description": recipe.description,
         "recipe": ("cem-pd-sinusoid-gait + eps-mixture" if recipe.mix == "mixed" else
-                   "cem-pd-sinusoid-gait + search-replay") + " (see prefekf.datasets.mujoco_recipe)",
+                   "cem-pd-sinusoid-gait + search-replay") + " (see prefekf.data.datasets.mujoco_recipe)",
         "search_best_scores": [round(s, 3) for s in search_scores],
         "search_mean_scores": [round(s, 3) for s in mean_scores],
         "best_params": [round(float(x), 6) for x in best],

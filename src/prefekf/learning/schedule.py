@@ -1,5 +1,5 @@
 """Which scoring pass runs after each step, and what its result is for — written once for
-every driver (:func:`prefekf.loop.run_loop`, :class:`prefekf.app.engine.Engine`).
+every driver (:func:`prefekf.learning.loop.run_loop`, :class:`prefekf.app.engine.Engine`).
 
 After step t (t = 0 is the warm-up belief, t = B the last label) one pass runs:
 
@@ -75,7 +75,7 @@ def plan_pass(t: int, keys: Any, *, budget: int, amortised: bool, scores_pool: b
 
 
 def run_pass(compiled: Any, plan: PassPlan, belief: Any, asked: Any, cache: Any, num_samples: int) -> PassResult:
-    """Run ``plan`` with the compiled steps (:class:`prefekf.loop.CompiledSteps`)."""
+    """Run ``plan`` with the compiled steps (:class:`prefekf.learning.loop.CompiledSteps`)."""
     if plan.kind == "evaluate":
         return PassResult(-1, float("nan"), compiled.evaluate(*plan.keys, belief), cache, float(num_samples))
     if plan.kind == "start":

@@ -15,7 +15,7 @@ Memory stays bounded: models are processed in groups (``model_chunk``) with a
 sequential ``lax.map``, states in blocks (``state_chunk``), so the peak is
 O(model_chunk · (S + state_chunk · width) + Q · M), independent of M·S.
 
-:func:`make_pair_prob_fn` computes r with :func:`prefekf.kernels.state_rewards` (one
+:func:`make_pair_prob_fn` computes r with :func:`prefekf.maths.scoring.state_rewards.state_rewards` (one
 model at a time, 2-D products on state blocks, optional bfloat16 products); the
 :func:`state_rewards` here is the plain ``vmap`` reference it is tested against.
 """
@@ -29,9 +29,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from . import kernels
-from .models import RewardMLP
-from .queries import QuerySet, touched_states
+from ..maths.scoring import state_rewards as blocks
+from ..maths.reward_model import RewardMLP
+from .pairs import QuerySet, touched_states
 
 __all__ = ["PairIndex", "build_pair_index", "state_rewards", "segmented_cumsum", "make_pair_prob_fn"]
 
@@ -101,13 +101,13 @@ def make_pair_prob_fn(
 
     Models are processed in groups of G = the largest divisor of M that is <= ``model_chunk``
     (M = 15, chunk 10 → G = 5), so every group has the same shape. States are split into
-    the fewest blocks of about ``state_chunk`` (:func:`prefekf.kernels.plan_blocks`).
+    the fewest blocks of about ``state_chunk`` (:func:`prefekf.maths.scoring.state_rewards.plan_blocks`).
     ``precision``: ``"float32"`` | ``"bfloat16"`` | ``"auto"`` (bfloat16 products with
-    float32 accumulation where the CPU has bf16 matrix units; :mod:`prefekf.kernels`),
+    float32 accumulation where the CPU has bf16 matrix units; :mod:`prefekf.maths.scoring.state_rewards`),
     resolved once here."""
-    precision = kernels.resolve_precision(precision)
+    precision = blocks.resolve_precision(precision)
     s = index.states.shape[0]
-    state_chunk, padded = kernels.plan_blocks(max(s, 1), int(state_chunk))
+    state_chunk, padded = blocks.plan_blocks(max(s, 1), int(state_chunk))
     pad = padded - s if s else 0
     states = jnp.asarray(np.pad(index.states, ((0, pad), (0, 0)), mode="edge"))
     reset = jnp.asarray(np.pad(index.reset, (0, pad), constant_values=True))
@@ -115,7 +115,7 @@ def make_pair_prob_fn(
     b_first, b_last = jnp.asarray(index.b_first), jnp.asarray(index.b_last)
 
     def group_probs(thetas):  # [G, P] -> [G, Q]
-        r = kernels.state_rewards(model, thetas, states, state_chunk, precision=precision)
+        r = blocks.state_rewards(model, thetas, states, state_chunk, precision=precision)
         c = segmented_cumsum(r, reset)
         excl = c - r
         ra = c[:, a_last] - excl[:, a_first]

@@ -1,6 +1,6 @@
 """Per-state rewards of M reward networks on CPU, laid out for the matrix units.
 
-The pool scorer (:mod:`prefekf.predictive`) needs r[m, s] = r_{θ_m}(x_s) for M ≈ 100
+The pool scorer (:mod:`prefekf.data.pair_scoring`) needs r[m, s] = r_{θ_m}(x_s) for M ≈ 100
 sampled networks on S ≈ 50,000 touched states: 2·(17·64 + 64·64 + 64)·S·M ≈ 52 GFLOP of
 small products (17→64→64→1), 78 % of them in the 64×64 hidden layer. XLA's CPU backend
 (YNNPACK fusions in jax 0.10) runs 2-D dots well and batched dots over a model axis
@@ -16,11 +16,11 @@ of C states, with 2-D products inside:
 
 The first layer's bias rides in its product ([x, 1] [W₁; b₁], the ones column is added
 once per call) and the 1-wide output layer is a float32 multiply-reduce, so per block the
-only separate elementwise passes are the hidden biases and ReLUs. Measured on this
-project's 2-core Sapphire-Rapids VM (``benchmarks/bench_scoring.py``, BENCHMARKS.md):
-blocks of ≈ 3,000 states beat whole-S products (cache) and smaller blocks (per-call
-overhead); stacking several models' first layers into one wider product, block-diagonal
-products over 2–4 models, and several models per map step were all slower.
+only separate elementwise passes are the hidden biases and ReLUs. Blocks of a few thousand
+states beat whole-S products (cache) and smaller blocks (per-call overhead); stacking
+several models' first layers into one wider product, block-diagonal products over a few
+models, and several models per map step were all slower (``benchmarks/bench_scoring.py``;
+BENCHMARKS.md, "Amortised scoring and bfloat16").
 
 Precision (``precision=``): ``"float32"`` everywhere, or ``"bfloat16"``: the inputs of
 the hidden-to-hidden products (weights and activations) are rounded to bfloat16 and
@@ -30,7 +30,7 @@ stay float32. ``"auto"`` picks bfloat16 only where the CPU has bf16 matrix instr
 (``amx_bf16`` or ``avx512_bf16`` in ``/proc/cpuinfo``, :func:`cpu_has_bf16_matmul`);
 the environment variable ``PREFEKF_SCORING_PRECISION`` (``float32`` | ``bfloat16``)
 overrides ``"auto"``. bfloat16 keeps 8 significand bits (relative rounding 2⁻⁹ per
-input); the resulting reward error is bounded in ``tests/test_kernels.py`` and its effect
+input); the resulting reward error is bounded in ``tests/test_state_rewards.py`` and its effect
 on the chosen query measured in the benchmark.
 
 Nothing is jitted here; the caller jits.
@@ -45,7 +45,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from .models import ACTIVATIONS, RewardMLP
+from ..reward_model import ACTIVATIONS, RewardMLP
 
 __all__ = [
     "PRECISIONS",
@@ -169,7 +169,7 @@ def state_rewards(
 ) -> Array:
     """r_{θ_g}(x_s) for a group of models: ``thetas [G, P], states [S, D] → [G, S]`` float32.
 
-    Same contract as :func:`prefekf.predictive.state_rewards` (S divisible by
+    Same contract as :func:`prefekf.data.pair_scoring.state_rewards` (S divisible by
     ``state_chunk``; pad before calling): a sequential ``lax.map`` over the G models, and
     inside it over blocks of ``state_chunk`` states (one block when ``state_chunk >= S``).
     ``group`` models share one map step as independent chains (G divisible by it; XLA

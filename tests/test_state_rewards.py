@@ -7,17 +7,17 @@ import ml_dtypes
 import numpy as np
 import pytest
 
-from prefekf import kernels
-from prefekf.kernels import (
+from prefekf.maths.scoring import state_rewards as kernels
+from prefekf.maths.scoring.state_rewards import (
     KernelError,
     cpu_has_bf16_matmul,
     plan_blocks,
     resolve_precision,
     state_rewards,
 )
-from prefekf.models import RewardMLP, segment_returns
-from prefekf.predictive import PairIndex, make_pair_prob_fn
-from prefekf.predictive import state_rewards as reference_rewards
+from prefekf.maths.reward_model import RewardMLP, segment_returns
+from prefekf.data.pair_scoring import PairIndex, make_pair_prob_fn
+from prefekf.data.pair_scoring import state_rewards as reference_rewards
 
 MODEL = RewardMLP(obs_dim=17)
 G, S = 6, 768

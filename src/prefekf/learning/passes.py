@@ -2,7 +2,7 @@
 the next query from them — exact (fresh draws every label) or amortised.
 
 One pass evaluates M sampled reward networks on every state the pool and test pairs
-touch (:mod:`prefekf.predictive`). With held-out test pairs the pool and test share one
+touch (:mod:`prefekf.data.pair_scoring`). With held-out test pairs the pool and test share one
 state index, so one pass scores the pool for the next query *and* gives the current
 belief's test predictive. Random querying needs no pool probabilities: its pass covers
 the test pairs only.
@@ -15,7 +15,7 @@ PreferenceEKF): the M draws z_m and their per-model probabilities are kept betwe
 Each label redraws one group of M/R draws from the current belief N(μ_t, Σ_t) (rolling
 refresh, ``refresh_groups`` = R) and rescoring costs 1/R of a pass; all M draws are then
 weighted to the current belief by self-normalised importance sampling with the
-balance-heuristic proposal of the groups' beliefs (:func:`prefekf.amortised.rolling_step`),
+balance-heuristic proposal of the groups' beliefs (:func:`prefekf.maths.scoring.amortised.rolling_step`),
 and the scores and the test predictive are the weighted estimators (weighted InfoGain,
 disagreement, entropy; weighted predictive mean). The first pass draws all M (uniform
 weights), so step 0 equals exact scoring. Draws never lag more than R − 1 labels; the
@@ -30,13 +30,13 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import amortised
-from .acquisition import ACQUISITIONS, binary_entropy, epig, epig_quadratic, make_selector, select
+from ..maths.scoring import amortised
+from ..maths.scoring.acquisition import ACQUISITIONS, binary_entropy, epig, epig_quadratic, make_selector, select
 from .config import RunConfig
-from .models import RewardMLP
-from .posteriors import PosteriorMethod
-from .predictive import build_pair_index, make_pair_prob_fn
-from .queries import QuerySet
+from ..maths.reward_model import RewardMLP
+from ..posteriors import PosteriorMethod
+from ..data.pair_scoring import build_pair_index, make_pair_prob_fn
+from ..data.pairs import QuerySet
 from .task import Task
 
 __all__ = ["Passes", "make_passes", "refresh_group_count", "resolved_scoring"]

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 import prefekf
-from prefekf.config import RunConfig
+from prefekf.learning.config import RunConfig
 
 # float32 scoring: these tests compare two ways of drawing the same models; bfloat16 rounding
 # of parameters computed in a different order would hide that under 1e-5 noise (the bf16
-# kernel has its own tests, tests/test_kernels.py)
+# kernel has its own tests, tests/test_state_rewards.py)
 BASE = dict(dataset="synthetic", segment_length=10, pool_size=600, test_size=200, num_samples=8, subspace_dim=20, budget=6,
             precision="float32")
 
@@ -48,7 +48,7 @@ def test_rolling_refresh_starts_exact_then_costs_a_fraction_of_a_pass():
 
 @pytest.mark.parametrize(("m", "wanted", "groups"), [(100, 4, 4), (8, 3, 2), (6, 4, 3), (7, 4, 1), (5, 4, 1), (8, 16, 8)])
 def test_refresh_groups_are_the_largest_divisor_of_m_not_above_the_setting(m, wanted, groups):
-    from prefekf.scoring import refresh_group_count
+    from prefekf.learning.passes import refresh_group_count
 
     assert refresh_group_count(RunConfig(**{**BASE, "refresh_groups": wanted}), m) == groups
 

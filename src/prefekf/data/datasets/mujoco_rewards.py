@@ -28,7 +28,7 @@ from typing import Callable, NamedTuple
 import numpy as np
 from jax import Array
 
-from ..reward_metrics import RewardFn, epic_distance, host_rng, sample_from_marginals, separable_reward, state_reward
+from ...maths.evaluation.reward_metrics import RewardFn, epic_distance, host_rng, sample_from_marginals, separable_reward, state_reward
 from .base import DatasetError
 from .d4rl_hdf5 import METADATA_ATTR
 
@@ -87,7 +87,7 @@ def true_reward_fn(env_id: str) -> RewardFn:
 
     The reward is a sum of a term of ``s``, one of ``a`` and one of ``s'``
     (``−x/dt``, ``−w_c‖a‖²``, ``x'/dt + h·healthy(s')``), marked as such
-    (:func:`prefekf.reward_metrics.separable_reward`) so that EPIC's canonicalisation
+    (:func:`prefekf.maths.evaluation.reward_metrics.separable_reward`) so that EPIC's canonicalisation
     takes ``O(N + M)`` evaluations instead of ``O(N M)``.
     """
     spec = _spec(env_id)

@@ -1,14 +1,14 @@
 """Whether a locally generated built-in task is the *reference build*: the arrays the
 results in BENCHMARKS.md and docs/results were computed on.
 
-The generator's own arithmetic is independent of the CPU (:class:`~prefekf.datasets.
+The generator's own arithmetic is independent of the CPU (:class:`~prefekf.data.datasets.
 mujoco_recipe.GaitController`), but the simulator is compiled code: another MuJoCo
 build, C library or CPU family may round differently, and a simulation amplifies one
 differing bit into other trajectories. So the package records the SHA-256 of every array
 of the reference build (``reference_builds.json``: task → dataset seed → field → hash, the
 same hashes a generated file carries in its ``prefekf_checksums`` attribute), and
 ``prefekf datasets`` says whether the cached file is that build or names the fields that
-differ. Only the default size (:data:`~prefekf.datasets.mujoco_generated.DEFAULT_NUM_STATES`
+differ. Only the default size (:data:`~prefekf.data.datasets.mujoco_generated.DEFAULT_NUM_STATES`
 states) and default options have a reference.
 """
 
@@ -29,7 +29,7 @@ _FILE = "reference_builds.json"
 
 @lru_cache(maxsize=1)
 def _recorded() -> dict[str, Any]:
-    text = (resources.files("prefekf.datasets") / _FILE).read_text()
+    text = (resources.files("prefekf.data.datasets") / _FILE).read_text()
     return json.loads(text)
 
 

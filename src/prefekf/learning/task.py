@@ -3,14 +3,14 @@ their labels and the normalised features — built by :func:`prepare_task`.
 
 Query modes are strategies (:class:`SegmentQueries`, :class:`TrajectoryQueries`): how
 many distinct pairs a set of trajectories supplies and how to draw them; the labels come
-from the dataset's annotator (:func:`prefekf.oracles.make_annotator`), the only place
+from the dataset's annotator (:func:`prefekf.data.oracles.make_annotator`), the only place
 labels are made. Everything is deterministic in the run seed.
 
 The test split (``task.test_split``): held-out *pairs* (the paper's "held-out set of test
 queries": distinct from the pool and warm-up pairs, from the same trajectories; the
 normalisation statistics come only from states a pool or warm-up segment covers) or
 held-out *trajectories* (stricter; statistics from the training trajectories). See
-:mod:`prefekf.queries`.
+:mod:`prefekf.data.pairs`.
 """
 
 from __future__ import annotations
@@ -24,10 +24,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from .config import RunConfig
-from .datasets import TrajectoryDataset, load_dataset
-from .models import LabelledPairs
-from .oracles import make_annotator
-from .queries import (
+from ..data.datasets import TrajectoryDataset, load_dataset
+from ..maths.reward_model import LabelledPairs
+from ..data.oracles import make_annotator
+from ..data.pairs import (
     DEFAULT_POOL_SIZE,
     DEFAULT_TEST_SIZE,
     Normalizer,

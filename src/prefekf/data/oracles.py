@@ -10,7 +10,7 @@
   label is drawn once, up front, so it does not depend on which queries get asked.
 - Success-vs-failure oracle (SOAR, paper §5.6): the successful trajectory is preferred,
   no noise (the pairs' slots are randomised by
-  :func:`prefekf.queries.sample_success_failure_pairs`).
+  :func:`prefekf.data.pairs.sample_success_failure_pairs`).
 
 :func:`make_annotator` picks one for a dataset; both have ``labels(queries, stream)`` and
 ``flip_rate(queries, labels)``. ``stream`` numbers independent label streams (1: pool and
@@ -25,7 +25,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .datasets.base import TrajectoryDataset
-from .queries import QuerySet
+from .pairs import QuerySet
 
 __all__ = ["ORACLE_NORMS", "BTOracle", "segment_true_returns", "fit_bt_oracle", "bt_labels", "flip_rate", "BTAnnotator",
            "SuccessAnnotator", "make_annotator"]

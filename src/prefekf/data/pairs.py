@@ -21,7 +21,7 @@ Two query modes:
   random valid start positions; pairs are distinct (unordered) within a set.
 - ``"success_failure"`` (SOAR): whole trajectories, one success and one failure per pair;
   which slot holds the success is randomised per pair, so no model or metric can read the
-  label from the slot; the oracle (:mod:`prefekf.oracles`) labels the pairs.
+  label from the slot; the oracle (:mod:`prefekf.data.oracles`) labels the pairs.
 """
 
 from __future__ import annotations

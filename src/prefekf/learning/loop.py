@@ -34,12 +34,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from .config import ConfigError, RunConfig
-from .metrics import evaluate, reliability
-from .models import RewardMLP
-from .posteriors import METHODS, PosteriorMethod
-from .queries import QueryError
+from ..maths.evaluation.metrics import evaluate, reliability
+from ..maths.reward_model import RewardMLP
+from ..posteriors import METHODS, PosteriorMethod
+from ..data.pairs import QueryError
 from .schedule import pass_cost, pass_keys, plan_pass, run_pass, step_keys
-from .scoring import make_passes, refresh_group_count, resolved_scoring
+from .passes import make_passes, refresh_group_count, resolved_scoring
 from .task import Task
 
 __all__ = [
@@ -71,7 +71,7 @@ def build_method(config: RunConfig, obs_dim: int, max_len: int) -> tuple[RewardM
 
 
 class Steps(NamedTuple):
-    """The loop's pure step functions (see the module docstring and :mod:`prefekf.scoring`).
+    """The loop's pure step functions (see the module docstring and :mod:`prefekf.learning.passes`).
 
     init(key, warmup_pairs) -> belief
     update(key, belief, pair) -> (belief, info)
@@ -206,7 +206,7 @@ class _Scorer:
         self.cache, self.saved, self.passes = cache, None, 0.0
 
     def after_step(self, t: int, belief: Any, asked: Any) -> _Scored:
-        """The pass after step t (:func:`prefekf.schedule.plan_pass`), timed."""
+        """The pass after step t (:func:`prefekf.learning.schedule.plan_pass`), timed."""
         plan = plan_pass(t, self.keys, budget=self.budget, amortised=self.amortised, scores_pool=self.scores_pool,
                          has_cache=self.cache is not None)
         if plan.kind != "evaluate":

@@ -63,7 +63,7 @@ def list_builtin(*, seed: int = 0, cache_dir: str | os.PathLike[str] | None = No
     """One dict per built-in task: ``name``, ``description``, ``kind``, ``default``,
     ``cached`` (:func:`builtin_cached`: None for the synthetic task, made in memory), and
     for generated tasks ``env_id``, ``num_states`` and, once cached, ``reference``
-    (:func:`~prefekf.datasets.reference_builds.compare_with_reference`: whether the local
+    (:func:`~prefekf.data.datasets.reference_builds.compare_with_reference`: whether the local
     file is the build the published results used)."""
     out = []
     for name, desc in BUILTIN_TASKS.items():

@@ -11,7 +11,7 @@ kept and reweighted to the current belief (self-normalised importance sampling):
 
 with q the density the draws came from (:func:`draw` stores it). Redraw and rescore
 only when ESS < threshold · M (:func:`needs_redraw`). The weighted estimators replace
-the 1/M averages of :mod:`prefekf.acquisition`:
+the 1/M averages of :mod:`prefekf.maths.scoring.acquisition`:
 
     P̄      = Σ_m w̃_m P_m                              predictive mean  [Q]
     I       = H(P̄) − Σ_m w̃_m H(P_m)                  InfoGain (bits)   [Q]
@@ -27,7 +27,7 @@ reweighting needs and what ESS the rolling refresh keeps: BENCHMARKS.md, "Amorti
 scoring and bfloat16").
 
 Everything here is a pure function (no jit); the loop jits. Densities use the same
-jittered covariance Σ + JITTER·I that :func:`prefekf.linalg.sample_mvn` samples from, so
+jittered covariance Σ + JITTER·I that :func:`prefekf.maths.linalg.sample_mvn` samples from, so
 the proposal density is that of the draws actually made.
 """
 
@@ -42,7 +42,7 @@ import jax.scipy.linalg as jsl
 from jax import Array
 
 from .acquisition import binary_entropy, epig
-from .linalg import JITTER, add_jitter, symmetrize
+from ..linalg import JITTER, add_jitter, symmetrize
 
 __all__ = [
     "Draws",
@@ -116,7 +116,7 @@ def mixture_log_density(z: Array, means: Array, covs: Array, counts: Array, jitt
 def draw(key: Array, mean: Array, cov: Array, m: int, jitter: float = JITTER) -> Draws:
     """``m`` draws z ~ N(μ, Σ + jitter·I) with their log densities.
 
-    Same draws as :func:`prefekf.linalg.sample_mvn` for the same key (shared Cholesky and
+    Same draws as :func:`prefekf.maths.linalg.sample_mvn` for the same key (shared Cholesky and
     noise), so swapping it in leaves exact scoring unchanged."""
     chol = _cholesky(cov, jitter)
     eps = jax.random.normal(key, (m, mean.shape[-1]), dtype=mean.dtype)
@@ -157,7 +157,7 @@ def weighted_mean(probs: Array, weights: Array) -> Array:
 
 def weighted_infogain(probs: Array, weights: Array) -> Array:
     """I = H(P̄) − Σ_m w̃_m H(P_m) in bits (``[Q, M], [M] → [Q]``); equals
-    :func:`prefekf.acquisition.infogain` for w̃ = 1/M. Non-negative up to rounding
+    :func:`prefekf.maths.scoring.acquisition.infogain` for w̃ = 1/M. Non-negative up to rounding
     (binary entropy is concave)."""
     return binary_entropy(weighted_mean(probs, weights)) - binary_entropy(probs) @ weights
 
@@ -171,7 +171,7 @@ def weighted_infogain_from_entropies(probs: Array, entropies: Array, weights: Ar
 
 def weighted_disagreement(probs: Array, weights: Array) -> Array:
     """Weighted variance Σ_m w̃_m (P_m − P̄)² (``[Q, M], [M] → [Q]``); for w̃ = 1/M the
-    population variance :func:`prefekf.acquisition.disagreement`."""
+    population variance :func:`prefekf.maths.scoring.acquisition.disagreement`."""
     dev = probs - weighted_mean(probs, weights)[:, None]
     return (dev * dev) @ weights
 
@@ -187,7 +187,7 @@ def _weighted_random(key: Array, probs: Array, weights: Array) -> Array:
 
 
 #: Weighted scores by acquisition name: ``score(key, probs [Q, M], w̃ [M]) -> [Q]``
-#: (names as in :data:`prefekf.acquisition.ACQUISITIONS`).
+#: (names as in :data:`prefekf.maths.scoring.acquisition.ACQUISITIONS`).
 WEIGHTED_ACQUISITIONS: dict[str, Callable[[Array, Array, Array], Array]] = {
     "infogain": lambda key, p, w: weighted_infogain(p, w),
     "disagreement": lambda key, p, w: weighted_disagreement(p, w),

@@ -11,7 +11,7 @@ A :class:`RunConfig` has five sections and two top-level settings::
 
 Every value is checked where it enters, against the registry that defines it (methods,
 acquisitions, selection rules, activations, splits, oracle normalisations): see
-:mod:`prefekf._fields`. Method options are validated by building the method's own config
+:mod:`prefekf.common.fields`. Method options are validated by building the method's own config
 (:data:`prefekf.posteriors.METHODS`).
 
 **Flat names.** Every leaf setting also has a unique flat name (``dataset``, ``budget``,
@@ -29,7 +29,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Mapping
 
-from ._fields import ConfigError, build, check, setting, to_dict
+from ..common.fields import ConfigError, build, check, setting, to_dict
 
 __all__ = [
     "ConfigError", "RunConfig", "TaskConfig", "ModelConfig", "MethodConfig", "AcquisitionConfig", "RuntimeConfig",
@@ -38,49 +38,49 @@ __all__ = [
 
 
 def _methods():
-    from .posteriors import METHODS
+    from ..posteriors import METHODS
 
     return sorted(METHODS)
 
 
 def _epig_estimators():
-    from .acquisition import EPIG_ESTIMATORS
+    from ..maths.scoring.acquisition import EPIG_ESTIMATORS
 
     return EPIG_ESTIMATORS
 
 
 def _acquisitions():
-    from .acquisition import ACQUISITIONS
+    from ..maths.scoring.acquisition import ACQUISITIONS
 
     return sorted(ACQUISITIONS)
 
 
 def _selections():
-    from .acquisition import SELECTIONS
+    from ..maths.scoring.acquisition import SELECTIONS
 
     return SELECTIONS
 
 
 def _activations():
-    from .models import ACTIVATIONS
+    from ..maths.reward_model import ACTIVATIONS
 
     return sorted(ACTIVATIONS)
 
 
 def _splits():
-    from .queries import TEST_SPLITS
+    from ..data.pairs import TEST_SPLITS
 
     return TEST_SPLITS
 
 
 def _normalizations():
-    from .queries import NORMALIZATIONS
+    from ..data.pairs import NORMALIZATIONS
 
     return NORMALIZATIONS
 
 
 def _oracle_norms():
-    from .oracles import ORACLE_NORMS
+    from ..data.oracles import ORACLE_NORMS
 
     return ORACLE_NORMS
 
@@ -140,7 +140,7 @@ class MethodConfig:
 
     def method_config(self) -> Any:
         """The method's frozen config with these options (and ``num_samples``) applied."""
-        from .posteriors import method_config
+        from ..posteriors import method_config
 
         try:
             return method_config(self.name, self.options, num_samples=self.num_samples)

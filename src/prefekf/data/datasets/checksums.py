@@ -1,5 +1,5 @@
 """SHA-256 checksums of a file's arrays and metadata (the ``prefekf_checksums`` record of
-:mod:`prefekf.datasets.d4rl_hdf5`): computed when a file is written, checked when it is
+:mod:`prefekf.data.datasets.d4rl_hdf5`): computed when a file is written, checked when it is
 read back, so content changed after writing is refused with the field named."""
 
 from __future__ import annotations

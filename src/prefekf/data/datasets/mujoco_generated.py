@@ -6,13 +6,13 @@ Tasks (see :data:`GENERATED_TASKS`): ``halfcheetah-mixed`` (HalfCheetah-v5),
 (HalfCheetah-v5) is a "medium-replay"-style mix — the CEM search's candidates with small
 noise and only 10 % of the best controller — on which behaviour cloning is poor, so
 offline RL with the true reward separates clearly from zero-reward IQL; the recipe (version
-:data:`RECIPE_VERSION`) is documented in :mod:`prefekf.datasets.mujoco_recipe`. Files are
+:data:`RECIPE_VERSION`) is documented in :mod:`prefekf.data.datasets.mujoco_recipe`. Files are
 cached under :func:`cache_root` ``/ "datasets"`` in the D4RL schema, with names like
 ``hopper-mixed-seed0-n50000-r2.hdf5`` (plus a hash of non-default options) and reused.
 
 **Cache integrity.** Every file carries a SHA-256 checksum of each of its datasets and
 of its metadata, written with it (attribute ``prefekf_checksums``, see
-:mod:`prefekf.datasets.d4rl_hdf5`). A cached file is reused only when it reads, every
+:mod:`prefekf.data.datasets.d4rl_hdf5`). A cached file is reused only when it reads, every
 checksum matches and its metadata names this recipe, seed and size; otherwise it is
 regenerated with a logged warning naming the cause (e.g. a flipped byte in the
 uncompressed ``terminals``). A cached file without checksums (written before they were
@@ -104,7 +104,7 @@ def cached_path(
 
 
 def _generate_arrays(name: str, seed: int, num_states: int, recipe: GenRecipe) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """Run the recipe (:func:`prefekf.datasets.mujoco_recipe.generate_arrays`)."""
+    """Run the recipe (:func:`prefekf.data.datasets.mujoco_recipe.generate_arrays`)."""
     return generate_arrays(name, seed, num_states, recipe)
 
 

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from .._optional import require
+from ...common.extras import require
 from .base import DatasetError, TrajectoryDataset, read_json_object
 
 __all__ = ["load_minari", "is_minari_dir"]
