@@ -229,3 +229,16 @@ def test_epig_quadratic_matches_its_double_sum_and_the_exact_information(weighte
         if tol is not None:  # weak dependence: the expansion is the exact information to second order
             exact = _epig_double_sum(probs, probs[:k], w)
             np.testing.assert_allclose(got, exact, rtol=tol)
+
+
+def test_epig_stays_finite_when_rounding_pushes_the_mean_past_one():
+    """Saturated models with weights summing to 1 + ε give p̄ = 1 + ε; an unclipped target
+    entropy would be NaN and make every row's EPIG NaN (nothing could be chosen)."""
+    from prefekf.acquisition import epig, epig_quadratic
+
+    probs = jnp.concatenate([jnp.ones((5, 4), jnp.float32), jax.random.uniform(jax.random.key(0), (20, 4))], axis=0)
+    w = jnp.asarray([0.25, 0.25, 0.25, 0.25 + 3e-7], jnp.float32)
+    assert float((probs @ w)[0]) > 1.0  # the rounding this guards against
+    for fn in (lambda: epig(jax.random.key(1), probs, w, num_targets=25), lambda: epig_quadratic(None, probs, w)):
+        s = np.asarray(fn())
+        assert np.all(np.isfinite(s)) and np.all(s >= 0)

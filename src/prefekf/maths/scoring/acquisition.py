@@ -91,7 +91,9 @@ def _epig_rows(probs: Array, target_probs: Array, weights: Array) -> Array:
         I(y; y* | x, x*) = Σ_ab p_ab log p_ab − Σ_a p_a log p_a − Σ_b q_b log q_b
     and EPIG(x) = (1/K) Σ_k I(y; y*_k). Shapes: probs ``[N, M]``, target_probs ``[K, M]`` → ``[N]``.
     """
-    p1, q1 = probs @ weights, target_probs @ weights
+    # marginals clipped to [0, 1]: with saturated models Σ w̃ = 1 + ε rounds p̄ just past 1, and one
+    # NaN entropy of a target would make every row's score NaN
+    p1, q1 = jnp.clip(probs @ weights, 0.0, 1.0), jnp.clip(target_probs @ weights, 0.0, 1.0)
     p11 = (probs * weights) @ target_probs.T
     p10, p01 = p1[:, None] - p11, q1[None, :] - p11
     p00 = 1.0 - p1[:, None] - q1[None, :] + p11
@@ -144,9 +146,9 @@ def epig_quadratic(key: Array, probs: Array, weights: Array | None = None, *, ta
     n, m = probs.shape
     w = jnp.full((m,), 1.0 / m, probs.dtype) if weights is None else weights.astype(probs.dtype)
     k = n if target_rows is None else target_rows
-    centred = probs - (probs @ w)[:, None]
     pbar = probs @ w
-    var = jnp.maximum(pbar * (1.0 - pbar), 1e-6)
+    centred = probs - pbar[:, None]
+    var = jnp.maximum(pbar * (1.0 - pbar), 1e-6)  # also where rounding puts p̄ outside [0, 1]
     targets = centred[:k] * w
     gram = targets.T @ (targets / var[:k, None])                   # [M, M]
     quad = jnp.sum((centred @ gram) * centred, axis=-1)            # [N]
