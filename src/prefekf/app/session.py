@@ -26,6 +26,7 @@ posterior bit for bit.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -45,7 +46,7 @@ from .engine import Engine, Position
 from .records import (Conflict, InvalidRequest, Query, QueryTimeout, annotation_task, canonical_answer, check_annotator,
                       dataset_fingerprint, label_of, request_sha, segments_of)
 from .store import StoreClaim, now_iso
-from .tracked import TrackedPosterior as _Posterior
+from .tracked import Durations, TrackedPosterior as _Posterior
 from .worker import SPECULATIVE, URGENT, Worker
 
 __all__ = ["AnnotationSession", "AnswerUndone"]
@@ -91,10 +92,9 @@ class AnnotationSession:
         try:
             self._cv = threading.Condition(threading.RLock())
             self._posteriors: dict[str, _Posterior] = {}
-            #: transitions served by a finished speculation (hit), one still running when the
-            #: answer came (late), or computed after the answer (miss)
-            self.speculation = {"hit": 0, "late": 0, "miss": 0}
-            self._timing = {"transition_s": 0.0, "think_s": 3.0}  # running means (see _speculate)
+            #: transitions served by a finished speculation (hit), one still running at the answer (late), or computed after it
+            self.speculation = {"hit": 0, "late": 0, "miss": 0}  # (miss); changed under the lock only
+            self._timing = Durations()
             self.worker = Worker()
             for key in self.store.posteriors():
                 self._posteriors[key] = self._rebuild(key)
@@ -138,7 +138,6 @@ class AnnotationSession:
     def __exit__(self, *exc: Any) -> None:
         self.close()
 
-    # -- helpers
     @property
     def total(self) -> int:
         """T = warm-up + budget: answers per posterior."""
@@ -207,7 +206,7 @@ class AnnotationSession:
                 q = post.pending.get(annotator)
                 if q is not None:
                     if q.shown_at is None:
-                        q = post.pending[annotator] = _replace(q, shown_at=now_iso(), shown=time.monotonic())
+                        q = post.pending[annotator] = dataclasses.replace(q, shown_at=now_iso(), shown=time.monotonic())
                     return q
                 c = self._candidate(post, annotator)
                 if c[0] == "done":
@@ -253,7 +252,7 @@ class AnnotationSession:
             canonical = canonical_answer(q, answer)
             label = label_of(canonical)
             if q.shown is not None:
-                self._observe("think_s", time.monotonic() - q.shown)
+                self._timing.observe("think_s", time.monotonic() - q.shown)
             n_after = post.committed + 1
             response = {"step": n_after, "done": n_after >= self.total, "predicted_left": q.predicted_left()}
             row = self._row(post, q, answer, canonical, label, n_after, answer_id, sha, response)
@@ -349,34 +348,50 @@ class AnnotationSession:
                 "config": self.store.meta["config"]}
 
     def _apply(self, post: _Posterior, q: Query, label, seq: int, chosen) -> None:
+        """Worker thread: the transition a committed answer needs, its test log-likelihood
+        into the store, then the result published. Only :meth:`_publish` changes the
+        posterior's bookkeeping, and it holds the lock; the transition reads the position
+        under the lock and computes outside it."""
         try:
-            with self._cv:
-                base = post.pos
-            fut = chosen[1] if chosen is not None and chosen[0] is base else None
-            if fut is not None and fut.done() and not fut.cancelled() and fut.exception() is None and fut.result() is not None:
-                new = fut.result()
-                self.speculation["late" if getattr(fut, "finished_after_answer", False) else "hit"] += 1
-            else:
-                self.speculation["miss"] += int(chosen is not None)
-                if fut is not None:
-                    fut.cancel()
-                t0 = time.monotonic()
-                new, _ = self.engine.advance(base, q.phase, q.index, label)
-                if q.phase == "pool":
-                    self._observe("transition_s", time.monotonic() - t0)
-            self.store.set_test_loglik(seq, new.test_loglik)
-            with self._cv:
-                post.pos = new
-                if new.test_loglik is not None:
-                    post.curve.append((new.n, new.test_loglik))
-                post.busy -= 1
-                if not post.busy and q.annotator not in post.pending and self._candidate(post, q.annotator)[0] == "ask":
-                    c = self._candidate(post, q.annotator)
-                    nq = post.pending[q.annotator] = self._new_query(post, q.annotator, *c[1:])
-                    self._speculate(post, nq)
-                self._cv.notify_all()
+            new, outcome = self._transition(post, q, label, chosen)
+            self.store.set_test_loglik(seq, new.test_loglik)  # the store serialises its own writes
+            self._publish(post, q, new, outcome)
         except BaseException as e:
             self._failed(post, e)
+
+    def _transition(self, post: _Posterior, q: Query, label, chosen) -> tuple[Position, str | None]:
+        """The position after the answer: the finished speculation for this answer if there
+        is one (``"hit"``, or ``"late"`` when it was still running as the answer came), else
+        computed now (``"miss"``; None when no speculation was made)."""
+        with self._cv:
+            base = post.pos
+        fut = chosen[1] if chosen is not None and chosen[0] is base else None
+        if fut is not None and fut.done() and not fut.cancelled() and fut.exception() is None and fut.result() is not None:
+            return fut.result(), "late" if getattr(fut, "finished_after_answer", False) else "hit"
+        if fut is not None:
+            fut.cancel()
+        t0 = time.monotonic()
+        new, _ = self.engine.advance(base, q.phase, q.index, label)
+        if q.phase == "pool":
+            self._timing.observe("transition_s", time.monotonic() - t0)
+        return new, "miss" if chosen is not None else None
+
+    def _publish(self, post: _Posterior, q: Query, new: Position, outcome: str | None) -> None:
+        """Under the lock: the new position and curve point, the speculation count, and the
+        annotator's next query once no transition is pending."""
+        with self._cv:
+            if outcome is not None:
+                self.speculation[outcome] += 1
+            post.pos = new
+            if new.test_loglik is not None:
+                post.curve.append((new.n, new.test_loglik))
+            post.busy -= 1
+            if not post.busy and q.annotator not in post.pending:
+                c = self._candidate(post, q.annotator)
+                if c[0] == "ask":
+                    nq = post.pending[q.annotator] = self._new_query(post, q.annotator, *c[1:])
+                    self._speculate(post, nq)
+            self._cv.notify_all()
 
     def _requery(self, post: _Posterior, annotator: str, base: Position, mask: np.ndarray) -> None:
         try:
@@ -428,18 +443,8 @@ class AnnotationSession:
                 if rank and t0 - created + self._timing["transition_s"] > self._timing["think_s"]:
                     return None  # it would most likely still run when the answer comes
                 new, _ = self.engine.advance(base, q.phase, q.index, y)
-                self._observe("transition_s", time.monotonic() - t0)
+                self._timing.observe("transition_s", time.monotonic() - t0)
                 if self._on_media is not None and new.nxt is not None:
                     self._on_media(list(segments_of(self.task.pool, new.nxt.index)), 1 + rank)
                 return new
             post.spec[(q.query_id, y)] = (base, self.worker.submit(SPECULATIVE + rank, job))
-
-    def _observe(self, name: str, value: float, weight: float = 0.3) -> None:
-        """Exponential running mean of a duration (seconds)."""
-        self._timing[name] = (1.0 - weight) * self._timing[name] + weight * value
-
-
-def _replace(q: Query, **changes: Any) -> Query:
-    import dataclasses
-
-    return dataclasses.replace(q, **changes)

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import threading
 from typing import Any
 
 from .engine import Position, posterior_digest
 from .records import Query
 
-__all__ = ["TrackedPosterior"]
+__all__ = ["TrackedPosterior", "Durations"]
 
 
 class TrackedPosterior:
@@ -28,3 +29,21 @@ class TrackedPosterior:
         if self._digest[0] is not self.pos:
             self._digest = (self.pos, posterior_digest(self.pos.belief))
         return self._digest[1]
+
+
+class Durations:
+    """Running means of how long a transition takes and how long people take to answer
+    (seconds, exponential with weight 0.3): what decides whether a speculation can finish
+    before the answer comes. Request threads and the worker both record: one lock."""
+
+    def __init__(self, transition_s: float = 0.0, think_s: float = 3.0, weight: float = 0.3):
+        self._means = {"transition_s": transition_s, "think_s": think_s}
+        self._weight, self._lock = weight, threading.Lock()
+
+    def observe(self, name: str, value: float) -> None:
+        with self._lock:
+            self._means[name] = (1.0 - self._weight) * self._means[name] + self._weight * value
+
+    def __getitem__(self, name: str) -> float:
+        with self._lock:
+            return self._means[name]
