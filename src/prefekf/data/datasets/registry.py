@@ -17,7 +17,7 @@ from __future__ import annotations
 import logging
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
@@ -26,6 +26,8 @@ from .cache import cache_root, check_cache_file
 from .d4rl_hdf5 import load_d4rl_hdf5, write_d4rl_hdf5
 from .minari_dataset import is_minari_dir, load_minari
 from .reference_builds import compare_with_reference
+from .maze_generated import MAZE_TASKS, generate_maze, load_maze
+from .maze_generated import cached_path as maze_cached_path
 from .mujoco_generated import DEFAULT_NUM_STATES, GENERATED_TASKS, cached_path, generate_mujoco, load_generated
 from .soar import is_soar_dir, load_soar
 from .synthetic import _synthetic_arrays, make_synthetic
@@ -36,11 +38,26 @@ log = logging.getLogger(__name__)
 
 BUILTIN_TASKS: dict[str, str] = {
     **{name: recipe.description for name, recipe in GENERATED_TASKS.items()},
+    **{name: recipe.description for name, recipe in MAZE_TASKS.items()},
     "synthetic": "tiny synthetic random-walk task with known reward tanh(s @ w) + 0.5 s[0] (60 x 100 steps, 4-D)",
 }
 DEFAULT_TASK = "halfcheetah-mixed"
 _ALIASES = {"default": DEFAULT_TASK}
 _HDF5_SUFFIXES = (".hdf5", ".h5")
+
+
+class _Generated(NamedTuple):
+    """How a generated built-in task is cached, generated and loaded."""
+
+    cached_path: Callable[..., Path]
+    generate: Callable[..., Path]
+    load: Callable[..., TrajectoryDataset]
+    env_id: str
+
+
+#: Every generated built-in task: the MuJoCo locomotion tasks and the Maze2D tasks.
+_GENERATED = {**{n: _Generated(cached_path, generate_mujoco, load_generated, r.env_id) for n, r in GENERATED_TASKS.items()},
+              **{n: _Generated(maze_cached_path, generate_maze, load_maze, r.env_id) for n, r in MAZE_TASKS.items()}}
 
 
 def _canonical(name: str) -> str | None:
@@ -54,9 +71,9 @@ def builtin_cached(name: str, *, seed: int = 0, cache_dir: str | os.PathLike[str
     here, loading verifies it); None for anything that is not generated (the synthetic
     task, files, folders)."""
     canon = _canonical(name) if isinstance(name, str) else None
-    if canon not in GENERATED_TASKS:
+    if canon not in _GENERATED:
         return None
-    return cached_path(canon, seed=seed, cache_dir=cache_dir).is_file()
+    return _GENERATED[canon].cached_path(canon, seed=seed, cache_dir=cache_dir).is_file()
 
 
 def list_builtin(*, seed: int = 0, cache_dir: str | os.PathLike[str] | None = None) -> list[dict[str, Any]]:
@@ -69,10 +86,11 @@ def list_builtin(*, seed: int = 0, cache_dir: str | os.PathLike[str] | None = No
     for name, desc in BUILTIN_TASKS.items():
         row: dict[str, Any] = {"name": name, "description": desc, "default": name == DEFAULT_TASK,
                                "cached": builtin_cached(name, seed=seed, cache_dir=cache_dir)}
-        if name in GENERATED_TASKS:
-            row.update(kind="generated", env_id=GENERATED_TASKS[name].env_id, num_states=DEFAULT_NUM_STATES)
+        if name in _GENERATED:
+            gen = _GENERATED[name]
+            row.update(kind="generated", env_id=gen.env_id, num_states=DEFAULT_NUM_STATES)
             if row["cached"]:
-                row["reference"] = compare_with_reference(cached_path(name, seed=seed, cache_dir=cache_dir), name, seed)
+                row["reference"] = compare_with_reference(gen.cached_path(name, seed=seed, cache_dir=cache_dir), name, seed)
         else:
             row.update(kind="synthetic")
         out.append(row)
@@ -138,7 +156,7 @@ def load_dataset(
         assert name is not None
         if name == "synthetic":
             return make_synthetic(seed=seed)
-        return load_generated(name, seed=seed, num_states=num_states or DEFAULT_NUM_STATES, cache_dir=cache_dir)
+        return _GENERATED[name].load(name, seed=seed, num_states=num_states or DEFAULT_NUM_STATES, cache_dir=cache_dir)
     p = Path(name_or_path).expanduser()
     if kind == "d4rl":
         return load_d4rl_hdf5(p, require_rewards=require_rewards)
@@ -170,7 +188,8 @@ def generate_builtin(
     if canon is None:
         raise DatasetError(f"{name}: not a built-in dataset name ({', '.join(['default', *BUILTIN_TASKS])})")
     if canon != "synthetic":
-        return generate_mujoco(canon, seed=seed, num_states=num_states or DEFAULT_NUM_STATES, cache_dir=cache_dir, force=force)
+        return _GENERATED[canon].generate(canon, seed=seed, num_states=num_states or DEFAULT_NUM_STATES, cache_dir=cache_dir,
+                                          force=force)
     path = cache_root(cache_dir) / "datasets" / f"synthetic-seed{int(seed)}.hdf5"
     if path.is_file() and not force:
         try:
