@@ -534,3 +534,33 @@ def test_moment_matched_filter_reports_its_noise_and_refits():
     r = refit.init(jax.random.key(2), warm, 8)
     r, rinfo = jax.jit(refit.update)(jax.random.key(3), r, pair)
     assert hasattr(rinfo, "obs_var") and int(r.since_refit) == 1
+
+
+@pytest.mark.parametrize("obs_noise", ["fixed", "moment"])
+def test_prior_curvature_is_the_sequential_kalman_covariance_of_the_warmup(obs_noise):
+    """``prior_curvature``: the initial covariance is (W⁻¹ + Σ g gᵀ / V)⁻¹ at θ*; checked
+    against sequential rank-one Kalman covariance updates over the warm-up pairs (the
+    covariance of a linearised measurement does not depend on the labels), in float64
+    NumPy, with a padded row (w = 0) that must add nothing."""
+    from prefekf.posteriors.subspace_ekf import moment_variance
+
+    model = RewardMLP(obs_dim=3, hidden=(8,))
+    warm = _pairs(jax.random.key(0), 5)
+    warm = warm._replace(w=jnp.asarray([1.0, 1.0, 0.0, 1.0, 1.0]))
+    cfg = EKFConfig(subspace_dim=6, obs_noise=obs_noise, prior_curvature=True, sgd=SGDConfig(num_steps=40, burnin=0))
+    with jax.enable_x64(True):
+        ekf = make_ekf(model, cfg)
+        s = ekf.init(jax.random.key(2), jax.tree.map(lambda a: jnp.asarray(a, jnp.float64) if a.dtype == jnp.float32 else a, warm), 0)
+        plain = make_ekf(model, EKFConfig(subspace_dim=6, obs_noise=obs_noise, sgd=SGDConfig(num_steps=40, burnin=0)))
+        s0 = plain.init(jax.random.key(2), jax.tree.map(lambda a: jnp.asarray(a, jnp.float64) if a.dtype == jnp.float32 else a, warm), 0)
+        np.testing.assert_array_equal(np.asarray(s.basis), np.asarray(s0.basis))  # same fit, only the covariance differs
+        h = lambda z: pair_probs(model, s.basis @ z + s.offset, warm, 1.0)
+        z0 = jnp.zeros(6, jnp.float64)
+        p0, jac = np.asarray(h(z0)), np.asarray(jax.jacrev(h)(z0))
+    var = np.asarray(moment_variance(jnp.asarray(p0), 1e-3, 1.0)) if obs_noise == "moment" else np.full(5, 0.035)
+    P = 0.07 * np.eye(6)
+    for g, v, w in zip(jac, var, np.asarray(warm.w)):
+        if w > 0:
+            P = P - np.outer(P @ g, g @ P) / (g @ P @ g + v)
+    np.testing.assert_allclose(np.asarray(s.cov), P, rtol=2e-5, atol=1e-9)  # the fit itself runs in float32
+    assert np.max(np.abs(np.asarray(s0.cov) - P)) > 1e-4  # the plain prior ignores the warm-up's curvature

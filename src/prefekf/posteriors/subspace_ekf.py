@@ -30,6 +30,10 @@ Options beyond the paper (off by default; measurements in BENCHMARKS.md):
   Bradley–Terry log-likelihood plus the predicted belief, and the posterior the Laplace
   approximation at that MAP, instead of a Gaussian measurement whose fixed V/2 treats a
   near-coin-flip answer as several times more certain than it is.
+- ``prior_curvature=True``: the belief after the warm-up (and after every re-fit) is the
+  Laplace approximation at θ* of the labels θ* was fitted to, N(0, (W⁻¹ + Σ_i g_i g_iᵀ /
+  V_i)⁻¹) with g_i the gradient of pair i's probability in the subspace, instead of
+  N(0, W·I), which keeps no trace of what those labels pinned down.
 - ``obs_noise="vb"``: the scalar measurement variance is learnt online from the
   innovations by variational Bayes, with an inverse-gamma belief IG(a, b) over it whose
   prior mean is obs_var/2 with ``obs_noise_count`` pseudo-observations (Särkkä &
@@ -107,6 +111,8 @@ class EKFConfig:
                                "subspace, belief reset to the prior there); 0 = never (the paper).")
     refit_steps: int = setting(2000, ge=2, help="refit_every > 0: SGD steps of each re-fit (iterates thinned to as many "
                                "as the warm-up keeps).")
+    prior_curvature: bool = setting(False, help="Start from the Laplace covariance of the labels θ* was fitted to "
+                                    "(warm-up, and every re-fit) instead of the prior W·I.")
     sgd: SGDConfig = setting(factory=SGDConfig, help="SGD of the subspace warm-up.")
 
     def __post_init__(self) -> None:
@@ -227,9 +233,31 @@ class _Parts:
                              center=config.subspace_center, energy=config.subspace_energy)
         d = config.subspace_dim
         basis = sub.basis.astype(theta0.dtype)
-        return EKFState(mean=jnp.zeros((d,), theta0.dtype),
-                        cov=self.prior_var(basis, sub.offset, pairs) * jnp.eye(d, dtype=theta0.dtype),
-                        basis=basis, offset=sub.offset)
+        cov = self.prior_var(basis, sub.offset, pairs) * jnp.eye(d, dtype=theta0.dtype)
+        if config.prior_curvature:
+            cov = self.fitted_curvature(cov, basis, sub.offset, pairs)
+        return EKFState(mean=jnp.zeros((d,), theta0.dtype), cov=cov, basis=basis, offset=sub.offset)
+
+    def fitted_curvature(self, prior_cov: Array, basis: Array, offset: Array, pairs: LabelledPairs) -> Array:
+        """``prior_curvature``: the Laplace covariance at θ* of the labels it was fitted to,
+
+            Σ = (W⁻¹ + Σ_i w_i g_i g_iᵀ / V_i)⁻¹,   g_i = ∇_z p_i(0)  ``[d]``,
+
+        with V_i the measurement variance the filter would use for pair i (V/2, or
+        p_i(1 − p_i) with ``obs_noise="moment"``): the curvature the warm-up labels leave,
+        which the plain prior N(0, W·I) ignores — so acquisition does not keep asking
+        about directions those labels already fix. Padding rows (w = 0) add nothing."""
+        config, model, beta = self.config, self.model, self.beta
+        h = lambda z: pair_probs(model, basis @ z + offset, pairs, beta)  # [n]
+        z0 = jnp.zeros((basis.shape[1],), basis.dtype)
+        p0, jac = h(z0), jax.jacrev(h)(z0)                             # [n], [n, d]
+        if config.obs_noise == "moment":
+            var = moment_variance(p0, config.obs_var_floor, config.obs_noise_scale)
+        else:
+            var = jnp.full_like(p0, self.scalar_var)
+        info = (jac * (pairs.w / var)[:, None]).T @ jac                  # Σ_i w_i g_i g_iᵀ / V_i  [d, d]
+        eye = jnp.eye(basis.shape[1], dtype=basis.dtype)
+        return symmetrize(jnp.linalg.solve(eye + prior_cov @ info, prior_cov))  # (W⁻¹ + J)⁻¹ = (I + W J)⁻¹ W
 
     def warm_start(self, key: Array, warmup: LabelledPairs) -> tuple[EKFState, Array]:
         """The belief after the warm-up and the initial network θ₀ it was fitted from."""
