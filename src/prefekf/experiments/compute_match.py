@@ -50,7 +50,7 @@ def matched_update_steps(config: RunConfig, task: Task, *, probe_steps: int = 40
     key = jax.random.key(config.seed)
     capacity = task.warmup.size + max(config.budget, 1)
     warm, one = task.warmup_pairs(), task.pool_pair(0)
-    obs_dim = task.dataset.obs_dim
+    obs_dim = int(task.states.shape[1])
 
     def update_time(cfg: RunConfig) -> float:
         _, method = build_method(cfg, obs_dim, task.max_len)

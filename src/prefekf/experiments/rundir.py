@@ -10,6 +10,7 @@ A run directory holds::
                        state leaf, written only when it changed, and meta.json — the
                        commit point — with the rows, asked queries and timings)
     metrics.csv, summary.json, posterior.npz, metrics.png    once complete
+    encoder.npz        image runs only: the frozen backbone (docs/pixels.md)
 
 An **offline-RL run** (``prefekf offline-rl``; marker ``"kind": "offline-rl"``) has one
 metrics row per evaluation, the IQL state at the last one as its checkpoint, and
@@ -63,7 +64,7 @@ LEGACY_FILES = FINAL_FILES
 #: Run kinds (the marker's ``kind``; absent = a reward-learning run).
 REWARD_KIND = "reward"
 OFFLINE_RL_KIND = "offline-rl"
-_OWN = (MARKER, LOCK, CHECKPOINT, *FINAL_FILES, "policy.npz")
+_OWN = (MARKER, LOCK, CHECKPOINT, *FINAL_FILES, "policy.npz", "encoder.npz")
 
 
 def run_status(path: str | os.PathLike) -> str | None:

@@ -25,7 +25,9 @@ from ..learning.loop import METRIC_COLUMNS, LoopCheckpoint, LoopResult, build_me
 from ..maths.reward_model import RewardMLP
 from ..posteriors import PosteriorMethod
 from ..data.pairs import Normalizer
-from ..learning.task import Task, prepare_task
+from ..learning.image_config import image_defaults
+from ..learning.task import Task
+from .image_runs import prepare_data_task
 from .figures import plot_metrics
 from .fingerprint import dataset_fingerprint
 from .memory import check_memory
@@ -79,17 +81,24 @@ class RunState:
 
 @dataclass
 class Result(RunState):
-    """What :func:`run` returns: the run and the task it ran on."""
+    """What :func:`run` returns: the run and the task it ran on. On image data ``config``
+    is the effective config (image defaults applied), ``given`` the one asked for (what
+    ``config.json`` records at its top level) and ``image`` the ``resolved.image`` record."""
 
     task: Task | None = None
     out_dir: Path | None = None
+    given: RunConfig | None = None
+    image: dict[str, Any] | None = None
+    frame_reward: Any = None
 
 
 @dataclass
 class LoadedRun(RunState):
-    """A run directory loaded back."""
+    """A run directory loaded back (on image data ``config`` is the effective config and
+    ``frame_reward`` the :class:`~prefekf.experiments.image_runs.FrameReward` maker)."""
 
     path: Path | None = None
+    frame_reward: Any = None
 
 
 def reward_function(model: RewardMLP, method: PosteriorMethod, state: Any, normalizer: Normalizer, seed: int, *,
@@ -158,8 +167,14 @@ def _resolved(config: RunConfig, task: Task, method: PosteriorMethod) -> dict[st
             "precision": resolve_precision(config.runtime.precision)}
 
 
-def config_record(config: RunConfig, task: Task, method: PosteriorMethod) -> dict[str, Any]:
-    return {**config.to_dict(), "resolved": _resolved(config, task, method)}
+def config_record(config: RunConfig, task: Task, method: PosteriorMethod, *, given: RunConfig | None = None,
+                  image: dict[str, Any] | None = None) -> dict[str, Any]:
+    """``config.json``: the config asked for (``given``, default ``config``) and the values
+    ``config`` resolved to; image data add ``resolved.image``."""
+    resolved = _resolved(config, task, method)
+    if image is not None:
+        resolved["image"] = image
+    return {**(given or config).to_dict(), "resolved": resolved}
 
 
 def _check_finite(row: dict[str, Any]) -> None:
@@ -280,6 +295,8 @@ class _Prepared:
     same_compute: dict[str, Any] | None
     t_data: float
     t_task: float
+    given: RunConfig | None = None          # image data: the config asked for (config is the effective one)
+    image: dict[str, Any] | None = None     # image data: resolved.image
 
 
 def _prepare(config: RunConfig, phase: Callable[[str], None], on_ready: Callable[[Task], None] | None, t0: float) -> _Prepared:
@@ -292,7 +309,8 @@ def _prepare(config: RunConfig, phase: Callable[[str], None], on_ready: Callable
     ds = load_dataset(config.task.dataset, seed=config.task.dataset_seed)
     t_data = time.perf_counter() - t0
     phase("preparing queries")
-    task = prepare_task(config, ds)
+    given = config
+    config, task, image = prepare_data_task(config, ds, progress=lambda what, done, total: phase(f"{what} {done}/{total}"))
     t_task = time.perf_counter() - t0 - t_data
     if on_ready is not None:
         on_ready(task)
@@ -303,9 +321,11 @@ def _prepare(config: RunConfig, phase: Callable[[str], None], on_ready: Callable
         phase("measuring the EKF update cost (same compute)")
         same_compute = matched_update_steps(config, task)
         config = config.replace(**{"method.options.update_steps": same_compute["update_steps"]})
-    model, method = build_method(config, ds.obs_dim, task.max_len)
-    check_memory(config, ds.obs_dim, task.max_len)
-    return _Prepared(config, ds, task, model, method, same_compute, t_data, t_task)
+    fitted = task.image.theta_star if task.image is not None else None
+    obs_dim = int(task.states.shape[1])
+    model, method = build_method(config, obs_dim, task.max_len, fitted=fitted)
+    check_memory(config, obs_dim, task.max_len)
+    return _Prepared(config, ds, task, model, method, same_compute, t_data, t_task, given if image is not None else None, image)
 
 
 def _run(prepared: _Prepared, writer: RunWriter | None, t0: float, phase: Callable[[str], None],
@@ -314,8 +334,9 @@ def _run(prepared: _Prepared, writer: RunWriter | None, t0: float, phase: Callab
     t_data, t_task, same_compute = prepared.t_data, prepared.t_task, prepared.same_compute
     capacity = task.warmup.size + config.budget
     resume_from = _resume_point(writer, config, method, model, task) if writer is not None else None
+    records = dict(given=prepared.given, image=prepared.image)
     if writer is not None:
-        writer.write_config(config_record(config, task, method))
+        writer.write_config(config_record(config, task, method, **records))
 
     def step_done(row: dict[str, Any], point: LoopCheckpoint) -> None:
         _check_finite(row)
@@ -331,14 +352,23 @@ def _run(prepared: _Prepared, writer: RunWriter | None, t0: float, phase: Callab
     timing = {"load_data_s": t_data, "prepare_task_s": t_task, "total_s": time.perf_counter() - t0,
               "resumed_at_step": None if resume_from is None else len(resume_from.rows) - 1}
     t_q = time.perf_counter()
-    fn = reward_function(model, method, loop.state, task.normalizer, config.seed)
-    quality = run_reward_quality(jax.random.fold_in(jax.random.key(config.seed), 0xE71C), lambda o: fn(o)[0], ds, task)
+    frame_reward = None
+    if task.image is not None:
+        from .image_runs import image_reward_quality
+
+        frame_reward = _frame_reward(task.image.model, task.image.encoder_params, model, method, loop.state, config.seed)
+        quality = image_reward_quality(jax.random.fold_in(jax.random.key(config.seed), 0xE71C), frame_reward, ds, task)
+    else:
+        fn = reward_function(model, method, loop.state, task.normalizer, config.seed)
+        quality = run_reward_quality(jax.random.fold_in(jax.random.key(config.seed), 0xE71C), lambda o: fn(o)[0], ds, task)
     timing["reward_quality_s"] = time.perf_counter() - t_q
     timing["total_s"] = time.perf_counter() - t0
     summary = _summary(config, ds, task, model, method, loop, timing, same_compute)
     summary["reward_quality"] = quality
+    if task.image is not None:
+        summary["timing"]["image"] = task.image.record.get("timing")
     result = Result(config=config, rows=loop.rows, summary=summary, model=model, method=method, state=loop.state,
-                    normalizer=task.normalizer, task=task)
+                    normalizer=task.normalizer, task=task, frame_reward=frame_reward, **records)
     if writer is not None:
         _complete(writer, result, capacity)
         result.out_dir = writer.path
@@ -347,9 +377,15 @@ def _run(prepared: _Prepared, writer: RunWriter | None, t0: float, phase: Callab
 
 def _complete(writer: RunWriter, result: Result, capacity: int) -> None:
     title = f"{result.config.method.name} / {result.config.acquisition.name} on {result.summary['dataset']['name']}"
-    writer.complete(config=config_record(result.config, result.task, result.method), rows=result.rows, columns=METRIC_COLUMNS,
-                    summary=result.summary, posterior=posterior_arrays(result.state, result.model, result.task, capacity),
-                    figure=lambda path: plot_metrics(result.rows, path, title=title))
+    arrays = None
+    if result.task.image is not None:
+        from .image_runs import encoder_arrays
+
+        arrays = {"encoder.npz": encoder_arrays(result.task, result.config)}
+    writer.complete(config=config_record(result.config, result.task, result.method, given=result.given, image=result.image),
+                    rows=result.rows, columns=METRIC_COLUMNS, summary=result.summary,
+                    posterior=posterior_arrays(result.state, result.model, result.task, capacity),
+                    figure=lambda path: plot_metrics(result.rows, path, title=title), arrays=arrays)
 
 
 def write_run(result: Result, out_dir: str | os.PathLike, *, overwrite: bool = False) -> Path:
@@ -367,7 +403,28 @@ def load_run(run_dir: str | os.PathLike) -> LoadedRun:
     files = read_run(run_dir)
     p = files.path
     config = config_from_dict(files.config, where=str(p / "config.json"))
+    resolved = files.config.get("resolved") if isinstance(files.config.get("resolved"), dict) else {}
+    image = resolved.get("image") if isinstance(resolved.get("image"), dict) else None
+    if image is not None:  # the effective config the run used (learning.image_config)
+        config = image_defaults(config, True)[0]
     model, method, state, normalizer = read_posterior(p / "posterior.npz", config, files.config,
                                                       files.marker.get("format_version", 1))
+    frame_reward = None
+    if image is not None and image.get("model") == "conv":
+        from .image_runs import read_encoder
+
+        image_model, params, _ = read_encoder(p / "encoder.npz", config)
+        frame_reward = lambda key=None, n=None: _frame_reward(image_model, params, model, method, state, config.seed,  # noqa: E731
+                                                               key=key, n=n)
     return LoadedRun(config=config, rows=files.rows, summary=files.summary, model=model, method=method, state=state,
-                     normalizer=normalizer, path=p)
+                     normalizer=normalizer, path=p, frame_reward=frame_reward)
+
+
+def _frame_reward(image_model: Any, encoder_params: Any, model: RewardMLP, method: PosteriorMethod, state: Any, seed: int, *,
+                  key: jax.Array | None = None, n: int | None = None) -> Any:
+    """The learned reward of frames (:class:`~prefekf.experiments.image_runs.FrameReward`)
+    over ``n`` posterior heads drawn once with the key :func:`reward_function` uses."""
+    from .image_runs import FrameReward
+
+    key = jax.random.fold_in(jax.random.key(seed), 0x5E7A) if key is None else key
+    return FrameReward(image_model, encoder_params, model, method.sample(key, state, n or method.num_samples))

@@ -30,9 +30,10 @@ from dataclasses import dataclass
 from typing import Any, Mapping
 
 from ..common.fields import ConfigError, build, check, setting, to_dict
+from .image_config import ImageConfig
 
 __all__ = [
-    "ConfigError", "RunConfig", "TaskConfig", "ModelConfig", "MethodConfig", "AcquisitionConfig", "RuntimeConfig",
+    "ConfigError", "RunConfig", "TaskConfig", "ModelConfig", "MethodConfig", "AcquisitionConfig", "RuntimeConfig", "ImageConfig",
     "FLAT_NAMES", "SECTIONS", "ADDED_SETTINGS", "resolve_flat", "config_from_dict",
 ]
 
@@ -188,12 +189,12 @@ class RuntimeConfig:
 
 #: Section name → its dataclass.
 SECTIONS: dict[str, type] = {"task": TaskConfig, "model": ModelConfig, "method": MethodConfig,
-                             "acquisition": AcquisitionConfig, "runtime": RuntimeConfig}
+                             "acquisition": AcquisitionConfig, "runtime": RuntimeConfig, "image": ImageConfig}
 _TOP = ("budget", "seed")
 #: Flat names whose path is not ``<section>.<same name>``.
 _RENAMED = {"method": ("method", "name"), "acquisition": ("acquisition", "name"), "model_beta": ("model", "beta"),
             "method_options": ("method", "options"), "subspace_dim": ("method", "options", "subspace_dim"),
-            "subspace": ("method", "options", "subspace")}
+            "subspace": ("method", "options", "subspace"), "model": ("image", "model")}
 
 
 def _flat_names() -> dict[str, tuple[str, ...]]:
@@ -258,17 +259,20 @@ class RunConfig:
     method: MethodConfig
     acquisition: AcquisitionConfig
     runtime: RuntimeConfig
+    image: ImageConfig
     budget: int
     seed: int
 
     def __init__(self, task: TaskConfig | None = None, model: ModelConfig | None = None, method: MethodConfig | str | None = None,
                  acquisition: AcquisitionConfig | str | None = None, runtime: RuntimeConfig | None = None,
-                 budget: int = 60, seed: int = 0, **flat: Any) -> None:
+                 budget: int = 60, seed: int = 0, image: ImageConfig | None = None, **flat: Any) -> None:
+        if isinstance(model, str):  # the reward model's kind (image.model)
+            flat["model"], model = model, None
         if isinstance(method, str):
             flat["method"], method = method, None
         if isinstance(acquisition, str):
             flat["acquisition"], acquisition = acquisition, None
-        given = {"task": task, "model": model, "method": method, "acquisition": acquisition, "runtime": runtime}
+        given = {"task": task, "model": model, "method": method, "acquisition": acquisition, "runtime": runtime, "image": image}
         tree: dict[str, Any] = {k: to_dict(v) for k, v in given.items() if v is not None}
         tree["budget"], tree["seed"] = budget, seed
         # Whole tables first (``method_options``), then the leaves inside them
@@ -286,8 +290,12 @@ class RunConfig:
 
     # -- dict forms
     def to_dict(self) -> dict[str, Any]:
-        """Nested JSON-ready dict (the ``config.json`` form)."""
-        return to_dict(self)
+        """Nested JSON-ready dict (the ``config.json`` form); an ``image`` section at its
+        defaults is left out (:mod:`prefekf.learning.image_config`)."""
+        tree = to_dict(self)
+        if tree["image"] == to_dict(ImageConfig()):
+            del tree["image"]
+        return tree
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "RunConfig":

@@ -35,7 +35,7 @@ import numpy as np
 
 from .config import ConfigError, RunConfig
 from ..maths.evaluation.metrics import evaluate, reliability
-from ..maths.reward_model import RewardMLP
+from ..maths.reward_model import FittedMLP, RewardMLP
 from ..posteriors import METHODS, PosteriorMethod
 from ..data.pairs import QueryError
 from .schedule import pass_cost, pass_keys, plan_pass, run_pass, step_keys
@@ -57,10 +57,12 @@ def resolve_beta(config: RunConfig, max_len: int) -> float:
     return float(config.model.beta) if config.model.beta is not None else 1.0 / max_len
 
 
-def build_method(config: RunConfig, obs_dim: int, max_len: int) -> tuple[RewardMLP, PosteriorMethod]:
+def build_method(config: RunConfig, obs_dim: int, max_len: int, *, fitted: Any = None) -> tuple[RewardMLP, PosteriorMethod]:
     """The reward model and posterior method a config describes (``max_len``: the padded
-    segment length, which sets the default BT temperature)."""
-    model = RewardMLP(obs_dim=obs_dim, hidden=config.model.hidden, activation=config.model.activation)
+    segment length, which sets the default BT temperature; ``fitted``: θ* fitted before the
+    method, on image data the fine-tuned head, :class:`~prefekf.maths.reward_model.FittedMLP`)."""
+    kw = dict(obs_dim=obs_dim, hidden=config.model.hidden, activation=config.model.activation)
+    model = RewardMLP(**kw) if fitted is None else FittedMLP(**kw, fitted=fitted)
     mc = config.method
     cfg = mc.method_config()
     try:

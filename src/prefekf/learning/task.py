@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -44,7 +44,7 @@ from ..data.pairs import (
     valid_segment_starts,
 )
 
-__all__ = ["Task", "prepare_task", "SegmentQueries", "TrajectoryQueries", "query_mode"]
+__all__ = ["Task", "prepare_task", "draw_queries", "DrawnQueries", "covered_trajectories", "SegmentQueries", "TrajectoryQueries", "query_mode"]
 
 log = logging.getLogger(__name__)
 
@@ -123,6 +123,7 @@ class Task:
     train_traj: np.ndarray    # trajectories of the pool/warm-up pairs
     test_traj: np.ndarray     # trajectories of the test pairs (the same ones with held-out pairs)
     test_split: str = "pairs"
+    image: Any = None         # image data: the frozen backbone and what built it (prefekf.learning.image_task.ImageTaskInfo)
 
     def pairs(self, qs: QuerySet, y: np.ndarray) -> LabelledPairs:
         xa, ma = gather_segments(self.states, qs.a_start, qs.a_len, self.max_len)
@@ -182,11 +183,30 @@ def _sizes(config: RunConfig, train_avail: int, test_avail: int | None, what: st
     return pool, test
 
 
-def prepare_task(config: RunConfig, dataset: TrajectoryDataset | None = None) -> Task:
-    """Hold out the test set, draw pool/warm-up/test pairs, label them, normalise
-    (deterministic in ``config.seed``)."""
+class DrawnQueries(NamedTuple):
+    """The pairs of a task and their labels, before any feature is computed
+    (:func:`draw_queries`)."""
+
+    mode: Any                 # SegmentQueries | TrajectoryQueries
+    both: QuerySet            # warm-up pairs first, then the pool
+    both_y: np.ndarray
+    test: QuerySet
+    test_y: np.ndarray
+    flip_rate: float
+    train_traj: np.ndarray
+    test_traj: np.ndarray
+
+    def warmup(self, n: int) -> QuerySet:
+        return self.both.take(np.arange(n))
+
+    def pool(self, n: int) -> QuerySet:
+        return self.both.take(np.arange(n, self.both.size))
+
+
+def draw_queries(config: RunConfig, ds: TrajectoryDataset) -> DrawnQueries:
+    """Hold out the test set, draw pool/warm-up/test pairs and label them (deterministic in
+    ``config.seed``; the trajectory split's ``train_traj`` / ``test_traj``)."""
     tc = config.task
-    ds = dataset if dataset is not None else load_dataset(tc.dataset, seed=tc.dataset_seed)
     rng = np.random.default_rng([config.seed, 0xD47A])
     by_traj = tc.test_split == "trajectories"
     if by_traj:
@@ -203,16 +223,30 @@ def prepare_task(config: RunConfig, dataset: TrajectoryDataset | None = None) ->
     test = mode.draw(test_traj, test_size, rng, field="test_size", exclude=None if by_traj else seen)
     annotator = make_annotator(ds, both, beta=tc.oracle_beta, norm=tc.oracle_norm, seed=config.seed)
     both_y, test_y = annotator.labels(both, 1), annotator.labels(test, 2)
-    warm, pool = both.take(np.arange(tc.warmup)), both.take(np.arange(tc.warmup, both.size))
-    if config.budget > pool.size:
-        raise QueryError(f"budget={config.budget} exceeds the pool of {pool.size} queries; lower budget or raise pool_size")
+    if config.budget > both.size - tc.warmup:
+        raise QueryError(f"budget={config.budget} exceeds the pool of {both.size - tc.warmup} queries; lower budget or raise pool_size")
+    return DrawnQueries(mode, both, both_y, test, test_y, annotator.flip_rate(test, test_y), train_traj, test_traj)
+
+
+def prepare_task(config: RunConfig, dataset: TrajectoryDataset | None = None) -> Task:
+    """Hold out the test set, draw pool/warm-up/test pairs, label them, normalise
+    (deterministic in ``config.seed``)."""
+    tc = config.task
+    ds = dataset if dataset is not None else load_dataset(tc.dataset, seed=tc.dataset_seed)
+    q = draw_queries(config, ds)
+    warm, pool = q.warmup(tc.warmup), q.pool(tc.warmup)
+    train_traj, test_traj = q.train_traj, q.test_traj
     clip = tc.normalize_clip if tc.normalize == "clip" else None
-    if by_traj:
+    if tc.test_split == "trajectories":
         normalizer = fit_normalizer(ds, train_traj, clip=clip)
     else:  # only states some training segment covers; a state only test pairs use stays out
         normalizer = fit_normalizer_rows(ds.observations, covered_rows(ds.observations.shape[0], [warm, pool]), clip=clip)
-        train_traj = np.unique(np.concatenate([both.a_traj, both.b_traj]))
-        test_traj = np.unique(np.concatenate([test.a_traj, test.b_traj]))
-    return Task(dataset=ds, mode=mode.name, max_len=mode.max_len, normalizer=normalizer, states=normalizer(ds.observations),
-                pool=pool, pool_y=both_y[tc.warmup:], warmup=warm, warmup_y=both_y[: tc.warmup], test=test, test_y=test_y,
-                flip_rate=annotator.flip_rate(test, test_y), train_traj=train_traj, test_traj=test_traj, test_split=tc.test_split)
+        train_traj, test_traj = covered_trajectories(q.both), covered_trajectories(q.test)
+    return Task(dataset=ds, mode=q.mode.name, max_len=q.mode.max_len, normalizer=normalizer, states=normalizer(ds.observations),
+                pool=pool, pool_y=q.both_y[tc.warmup:], warmup=warm, warmup_y=q.both_y[: tc.warmup], test=q.test,
+                test_y=q.test_y, flip_rate=q.flip_rate, train_traj=train_traj, test_traj=test_traj, test_split=tc.test_split)
+
+
+def covered_trajectories(qs: QuerySet) -> np.ndarray:
+    """The trajectories a set of pairs draws from."""
+    return np.unique(np.concatenate([qs.a_traj, qs.b_traj]))

@@ -10,7 +10,7 @@ Bradley–Terry: p_θ(τ_a ≻ τ_b) = σ(β (R_θ(τ_a) − R_θ(τ_b))), R_θ(
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -20,6 +20,7 @@ from jax import Array
 __all__ = [
     "ACTIVATIONS",
     "RewardMLP",
+    "FittedMLP",
     "LabelledPairs",
     "segment_returns",
     "pair_logits",
@@ -72,6 +73,8 @@ class RewardMLP:
     obs_dim: int
     hidden: tuple[int, ...] = (64, 64)
     activation: str = "relu"
+    #: θ* fitted outside the posterior method, or None (see :class:`FittedMLP`)
+    fitted = None
 
     def __post_init__(self) -> None:
         if self.obs_dim < 1:
@@ -134,6 +137,17 @@ class RewardMLP:
         w, b, fan_in, _ = self.layer_slices[-1]
         h = self.features(theta, x)
         return (h @ theta[w:b].reshape(fan_in, 1) + theta[b])[..., 0]
+
+
+@dataclass(frozen=True, eq=False)
+class FittedMLP(RewardMLP):
+    """A reward MLP whose warm-up fit happened before the posterior method: ``fitted``
+    ``[P]`` is θ* (on image data the head fine-tuned with the backbone, paper appendix
+    "Reward learning from pixel data"). PreferenceEKF's subspace is then centred on it
+    without a further SGD warm-up; ``init`` still gives fresh parameters (ensemble members,
+    dropout)."""
+
+    fitted: Any = None
 
 
 def segment_returns(model: RewardMLP, theta: Array, x: Array, m: Array) -> Array:

@@ -7,7 +7,9 @@ posterior's ``M`` models once, and returns :class:`LearnedReward`: a callable
 applied inside. The per-state mean is what relabelling and offline RL use
 (:mod:`.relabel`); the std is the posterior's disagreement. Used on the run's own dataset,
 :meth:`LearnedReward.check_dataset` tells whether that dataset is still the one the run
-learned from (its recorded fingerprint).
+learned from (its recorded fingerprint). A run on image data (the conv model) gives the
+reward of frames instead: ``frames uint8 [T, H, W, 3] → (mean [T], std [T])`` per frame
+(:attr:`LearnedReward.takes_frames`; docs/pixels.md).
 """
 
 from __future__ import annotations
@@ -42,11 +44,23 @@ class LearnedReward:
     """
 
     def __init__(self, run_dir: Path, fn: Any, obs_dim: int, num_models: int, config: dict[str, Any], method: str,
-                 summary: dict[str, Any]) -> None:
+                 summary: dict[str, Any], frames: Any = None) -> None:
         self.run_dir, self._fn, self.obs_dim, self.num_models = run_dir, fn, obs_dim, num_models
         self.config, self.method, self.summary = config, method, summary
+        self.frames = frames  # image runs: the reward of frames (prefekf.experiments.image_runs.FrameReward)
 
-    def __call__(self, observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    @property
+    def takes_frames(self) -> bool:
+        """Whether the run learned from frames: the reward then takes ``uint8 [T, H, W, 3]``
+        frames of consecutive steps (``episode_starts`` marks where episodes begin)."""
+        return self.frames is not None
+
+    def __call__(self, observations: np.ndarray, episode_starts: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        if self.frames is not None:
+            try:
+                return self.frames(np.asarray(observations), episode_starts)
+            except ValueError as e:
+                raise RewardSourceError(f"{self.run_dir}: {e}") from None
         obs = np.asarray(observations)
         if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
             raise RewardSourceError(f"{self.run_dir}: the run's reward takes observations of size {self.obs_dim}, "
@@ -94,6 +108,7 @@ def load_reward(run_dir: str | os.PathLike[str], *, num_models: int | None = Non
     if kind is not None and kind != REWARD_KIND:
         raise RunDirError(f"{p}: a {kind} run directory, not a reward-learning run (prefekf run)")
     run = load_run(p)
-    fn = run.reward_function(key=key, n=num_models)
+    frames = run.frame_reward(key=key, n=num_models) if run.frame_reward is not None else None
+    fn = run.reward_function(key=key, n=num_models) if frames is None else None
     return LearnedReward(p, fn, int(run.model.obs_dim), int(num_models or run.method.num_samples), run.config.to_dict(),
-                         run.config.method.name, run.summary)
+                         run.config.method.name, run.summary, frames)

@@ -123,12 +123,14 @@ def svd_subspace(key: Array, model: RewardMLP, theta0: Array, warmup: LabelledPa
 
 def random_subspace(key: Array, model: RewardMLP, theta0: Array, warmup: LabelledPairs, dim: int, cfg: SGDConfig = SGDConfig(),
                     beta: float = 1.0, **_svd_only: object) -> Subspace:
-    """Gaussian projection with unit-norm columns; offset = SGD result (or θ0 without data).
+    """Gaussian projection with unit-norm columns; offset = SGD result (or θ0 without data,
+    or when the model was fitted before the method: ``model.fitted``, image runs).
     (``center`` / ``energy`` concern the SVD construction and are ignored.)"""
     k_sgd, k_proj = jax.random.split(key)
     a = jax.random.normal(k_proj, (theta0.shape[0], dim), dtype=theta0.dtype)
     a = a / jnp.linalg.norm(a, axis=0, keepdims=True)
-    offset = theta0 if warmup.y.shape[0] == 0 else sgd_iterates(k_sgd, model, theta0, warmup, cfg, beta)[-1]
+    fitted = warmup.y.shape[0] == 0 or model.fitted is not None
+    offset = theta0 if fitted else sgd_iterates(k_sgd, model, theta0, warmup, cfg, beta)[-1]
     return Subspace(basis=a, offset=offset)
 
 

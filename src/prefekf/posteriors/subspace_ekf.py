@@ -262,7 +262,8 @@ class _Parts:
     def warm_start(self, key: Array, warmup: LabelledPairs) -> tuple[EKFState, Array]:
         """The belief after the warm-up and the initial network θ₀ it was fitted from."""
         k_net, k_sub = jax.random.split(key)
-        theta0 = self.model.init(k_net)
+        fitted = self.model.fitted  # image runs: θ* is the fine-tuned head (FittedMLP)
+        theta0 = self.model.init(k_net) if fitted is None else jnp.asarray(fitted, jnp.float32)
         return self.fitted_belief(k_sub, theta0, warmup, self.config.sgd), theta0
 
     def measurement(self, state, pair: LabelledPairs) -> Callable[[Array], Array]:

@@ -32,7 +32,7 @@ from ...maths.evaluation.reward_metrics import RewardFn, epic_distance, host_rng
 from .base import DatasetError
 from .d4rl_hdf5 import METADATA_ATTR
 
-__all__ = ["MUJOCO_SPECS", "MujocoRewardSpec", "SimTransitions", "env_id_of_file", "epic_to_true_reward", "load_sim_transitions",
+__all__ = ["MUJOCO_SPECS", "MujocoRewardSpec", "SimTransitions", "env_id_of_file", "epic_rows_to_true_reward", "epic_to_true_reward", "load_sim_transitions",
            "obs_from_state", "sim_state", "true_reward_fn"]
 
 
@@ -153,6 +153,42 @@ def epic_to_true_reward(
     return epic_distance(
         true_reward_fn(env_id), learned, sim.states[idx], sim.actions[idx], sim.next_states[idx], S, A, gamma=gamma
     )
+
+
+def epic_rows_to_true_reward(
+    key: Array,
+    learned_rows: np.ndarray,
+    path: str | os.PathLike[str],
+    *,
+    gamma: float = 0.99,
+    num_coverage: int = 10_000,
+    num_samples: int = 256,
+    env_id: str | None = None,
+) -> float | None:
+    """:func:`epic_to_true_reward` for a learned reward known per stored step,
+    ``learned_rows [T]`` (a reward of camera frames: every state EPIC evaluates is a
+    stored step, whose frame the reward saw). The same draws as :func:`epic_to_true_reward`
+    with the same key, so a state reward and a frame reward of the same steps are compared
+    on the same transitions and samples."""
+    env_id = env_id_of_file(path) if env_id is None else env_id
+    if env_id not in MUJOCO_SPECS:
+        return None
+    try:
+        sim = load_sim_transitions(path)
+    except (ValueError, OSError):
+        return None
+    rng = host_rng(key)
+    n = min(int(num_coverage), sim.rows.size)
+    idx = np.sort(rng.choice(sim.rows.size, n, replace=False))
+    # each state carries its row in a last column: the true reward drops it, the learned one reads it
+    tagged = np.concatenate([sim.states, sim.rows[:, None].astype(np.float64)], axis=1)
+    tagged_next = np.concatenate([sim.next_states, (sim.rows + 1)[:, None].astype(np.float64)], axis=1)
+    S, A = sample_from_marginals(rng, tagged, sim.actions, int(num_samples))
+    true = true_reward_fn(env_id)
+    untagged = separable_reward(lambda s: true.f(s[:, :-1]), true.g, lambda s2: true.h(s2[:, :-1]))
+    rows = np.asarray(learned_rows, np.float64)
+    learned = state_reward(lambda x: rows[x[:, -1].astype(np.int64)])
+    return epic_distance(untagged, learned, tagged[idx], sim.actions[idx], tagged_next[idx], S, A, gamma=gamma)
 
 
 class SimTransitions(NamedTuple):

@@ -30,6 +30,9 @@ from .maze_generated import MAZE_TASKS, generate_maze, load_maze
 from .maze_generated import cached_path as maze_cached_path
 from .mujoco_generated import DEFAULT_NUM_STATES, GENERATED_TASKS, cached_path, generate_mujoco, load_generated
 from .soar import is_soar_dir, load_soar
+from .image_hdf5 import has_image_observations, load_image_hdf5
+from .mujoco_pixels import PIXEL_TASKS, generate_pixel_task, load_pixel_task, pixel_cached_path
+from .vd4rl import is_npz_episode_dir, is_vd4rl_hdf5_dir, load_npz_episodes, load_vd4rl_hdf5
 from .synthetic import _synthetic_arrays, make_synthetic
 
 __all__ = ["BUILTIN_TASKS", "DEFAULT_TASK", "builtin_cached", "list_builtin", "load_dataset", "generate_builtin", "detect_kind"]
@@ -40,6 +43,7 @@ BUILTIN_TASKS: dict[str, str] = {
     **{name: recipe.description for name, recipe in GENERATED_TASKS.items()},
     **{name: recipe.description for name, recipe in MAZE_TASKS.items()},
     "synthetic": "tiny synthetic random-walk task with known reward tanh(s @ w) + 0.5 s[0] (60 x 100 steps, 4-D)",
+    **{name: recipe.description for name, recipe in PIXEL_TASKS.items()},
 }
 DEFAULT_TASK = "halfcheetah-mixed"
 _ALIASES = {"default": DEFAULT_TASK}
@@ -71,6 +75,8 @@ def builtin_cached(name: str, *, seed: int = 0, cache_dir: str | os.PathLike[str
     here, loading verifies it); None for anything that is not generated (the synthetic
     task, files, folders)."""
     canon = _canonical(name) if isinstance(name, str) else None
+    if canon in PIXEL_TASKS:
+        return pixel_cached_path(canon, seed=seed, cache_dir=cache_dir).is_file()
     if canon not in _GENERATED:
         return None
     return _GENERATED[canon].cached_path(canon, seed=seed, cache_dir=cache_dir).is_file()
@@ -91,6 +97,8 @@ def list_builtin(*, seed: int = 0, cache_dir: str | os.PathLike[str] | None = No
             row.update(kind="generated", env_id=gen.env_id, num_states=DEFAULT_NUM_STATES)
             if row["cached"]:
                 row["reference"] = compare_with_reference(gen.cached_path(name, seed=seed, cache_dir=cache_dir), name, seed)
+        elif name in PIXEL_TASKS:
+            row.update(kind="generated-pixels", env_id=PIXEL_TASKS[name].env_id, num_states=PIXEL_TASKS[name].num_frames)
         else:
             row.update(kind="synthetic")
         out.append(row)
@@ -98,7 +106,8 @@ def list_builtin(*, seed: int = 0, cache_dir: str | os.PathLike[str] | None = No
 
 
 def detect_kind(name_or_path: str | os.PathLike[str]) -> str:
-    """``"builtin" | "d4rl" | "minari" | "soar"`` for a name or path, or raise DatasetError."""
+    """``"builtin" | "d4rl" | "image_hdf5" | "minari" | "soar" | "vd4rl_hdf5" | "vd4rl_npz"`` for a name
+    or path, or raise DatasetError."""
     if isinstance(name_or_path, str) and _canonical(name_or_path) is not None:
         return "builtin"
     p = Path(name_or_path).expanduser()
@@ -108,20 +117,23 @@ def detect_kind(name_or_path: str | os.PathLike[str]) -> str:
             "and no such file or directory"
         )
     if p.is_file():
-        if p.suffix.lower() in _HDF5_SUFFIXES:
-            return "d4rl"
         import h5py
 
-        if h5py.is_hdf5(p):
-            return "d4rl"
+        if p.suffix.lower() in _HDF5_SUFFIXES or h5py.is_hdf5(p):
+            return "image_hdf5" if h5py.is_hdf5(p) and has_image_observations(p) else "d4rl"
         raise DatasetError(f"{p}: unrecognised dataset file (expected a D4RL .hdf5/.h5 file)")
     if is_minari_dir(p):
         return "minari"
     if is_soar_dir(p):
         return "soar"
+    if is_vd4rl_hdf5_dir(p):
+        return "vd4rl_hdf5"
+    if is_npz_episode_dir(p):
+        return "vd4rl_npz"
     raise DatasetError(
-        f"{p}: unrecognised dataset folder (expected a Minari dataset folder with data/metadata.json "
-        f"or a SOAR task folder with success/ and failure/); built-in names: {', '.join(BUILTIN_TASKS)}"
+        f"{p}: unrecognised dataset folder (expected a Minari dataset folder with data/metadata.json, "
+        f"a SOAR task folder with success/ and failure/, a V-D4RL folder of numbered .hdf5 shards or a folder of .npz "
+        f"episodes); built-in names: {', '.join(BUILTIN_TASKS)}"
     )
 
 
@@ -156,12 +168,20 @@ def load_dataset(
         assert name is not None
         if name == "synthetic":
             return make_synthetic(seed=seed)
+        if name in PIXEL_TASKS:
+            return load_pixel_task(name, seed=seed, cache_dir=cache_dir)
         return _GENERATED[name].load(name, seed=seed, num_states=num_states or DEFAULT_NUM_STATES, cache_dir=cache_dir)
     p = Path(name_or_path).expanduser()
     if kind == "d4rl":
         return load_d4rl_hdf5(p, require_rewards=require_rewards)
     if kind == "minari":
         return load_minari(p, require_rewards=require_rewards)
+    if kind == "image_hdf5":
+        return load_image_hdf5(p, require_rewards=require_rewards)
+    if kind == "vd4rl_hdf5":
+        return load_vd4rl_hdf5(p)
+    if kind == "vd4rl_npz":
+        return load_npz_episodes(p)
     return load_soar(p)
 
 
@@ -187,6 +207,8 @@ def generate_builtin(
     canon = _canonical(name)
     if canon is None:
         raise DatasetError(f"{name}: not a built-in dataset name ({', '.join(['default', *BUILTIN_TASKS])})")
+    if canon in PIXEL_TASKS:
+        return generate_pixel_task(canon, seed=seed, cache_dir=cache_dir, force=force)
     if canon != "synthetic":
         return _GENERATED[canon].generate(canon, seed=seed, num_states=num_states or DEFAULT_NUM_STATES, cache_dir=cache_dir,
                                           force=force)

@@ -1,0 +1,152 @@
+"""Runs on image data: the image defaults, refusals, a tiny end-to-end run (a few hundred
+32-px frames, a tiny encoder), the frozen-backbone embeddings against a direct forward
+pass, the filter touching the head only, the run directory, load_run and load_reward."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from pixel_kit import image_dataset, write_image_hdf5
+
+from prefekf.common.fields import ConfigError
+from prefekf.data.datasets.images import frame_stack_rows
+from prefekf.data.pairs import covered_rows
+from prefekf.learning.config import RunConfig
+from prefekf.learning.image_config import image_defaults
+from prefekf.learning.image_task import pooled_task
+
+TINY = dict(encoder_channels=(4, 8, 8), embed_dim=16, frame_stack=2, pretrain_steps=0, finetune_steps=10, hidden=(16, 16),
+            budget=4, pool_size=200, test_size=60, warmup=12, segment_length=5, num_samples=10, subspace_dim=20,
+            compile_cache=False)
+
+
+def test_image_defaults_apply_to_settings_left_at_their_state_default():
+    cfg = RunConfig(dataset="x")
+    eff, applied = image_defaults(cfg, True)
+    assert (eff.task.warmup, eff.task.segment_length, eff.model.hidden) == (150, 10, (256, 256))
+    assert eff.method.options == {"subspace": "random", "subspace_dim": 500}
+    assert applied == {"warmup": 150, "segment_length": 10, "hidden": [256, 256], "subspace": "random", "subspace_dim": 500}
+    assert image_defaults(cfg, False) == (cfg, {})
+    kept, _ = image_defaults(RunConfig(dataset="x", warmup=20, subspace_dim=64, model="mlp"), True)
+    assert (kept.task.warmup, kept.task.segment_length, kept.model.hidden, kept.method.options) == (20, 10, (64, 64), {"subspace_dim": 64})
+    assert image_defaults(RunConfig(dataset="x", image_defaults=False), True)[1] == {}
+    assert "image" not in RunConfig().to_dict() and RunConfig(encoder="resnet18").to_dict()["image"]["encoder"] == "resnet18"
+
+
+@pytest.mark.parametrize("method", ["laplace", "llmcmc"])
+def test_laplace_and_llmcmc_refuse_image_data_in_one_line(tmp_path, method):
+    from prefekf.experiments.runner import run
+
+    path, _ = write_image_hdf5(tmp_path / "img.hdf5", n_traj=4, length=10, size=32)
+    with pytest.raises(ConfigError, match=f"method={method}: not available on image data") as e:
+        tiny = {k: v for k, v in TINY.items() if k not in ("subspace_dim", "num_samples")}
+        run(RunConfig(dataset=str(path), method=method, **tiny), tmp_path / "run")
+    assert "\n" not in str(e.value) and not (tmp_path / "run").exists()
+
+
+def test_conv_model_on_state_data_and_mlp_without_state_are_refused(tmp_path):
+    from prefekf.data.datasets import make_synthetic
+    from prefekf.experiments.image_runs import prepare_data_task
+
+    with pytest.raises(ConfigError, match="model=conv"):
+        prepare_data_task(RunConfig(dataset="synthetic", model="conv"), make_synthetic())
+    with pytest.raises(ConfigError, match="model=mlp"):
+        prepare_data_task(RunConfig(dataset="x", model="mlp"), image_dataset(n_traj=4, length=10, size=32))
+
+
+def test_pooled_task_rows_hold_segment_means():
+    from prefekf.data.pairs import Normalizer, QuerySet
+    from prefekf.learning.task import Task
+
+    ds = image_dataset(n_traj=2, length=6, size=8)
+    e = np.arange(12 * 2, dtype=np.float32).reshape(12, 2)
+    qs = QuerySet(np.array([0]), np.array([3]), np.array([6]), np.array([3]), np.array([0]), np.array([1]))
+    task = Task(ds, "segments", 3, Normalizer(np.zeros(2), np.ones(2)), e, qs, np.ones(1), qs, np.ones(1), qs, np.ones(1), 0.0,
+                np.arange(2), np.arange(2))
+    pooled = pooled_task(task)
+    assert pooled.max_len == 1 and pooled.pool.a_len.tolist() == [1]
+    np.testing.assert_allclose(pooled.states[0], e[0:3].mean(0))
+    np.testing.assert_allclose(pooled.states[6], e[6:9].mean(0))
+
+
+@pytest.fixture(scope="module")
+def ekf_run(tmp_path_factory):
+    from prefekf.experiments.runner import run
+
+    root = tmp_path_factory.mktemp("pix")
+    path, _ = write_image_hdf5(root / "img.hdf5", n_traj=12, length=40, size=32)
+    return run(RunConfig(dataset=str(path), **TINY), root / "run"), root
+
+
+@pytest.mark.slow
+def test_tiny_end_to_end_pixel_run(ekf_run):
+    res, root = ekf_run
+    rows = res.rows
+    assert len(rows) == TINY["budget"] + 1 and all(np.isfinite(r["test_loglik"]) for r in rows)
+    assert res.summary["reward_quality"]["epic"] is None  # no simulator state in the file
+    assert res.summary["reward_quality"]["segment_return_pearson"] is not None
+    assert (root / "run" / "encoder.npz").is_file()
+    import json
+
+    cfg = json.loads((root / "run" / "config.json").read_text())
+    assert cfg["task"]["warmup"] == 12 and cfg["resolved"]["image"]["model"] == "conv"
+    assert cfg["resolved"]["method"]["subspace"] == "random" and cfg["image"]["frame_stack"] == 2
+
+
+@pytest.mark.slow
+def test_embedding_cache_equals_a_direct_forward_pass(ekf_run):
+    res, _ = ekf_run
+    task, info = res.task, res.task.image
+    rows = covered_rows(task.dataset.num_states, [task.test])[:50]
+    stacks = frame_stack_rows(task.dataset, rows, info.model.encoder.frame_stack)
+    frames = task.dataset.frames.read(stacks.reshape(-1)).reshape(*stacks.shape, 32, 32, 3)
+    x = jnp.asarray(np.concatenate(list(np.moveaxis(frames, 1, 0)), axis=-1))  # oldest frame's channels first
+    direct = info.model.encoder.apply({k: jnp.asarray(v) for k, v in info.encoder_params.items()}, x)
+    np.testing.assert_allclose(task.states[rows], direct, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_the_filter_touches_the_head_only(ekf_run):
+    res, root = ekf_run
+    info = res.task.image
+    before = {k: v.copy() for k, v in info.encoder_params.items()}
+    state = res.state
+    assert state.basis.shape == (res.model.num_params, TINY["subspace_dim"]) and res.model.obs_dim == 16
+    assert res.model.num_params == info.model.head.num_params
+    step = jax.jit(res.method.update)
+    pair = res.task.pool_pair(3)
+    for i in range(3):
+        state, _ = step(jax.random.key(i), state, pair)
+    assert all(np.array_equal(before[k], info.encoder_params[k]) for k in before)
+    with np.load(root / "run" / "encoder.npz") as f:
+        assert all(np.array_equal(f[f"encoder/{k}"], before[k]) for k in before)
+    np.testing.assert_array_equal(res.task.image.theta_star, np.asarray(res.model.fitted))
+
+
+@pytest.mark.slow
+def test_load_run_and_load_reward_take_frames(ekf_run):
+    from prefekf.experiments.runner import load_run
+    from prefekf.offline_rl.learned_reward import load_reward
+
+    res, root = ekf_run
+    loaded = load_run(root / "run")
+    assert loaded.config.task.warmup == 12 and loaded.frame_reward is not None
+    frames = res.task.dataset.frames.read(np.arange(40))
+    mean, std = load_reward(root / "run")(frames)
+    want = res.frame_reward(frames)
+    np.testing.assert_allclose(mean, want[0], rtol=1e-5, atol=1e-6)
+    assert mean.shape == (40,) and std.shape == (40,)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["ensemble", "dropout"])
+def test_baselines_run_on_image_data(tmp_path, method):
+    from prefekf.experiments.runner import run
+
+    path, _ = write_image_hdf5(tmp_path / "img.hdf5", n_traj=8, length=30, size=32)
+    opts = {"warmup_steps": 20, "update_steps": 5}
+    tiny = {k: v for k, v in TINY.items() if k not in ("subspace_dim", "num_samples")}
+    res = run(RunConfig(dataset=str(path), method=method, method_options=opts, **{**tiny, "budget": 2}))
+    assert np.isfinite(res.final["test_loglik"]) and res.model.fitted is not None
