@@ -200,3 +200,15 @@ def test_ties_are_coin_flips_and_straddling_segments_stay(tmp_path: Path):
     i = int(np.flatnonzero(straddle)[0])
     rows = slice(int(task.pool.a_start[i]), int(task.pool.a_start[i] + task.pool.a_len[i]))
     assert ra[i] == goal_rewards(ds.observations[rows], "sparse").sum() > 0  # the arrival counts
+
+
+def test_the_reference_build_is_recorded_for_every_maze_task():
+    from prefekf.data.datasets.maze_generated import MAZE_TASKS
+    from prefekf.data.datasets.reference_builds import reference_checksums
+
+    for name in MAZE_TASKS:
+        for seed in (0, 1):
+            sums = reference_checksums(name, seed)
+            assert sums is not None and {"observations", "rewards", "infos/goal", "infos/reward_dense"} <= set(sums), name
+    assert reference_checksums("maze2d-umaze", 0)["observations"] == reference_checksums("maze2d-umaze-dense", 0)["observations"]
+    assert reference_checksums("maze2d-umaze", 0)["rewards"] != reference_checksums("maze2d-umaze-dense", 0)["rewards"]

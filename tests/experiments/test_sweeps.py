@@ -105,7 +105,8 @@ def test_presets_small_and_paper_scale(tmp_path):
         assert "budget" not in paper.base and "pool_size" not in paper.base
     main = sweeps.preset("main")
     assert main.methods == ("ekf", "ensemble", "dropout", "laplace", "llmcmc") and main.all_acquisitions == ("infogain", "random")
-    assert main.tasks == ("halfcheetah-mixed", "hopper-mixed", "walker2d-mixed") and main.base["budget"] == 20
+    assert main.tasks == ("halfcheetah-mixed", "hopper-mixed", "walker2d-mixed", "maze2d-umaze", "maze2d-medium",
+                          "maze2d-large") and main.base["budget"] == 20
     assert sweeps.preset("acquisition").all_acquisitions == ("disagreement", "entropy", "random")
     assert sweeps.preset("same-m").base["num_samples"] == 5
     sc = sweeps.plan(sweeps.preset("same-compute"))

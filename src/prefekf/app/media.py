@@ -9,6 +9,9 @@
   at 1×.
 - **Plot** otherwise (SOAR, plain HDF5 files): the state features over time as JSON, drawn
   by the page as synchronised line plots, with the task text.
+- **Maze** for the Maze2D tasks (media kind ``maze``, with or without rendering): a
+  top-down plot of the maze with the segment's path and goal, as JSON
+  (:mod:`prefekf.app.maze_media`).
 
 Videos are rendered lazily — only for segments that are asked (or likely to be asked
 next: :meth:`Media.prerender`) — by one thread that owns the OpenGL context, and cached
@@ -30,6 +33,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from ..data.datasets import TrajectoryDataset, cache_root
+from .maze_media import MAZE_TASK_TEXT, maze_view
 from .records import Segment
 
 __all__ = ["Media", "VideoSource", "video_source", "MEDIA_NAME"]
@@ -142,13 +146,18 @@ class Media:
                  cache_dir: str | os.PathLike | None = None):
         self.ds, self.size = ds, int(size)
         src, why = video_source(ds) if render else (None, "rendering switched off")
+        self.maze = maze_view(ds)
+        if self.maze is not None:
+            src, why = None, "a Maze2D task: a top-down plot of the maze"
         self.source, self.reason = src, why
-        self.kind = "video" if src is not None else "plot"
+        self.kind = "video" if src is not None else ("maze" if self.maze is not None else "plot")
         self.dir = Path(cache_dir) if cache_dir is not None else cache_root() / "media" / f"{fingerprint[:16]}-{self.size}px"
         obs = ds.observations
         self._lo, self._hi = np.percentile(obs, 1, axis=0), np.percentile(obs, 99, axis=0)
         md = ds.metadata
         self.task_text = str(md.get("canonical_task") or md.get("task") or md.get("description") or ds.name)
+        if self.maze is not None:
+            self.task_text = MAZE_TASK_TEXT
         names = md.get("proprio_fields") or md.get("observation_names")
         self.feature_names = list(names) if names and len(names) == ds.obs_dim else [f"s{i}" for i in range(ds.obs_dim)]
         self.fps = 20.0
@@ -190,6 +199,8 @@ class Media:
 
     # -- plots
     def plot(self, seg: Segment) -> dict[str, Any]:
+        if self.maze is not None:
+            return self.maze.segment(seg)
         x = self.ds.observations[seg.start: seg.start + seg.length]
         span = np.where(self._hi > self._lo, self._hi - self._lo, 1.0)
         scaled = np.clip((x - self._lo) / span, -0.25, 1.25)

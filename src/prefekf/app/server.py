@@ -192,7 +192,7 @@ def _api_routes(app: Any, session: AnnotationSession, media: Media | None) -> No
         seg = media.parse(name) if media is not None else None
         if seg is None:
             raise HTTPException(404, "not a segment of this dataset")
-        if media.kind == "plot":
+        if media.ext == "json":  # plots and maze plots
             return media.plot(seg)
         return FileResponse(media.video(seg), media_type="video/webm", headers={"Cache-Control": "max-age=86400"})
 

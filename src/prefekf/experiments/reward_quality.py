@@ -14,8 +14,10 @@ segments** (both slots of every test pair):
   ``(s, a, s')``: the built-in MuJoCo tasks (and D4RL files naming a v5 env with stored
   ``infos/qpos`` / ``infos/qvel``), from the simulator state
   (:func:`prefekf.data.datasets.mujoco_rewards.epic_to_true_reward`: 10,000 coverage
-  transitions, 256 state / action samples from the dataset), and the synthetic task,
-  whose reward is a known function of the state. None elsewhere.
+  transitions, 256 state / action samples from the dataset), and the tasks whose reward is
+  a known function of the observation: the synthetic task and the Maze2D tasks
+  (:func:`prefekf.data.datasets.maze_layout.goal_rewards` of the task's ``reward``; the goal
+  is part of the observation). None elsewhere.
 
 Everything is None without ground-truth rewards (a dataset without rewards, SOAR's
 success/failure labels).
@@ -48,11 +50,24 @@ def _finite(x: float | None) -> float | None:
     return None if x is None or not np.isfinite(x) else float(x)
 
 
-def _synthetic_epic(key: jax.Array, reward: Callable[[np.ndarray], np.ndarray], ds: TrajectoryDataset, gamma: float) -> float:
-    """EPIC between two state rewards on the synthetic task: coverage ``(s_t, s_{t+1})``
-    within trajectories, ``D_S`` the stored states (actions are unused by both)."""
-    from ..data.datasets import synthetic_reward
+def _observation_reward(ds: TrajectoryDataset) -> Callable[[np.ndarray], np.ndarray] | None:
+    """The true reward of ``ds`` as a function of its observations, where it is one."""
+    if ds.kind == "synthetic":
+        from ..data.datasets import synthetic_reward
 
+        return synthetic_reward
+    from ..data.datasets.maze_layout import REWARD_KINDS, goal_rewards, layout_of_metadata
+
+    kind = ds.metadata.get("reward")
+    if layout_of_metadata(ds.metadata) is not None and kind in REWARD_KINDS and ds.obs_dim == 6:
+        return lambda obs: goal_rewards(obs, kind)
+    return None
+
+
+def _state_epic(key: jax.Array, true_fn: Callable[[np.ndarray], np.ndarray], reward: Callable[[np.ndarray], np.ndarray],
+                ds: TrajectoryDataset, gamma: float) -> float:
+    """EPIC between two rewards of the observation: coverage ``(s_t, s_{t+1})`` within
+    trajectories, ``D_S`` the stored states (actions are unused by both)."""
     last = np.zeros(ds.num_states, bool)
     last[ds.starts + ds.lengths - 1] = True
     rows = np.flatnonzero(~last)
@@ -61,7 +76,7 @@ def _synthetic_epic(key: jax.Array, reward: Callable[[np.ndarray], np.ndarray], 
     obs = ds.observations
     no_actions = np.zeros((obs.shape[0], 1), np.float32)
     S, A = sample_from_marginals(rng, obs, no_actions, _NUM_SAMPLES)
-    return epic_distance(state_reward(synthetic_reward), state_reward(reward), obs[idx], no_actions[idx], obs[idx + 1], S, A,
+    return epic_distance(state_reward(true_fn), state_reward(reward), obs[idx], no_actions[idx], obs[idx + 1], S, A,
                          gamma=gamma)
 
 
@@ -69,8 +84,9 @@ def true_reward_epic(key: jax.Array, reward: Callable[[np.ndarray], np.ndarray],
                      gamma: float = 0.99) -> float | None:
     """EPIC distance of a per-observation reward to the dataset's true reward, or None
     where the true reward cannot be evaluated (module docstring)."""
-    if ds.kind == "synthetic":
-        return _synthetic_epic(key, reward, ds, gamma)
+    true_fn = _observation_reward(ds)
+    if true_fn is not None:
+        return _state_epic(key, true_fn, reward, ds, gamma)
     path = ds.metadata.get("path")
     if not path:
         return None

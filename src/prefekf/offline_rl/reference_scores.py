@@ -11,7 +11,12 @@ Lookup order for a D4RL-schema file:
    averaged over ``E`` seeded episodes of the recipe's length, computed once and cached
    in a side JSON file next to the dataset (:func:`sidecar_path`; the HDF5 file is never
    modified, so its arrays stay those of the recipe version);
-3. otherwise None (a user's D4RL / Minari file without references).
+3. a built-in Maze2D task (its metadata names the ``maze2d-waypoint-planner`` recipe): D4RL's
+   maze2d normalisation with references computed by the same generator — uniform random
+   actions for ``R_random``, the noise-free waypoint planner to the fixed evaluation goal
+   for ``R_best`` (:func:`prefekf.data.datasets.maze_env.reference_returns`), ``E``
+   episodes each in the evaluation environment, cached in the side file the same way;
+4. otherwise None (a user's D4RL / Minari file without references).
 
 The side file records the settings it was computed with (env id, episode count, seed,
 episode length, ``best_params``); a side file with other settings is recomputed.
@@ -119,6 +124,30 @@ def _settings(md: dict[str, Any], num_episodes: int, seed: int) -> dict[str, Any
     }
 
 
+def _maze_settings(md: dict[str, Any], num_episodes: int, seed: int) -> dict[str, Any] | None:
+    """The settings that define the references of a Maze2D file, or None."""
+    if md.get("recipe") != "maze2d-waypoint-planner" or not md.get("maze") or not md.get("env_id"):
+        return None
+    return {"version": _SIDECAR_VERSION, "kind": "maze2d", "env_id": str(md["env_id"]), "maze": str(md["maze"]),
+            "reward": str(md.get("reward", "sparse")), "max_episode_steps": int(md.get("max_episode_steps", 1000)),
+            "maze_recipe_version": md.get("recipe_version"), "num_episodes": int(num_episodes), "seed": int(seed)}
+
+
+def _compute(settings: dict[str, Any], num_episodes: int, seed: int) -> dict[str, list[float]]:
+    """The reference returns these settings name (locomotion controllers or a maze's)."""
+    if settings.get("kind") == "maze2d":
+        from ..data.datasets.maze_env import reference_returns
+
+        return reference_returns(settings["maze"], settings["reward"], episode_seeds(seed, num_episodes), seed=seed,
+                                 max_episode_steps=settings["max_episode_steps"])
+    return compute_reference_returns(settings["env_id"], np.asarray(settings["best_params"]), num_episodes=num_episodes,
+                                     seed=seed, max_episode_steps=settings["max_episode_steps"])
+
+
+_NOTES = {"maze2d": "R_random: uniform random actions; R_best: the generator's noise-free waypoint planner to the fixed "
+                    "goal (prefekf.offline_rl.reference_scores)"}
+
+
 def _read_sidecar(path: Path, settings: dict[str, Any]) -> dict[str, Any] | None:
     try:
         data = json.loads(path.read_text())
@@ -171,7 +200,7 @@ def reference_scores(
     lo, hi = attrs.get(REF_MIN_ATTR), attrs.get(REF_MAX_ATTR)
     if isinstance(lo, (int, float)) and isinstance(hi, (int, float)):
         return ReferenceScores(float(lo), float(hi), "attrs")
-    settings = _settings(attrs, num_episodes, seed)
+    settings = _settings(attrs, num_episodes, seed) or _maze_settings(attrs, num_episodes, seed)
     if settings is None:
         return None
     side = sidecar_path(p)
@@ -179,20 +208,15 @@ def reference_scores(
     if data is None:
         if not compute:
             return None
-        rets = compute_reference_returns(
-            settings["env_id"],
-            np.asarray(settings["best_params"]),
-            num_episodes=num_episodes,
-            seed=seed,
-            max_episode_steps=settings["max_episode_steps"],
-        )
+        rets = _compute(settings, num_episodes, seed)
         data = {
             **settings,
             **rets,
             REF_MIN_ATTR: float(np.mean(rets["random_returns"])),
             REF_MAX_ATTR: float(np.mean(rets["best_returns"])),
             "dataset": p.name,
-            "note": "R_random: uniform random actions; R_best: the generator's pi_best (prefekf.offline_rl.reference_scores)",
+            "note": _NOTES.get(settings.get("kind"), "R_random: uniform random actions; R_best: the generator's pi_best "
+                                                     "(prefekf.offline_rl.reference_scores)"),
         }
         _write_json_atomic(side, data)
     return ReferenceScores(float(data[REF_MIN_ATTR]), float(data[REF_MAX_ATTR]), str(side))

@@ -117,10 +117,48 @@
     close() { this.closed = true; this.els.forEach((c) => (c.dataset.playing = "false")); }
   }
 
+  class MazePair extends PlotPair {   // Maze2D: the maze from above, the path, the goal (app/maze_media.py)
+    drawOne(c, seg, f) {
+      const g = c.getContext("2d"), W = c.width, H = c.height, pad = 12, textH = 66, m = seg.maze, n = seg.path.length;
+      const s = Math.min((W - 2 * pad) / (m.cols * m.cell), (H - 2 * pad - textH) / (m.rows * m.cell));
+      const ox = (W - m.cols * m.cell * s) / 2, X = (x) => ox + (x - m.x0) * s, Y = (y) => pad + (m.y0 - y) * s;
+      g.fillStyle = "#fff"; g.fillRect(0, 0, W, H);
+      m.walls.forEach((row, i) => row.forEach((wall, j) => {
+        g.fillStyle = wall ? "#6b5a48" : "#f4f1ea";
+        g.fillRect(ox + j * m.cell * s, pad + i * m.cell * s, m.cell * s + 0.5, m.cell * s + 0.5);
+      }));
+      const last = seg.goals.length - 1;
+      seg.goals.forEach((goal, k) => {
+        const now = k === last;
+        g.fillStyle = now ? "rgba(217,72,15,0.16)" : "rgba(217,72,15,0.07)";
+        g.beginPath(); g.arc(X(goal.x), Y(goal.y), seg.radius * s, 0, 2 * Math.PI); g.fill();
+        g.fillStyle = now ? "#d9480f" : "#eaa07c";
+        g.beginPath(); g.arc(X(goal.x), Y(goal.y), 6, 0, 2 * Math.PI); g.fill();
+        if (last > 0) { g.fillStyle = "#333"; g.font = "12px system-ui"; g.fillText(`goal ${k + 1}`, X(goal.x) + 8, Y(goal.y) - 8); }
+        g.strokeStyle = now ? "#2f6fdf" : "#9bbcf2"; g.lineWidth = 2.5; g.beginPath();
+        for (let i = goal.first; i <= Math.min(n - 1, goal.last + 1); i++) {
+          const [x, y] = seg.path[i]; i === goal.first ? g.moveTo(X(x), Y(y)) : g.lineTo(X(x), Y(y));
+        }
+        g.stroke();
+      });
+      const [sx, sy] = seg.path[0];
+      g.strokeStyle = "#1d2430"; g.lineWidth = 2; g.beginPath(); g.arc(X(sx), Y(sy), 5, 0, 2 * Math.PI); g.stroke();
+      const i = Math.min(Math.floor(f), n - 1), [px, py] = seg.path[i];
+      g.fillStyle = "#1d2430"; g.beginPath(); g.arc(X(px), Y(py), 5, 0, 2 * Math.PI); g.fill();
+      const sm = seg.summary, ty = H - textH + 16;
+      g.fillStyle = "#333"; g.font = "14px system-ui";
+      g.fillText(`distance to goal: ${sm.start_distance.toFixed(2)} → ${sm.end_distance.toFixed(2)}  (closest ${sm.closest.toFixed(2)})`, pad, ty);
+      g.fillText(`steps within ${seg.radius} of the goal: ${sm.steps_within_radius} of ${n}`, pad, ty + 20);
+      g.fillText(sm.goal_changes ? `goal reached; a new goal after it · step ${i + 1} / ${n}` : `step ${i + 1} / ${n}`, pad, ty + 40);
+      c.dataset.playing = "true"; c.dataset.frame = String(Math.floor(f));
+    }
+  }
+
   async function makePlayer(query) {
     if (query.media_kind === "video") return new VideoPair(query.media);
     const [left, right] = await Promise.all([api("GET", query.media.left), api("GET", query.media.right)]);
     if (left.task) { $("task").textContent = left.task; $("task").hidden = false; }
+    if (left.kind === "maze") return new MazePair({ left, right });
     return new PlotPair({ left, right });
   }
 

@@ -9,7 +9,9 @@ of the reference build (``reference_builds.json``: task → dataset seed → fie
 same hashes a generated file carries in its ``prefekf_checksums`` attribute), and
 ``prefekf datasets`` says whether the cached file is that build or names the fields that
 differ. Only the default size (:data:`~prefekf.data.datasets.mujoco_generated.DEFAULT_NUM_STATES`
-states) and default options have a reference.
+states) and default options have a reference. The Maze2D tasks are recorded the same way
+(their build's versions under ``built_with_maze2d``); their generator's arithmetic is
+CPU-independent too (:mod:`prefekf.data.datasets.maze_recipe`), their simulation MuJoCo's.
 """
 
 from __future__ import annotations

@@ -2,7 +2,9 @@
 names a sweep accepts, and :func:`resolve_spec` (preset, then sweep file, then flags).
 
 Small CPU scale (default): built-in tasks halfcheetah-mixed, hopper-mixed,
-walker2d-mixed, seeds 0–2, budget 20, pool 3,000, test 1,000 pairs. Paper scale: 12 seeds
+walker2d-mixed, seeds 0–2, budget 20, pool 3,000, test 1,000 pairs; the ``main`` preset
+(and ``calibration``, its grid) adds the navigation tasks maze2d-umaze, maze2d-medium,
+maze2d-large (the paper's three domains, §5: locomotion and navigation built in). Paper scale: 12 seeds
 and the run defaults (budget 60, pool 150,000, test 3,000). The ``soar`` preset takes the
 folder of SOAR task folders (``--soar-root`` or ``$PREFEKF_SOAR_ROOT``): SOAR is real
 WidowX robot data (Zhou et al. 2024, "Autonomous improvement of instruction following
@@ -21,13 +23,15 @@ from ...learning.config import ConfigError
 from ...posteriors import METHODS
 from .spec import SweepSpec, load_spec_file, merge_spec
 
-__all__ = ["PRESETS", "OFFLINE_RL_PRESET", "offline_rl_preset", "preset", "resolve_spec", "canonical_task", "task_label", "find_soar_tasks", "ALL_METHODS", "BASELINES",
+__all__ = ["MAIN_TASKS", "PRESETS", "OFFLINE_RL_PRESET", "offline_rl_preset", "preset", "resolve_spec", "canonical_task", "task_label", "find_soar_tasks", "ALL_METHODS", "BASELINES",
            "SAME_COMPUTE_UPDATE_STEPS"]
 
 #: Every registered posterior method (PreferenceEKF first), and the baselines.
 ALL_METHODS = tuple(METHODS)
 BASELINES = tuple(m for m in METHODS if m != "ekf")
 SMALL_TASKS = ("halfcheetah-mixed", "hopper-mixed", "walker2d-mixed")
+#: The ``main`` preset's tasks: the locomotion tasks and the sparse-reward Maze2D tasks.
+MAIN_TASKS = (*SMALL_TASKS, "maze2d-umaze", "maze2d-medium", "maze2d-large")
 SMALL_SEEDS = (0, 1, 2)
 PAPER_SEEDS = tuple(range(12))
 #: Small CPU scale: every run a few minutes at most on 2 cores (paper scale: RunConfig defaults).
@@ -82,7 +86,7 @@ def find_soar_tasks(root: str | os.PathLike) -> list[str]:
 
 
 def _preset_main(scale: dict) -> dict:
-    return dict(methods=ALL_METHODS, acquisitions=("infogain",))
+    return dict(tasks=MAIN_TASKS, methods=ALL_METHODS, acquisitions=("infogain",))
 
 
 def _preset_acquisition(scale: dict) -> dict:
@@ -124,7 +128,7 @@ def _preset_subspace_ablation(scale: dict) -> dict:
 def _preset_calibration(scale: dict) -> dict:
     # Every run records ECE, Brier and the final reliability diagram; this is the main grid,
     # so a calibration report can reuse the main preset's RESULTS_DIR (all runs are skipped).
-    return dict(methods=ALL_METHODS, acquisitions=("infogain",))
+    return dict(tasks=MAIN_TASKS, methods=ALL_METHODS, acquisitions=("infogain",))
 
 
 def _preset_soar(scale: dict) -> dict:
@@ -179,7 +183,8 @@ def preset(name: str, *, paper_scale: bool = False, soar_root: str | os.PathLike
     """The sweep of one of the paper's experiments (see the module docstring).
 
     Small CPU scale (default): built-in tasks halfcheetah-mixed, hopper-mixed,
-    walker2d-mixed, seeds 0–2, and :data:`SMALL_BASE` (budget 20, pool 3,000, test 1,000
+    walker2d-mixed (``main`` and ``calibration``: :data:`MAIN_TASKS`, with the Maze2D
+    tasks), seeds 0–2, and :data:`SMALL_BASE` (budget 20, pool 3,000, test 1,000
     pairs). Paper scale: 12 seeds and the RunConfig defaults (budget 60, pool 150,000,
     test 3,000). Scaling presets use walker2d-mixed only and active querying only.
     """
