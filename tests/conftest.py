@@ -1,10 +1,55 @@
-"""Session fixtures shared by all tests; the builders live in ``testkit``."""
+"""Session fixtures shared by all tests; the builders live in ``testkit``.
+
+One JAX persistent compilation cache serves the whole test run: many tests compile the
+same tiny configs (a new ``prefekf.run`` builds new closures, so JAX's in-memory cache
+misses, but the program is the same and the persistent cache hits). A cached executable
+is the same binary, so results are unchanged. The folder is a fresh temporary one for
+each run (never the user's cache folder: ``enable_compile_cache`` keeps a folder that is
+already configured), is handed to every subprocess the tests start through the
+environment, and is removed at the end."""
 
 from __future__ import annotations
+
+import os
+import shutil
+import tempfile
 
 import pytest
 
 from prefekf.data.datasets import make_synthetic
+
+#: Set by the process that created the cache folder (pytest, or the xdist controller), so
+#: that worker processes and the subprocesses tests start use the same one.
+_OWNER = "PREFEKF_TEST_JAX_CACHE_OWNER"
+_created: list[str] = []
+
+
+def pytest_configure(config):
+    import jax
+    from jax.experimental.compilation_cache import compilation_cache as cc
+
+    folder = os.environ.get("JAX_COMPILATION_CACHE_DIR") if os.environ.get(_OWNER) else None
+    if not folder:
+        folder = tempfile.mkdtemp(prefix="prefekf-tests-jax-cache-")
+        os.environ[_OWNER] = str(os.getpid())
+        _created.append(folder)
+    # the environment: subprocesses (prefekf run, annotate servers, Ray workers) read it at import
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = folder
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+    jax.config.update("jax_compilation_cache_dir", folder)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    cc.reset_cache()
+
+
+def pytest_unconfigure(config):
+    for folder in _created:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def jax_cache_dir() -> str:
+    """The run's JAX compilation cache folder (for flags such as ``sweep --jax-cache``)."""
+    return os.environ["JAX_COMPILATION_CACHE_DIR"]
 
 
 @pytest.fixture(scope="session")

@@ -1,6 +1,7 @@
 """Shared pieces of the app tests: one tiny synthetic config and its compiled engine (so
 sessions start in milliseconds), a tiny MuJoCo dataset file with simulator states, a
-dataset without rewards, and a server subprocess helper."""
+dataset without rewards, and a server subprocess helper. (The JAX compilation cache is the
+whole test run's: tests/conftest.py.)"""
 
 from __future__ import annotations
 
@@ -19,24 +20,6 @@ from prefekf.app.records import annotation_task  # noqa: E402
 from prefekf.data.datasets import make_synthetic, write_d4rl_hdf5  # noqa: E402
 
 from apphelpers import TINY  # noqa: E402
-
-
-@pytest.fixture(scope="package", autouse=True)
-def compilation_cache(tmp_path_factory):
-    """JAX's persistent compilation cache while the app tests run: the sessions, replays
-    and runs of one config compile the same steps; a cached executable is the same binary,
-    so results are unchanged. Switched off again afterwards."""
-    import jax
-    from jax.experimental.compilation_cache import compilation_cache as cc
-
-    old = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
-    jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.mktemp("jax-cache")))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    cc.reset_cache()
-    yield
-    jax.config.update("jax_compilation_cache_dir", old[0])
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", old[1])
-    cc.reset_cache()
 
 
 @pytest.fixture(scope="session")
@@ -68,10 +51,9 @@ def make_session(tmp_path, tiny_config, tiny_engine):
 
 
 @pytest.fixture(scope="session")
-def server_env(tmp_path_factory) -> dict:
-    """Environment of server subprocesses: one JAX compilation cache for all of them."""
-    return {"JAX_COMPILATION_CACHE_DIR": str(tmp_path_factory.mktemp("server-jax-cache")),
-            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "MUJOCO_GL": "egl"}
+def server_env(jax_cache_dir) -> dict:
+    """Environment of server subprocesses: the test run's JAX compilation cache (tests/conftest.py)."""
+    return {"JAX_COMPILATION_CACHE_DIR": jax_cache_dir, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "MUJOCO_GL": "egl"}
 
 
 @pytest.fixture(scope="session")
