@@ -65,6 +65,23 @@ def test_evaluation_environment_and_reference_scores(maze_file):
     assert reference_scores(maze_file, num_episodes=3, compute=False) == refs  # read back from the side file
 
 
+def test_maze_references_default_to_100_episodes(maze_file, tmp_path, monkeypatch):
+    import shutil
+
+    from prefekf.data.datasets import maze_env
+    from prefekf.offline_rl.reference_scores import reference_scores
+
+    seen = []
+
+    def fake(maze, reward, reset_seeds, *, seed, max_episode_steps):
+        seen.append((maze, reward, len(reset_seeds), max_episode_steps))
+        return {"random_returns": [0.0] * len(reset_seeds), "best_returns": [200.0] * len(reset_seeds)}
+
+    monkeypatch.setattr(maze_env, "reference_returns", fake)
+    copy = shutil.copy(maze_file, tmp_path / "copy.hdf5")
+    assert reference_scores(copy)[:2] == (0.0, 200.0) and seen == [("umaze", "sparse", 100, 300)]
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize(("method", "acquisition"), [(m, "infogain") for m in sorted(FAST_OPTIONS)]
                          + [("ekf", a) for a in ("disagreement", "entropy", "epig", "random")])

@@ -14,7 +14,7 @@ Lookup order for a D4RL-schema file:
 3. a built-in Maze2D task (its metadata names the ``maze2d-waypoint-planner`` recipe): D4RL's
    maze2d normalisation with references computed by the same generator — uniform random
    actions for ``R_random``, the noise-free waypoint planner to the fixed evaluation goal
-   for ``R_best`` (:func:`prefekf.data.datasets.maze_env.reference_returns`), ``E``
+   for ``R_best`` (:func:`prefekf.data.datasets.maze_env.reference_returns`), 100
    episodes each in the evaluation environment, cached in the side file the same way;
 4. otherwise None (a user's D4RL / Minari file without references).
 
@@ -144,6 +144,7 @@ def _compute(settings: dict[str, Any], num_episodes: int, seed: int) -> dict[str
                                      seed=seed, max_episode_steps=settings["max_episode_steps"])
 
 
+_MAZE_EPISODES = 100
 _NOTES = {"maze2d": "R_random: uniform random actions; R_best: the generator's noise-free waypoint planner to the fixed "
                     "goal (prefekf.offline_rl.reference_scores)"}
 
@@ -182,7 +183,7 @@ def _unlink_quietly(tmp: str) -> None:
 def reference_scores(
     path: str | os.PathLike[str],
     *,
-    num_episodes: int = 10,
+    num_episodes: int | None = None,
     seed: int = 0,
     compute: bool = True,
 ) -> ReferenceScores | None:
@@ -190,7 +191,9 @@ def reference_scores(
 
     Args:
         path: the dataset file.
-        num_episodes: episodes per controller for a generated task.
+        num_episodes: episodes per controller for a generated task (default 10; 100 for a
+            Maze2D task, whose random-action returns are mostly 0 with the odd start near
+            the goal, so 10 episodes would leave the zero point noisy).
         seed: seed of those episodes.
         compute: compute and cache missing references of a generated task; with False,
             only existing attributes or a matching side file are used.
@@ -200,7 +203,7 @@ def reference_scores(
     lo, hi = attrs.get(REF_MIN_ATTR), attrs.get(REF_MAX_ATTR)
     if isinstance(lo, (int, float)) and isinstance(hi, (int, float)):
         return ReferenceScores(float(lo), float(hi), "attrs")
-    settings = _settings(attrs, num_episodes, seed) or _maze_settings(attrs, num_episodes, seed)
+    settings = _settings(attrs, num_episodes or 10, seed) or _maze_settings(attrs, num_episodes or _MAZE_EPISODES, seed)
     if settings is None:
         return None
     side = sidecar_path(p)
@@ -208,7 +211,7 @@ def reference_scores(
     if data is None:
         if not compute:
             return None
-        rets = _compute(settings, num_episodes, seed)
+        rets = _compute(settings, settings["num_episodes"], seed)
         data = {
             **settings,
             **rets,
