@@ -45,9 +45,9 @@ def test_patch_convolution_equals_the_strided_convolution():
 
 def test_resnet18_names_and_first_layer_inflation():
     net = ResNet18(frame_stack=3, image_size=32)
-    p = net.init(jax.random.key(0))
+    p = jax.eval_shape(net.init, jax.random.key(0))
     assert p["conv1.weight"].shape == (64, 9, 7, 7) and "layer4.1.bn2.running_var" in p and "layer2.0.downsample.0.weight" in p
-    assert sum(v.size for k, v in p.items() if "running" not in k) == 11_176_512 + 6 * 64 * 49  # torchvision less fc, conv1 over 9 channels
+    assert sum(int(np.prod(v.shape)) for k, v in p.items() if "running" not in k) == 11_176_512 + 6 * 64 * 49  # torchvision less fc, conv1 over 9 channels
     w = np.random.default_rng(0).normal(size=(64, 3, 7, 7)).astype(np.float32)
     big = inflate_first_conv(w, 3)
     np.testing.assert_allclose(big.reshape(64, 3, 3, 7, 7).sum(1), w, rtol=1e-5)
@@ -56,7 +56,7 @@ def test_resnet18_names_and_first_layer_inflation():
 @pytest.mark.slow
 def test_resnet18_forward_shape_and_batch_independence():
     net = ResNet18(frame_stack=1, image_size=32)
-    p = net.init(jax.random.key(0))
+    p = jax.jit(net.init)(jax.random.key(0))
     out = jax.jit(net.apply)(p, _frames(3))
     assert out.shape == (3, 512) and np.all(np.isfinite(out))
     np.testing.assert_allclose(net.apply(p, _frames(3)[:1]), out[:1], rtol=1e-4, atol=1e-4)

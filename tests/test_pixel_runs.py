@@ -150,3 +150,19 @@ def test_baselines_run_on_image_data(tmp_path, method):
     tiny = {k: v for k, v in TINY.items() if k not in ("subspace_dim", "num_samples")}
     res = run(RunConfig(dataset=str(path), method=method, method_options=opts, **{**tiny, "budget": 2}))
     assert np.isfinite(res.final["test_loglik"]) and res.model.fitted is not None
+
+
+@pytest.mark.slow
+def test_frame_rewards_relabel_a_state_twin_step_by_step(ekf_run, monkeypatch):
+    from prefekf.offline_rl import relabel
+    from prefekf.offline_rl.learned_reward import load_reward
+
+    res, root = ekf_run
+    ds = res.task.dataset
+    monkeypatch.setattr(relabel, "load_dataset", lambda name, seed=0: ds)
+    reward = load_reward(root / "run")
+    mean, _ = relabel.frame_rewards(reward, "twin", 0, ds.num_states, where="dataset twin")
+    want = reward(ds.frames.read(np.arange(ds.num_states)), ds.starts)[0]
+    np.testing.assert_allclose(mean, want, rtol=1e-5, atol=1e-6)
+    with pytest.raises(Exception, match="frames for"):
+        relabel.frame_rewards(reward, "twin", 0, ds.num_states + 1, where="dataset twin")

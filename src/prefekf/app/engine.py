@@ -95,7 +95,8 @@ class Engine:
 
     def __init__(self, config: RunConfig, task: Task):
         self.config, self.task = config, task
-        self.model, self.method = build_method(config, task.dataset.obs_dim, task.max_len)
+        fitted = task.image.theta_star if task.image is not None else None  # image data: docs/pixels.md
+        self.model, self.method = build_method(config, int(task.states.shape[1]), task.max_len, fitted=fitted)
         self.steps = make_steps(config, task, self.model, self.method)
         self.k_init, self.keys = step_keys(config)
         self.scores_pool = config.acquisition.name != "random"

@@ -1,5 +1,6 @@
 """What the person sees of a segment.
 
+- **Video of the stored frames** for image data (each segment's own frames, looping).
 - **Video** when the dataset file holds the simulator state (``infos/qpos``,
   ``infos/qvel``: the built-in MuJoCo tasks and D4RL MuJoCo files) and its environment is
   known: the states are set one by one on the environment's MuJoCo model and rendered
@@ -52,9 +53,16 @@ class VideoSource(NamedTuple):
     env_id: str
 
 
+#: The video source of an image dataset: its own frames, no rendering.
+STORED_FRAMES = "stored-frames"
+
+
 def video_source(ds: TrajectoryDataset) -> tuple[VideoSource | None, str]:
-    """Where a dataset's simulator states are, or None and the reason."""
+    """Where a dataset's simulator states are (or, for image data, its frames), or None and
+    the reason."""
     md = ds.metadata
+    if getattr(ds, "frames", None) is not None:
+        return VideoSource(Path(md.get("cache_path") or md.get("path") or ds.source or "."), STORED_FRAMES), ""
     if "infos/qpos" not in md.get("optional_fields", ()) or "infos/qvel" not in md.get("optional_fields", ()):
         return None, "the dataset has no infos/qpos and infos/qvel"
     path = md.get("cache_path") or md.get("path")
@@ -67,6 +75,24 @@ def video_source(ds: TrajectoryDataset) -> tuple[VideoSource | None, str]:
     if not env_id:
         return None, "no environment id in the dataset's metadata and none guessed from its name"
     return VideoSource(Path(path), str(env_id)), ""
+
+
+class _StoredFrames:
+    """Clips of an image dataset's own frames (docs/pixels.md), scaled up by a whole factor
+    (nearest neighbour) to about ``size`` pixels; the frame rate is the data's
+    (``frame_dt`` in its metadata, else 20 fps)."""
+
+    def __init__(self, ds: TrajectoryDataset, size: int):
+        self.ds, self.dt = ds, float(ds.metadata.get("frame_dt") or 0.05)
+        self.scale = max(1, int(round(size / max(1, ds.frames.shape[1]))))
+
+    def frames(self, seg: Segment) -> np.ndarray:
+        out = self.ds.frames.read(np.arange(seg.start, seg.start + seg.length))
+        out = np.repeat(np.repeat(out, self.scale, axis=1), self.scale, axis=2)
+        return out[:, : out.shape[1] // 2 * 2, : out.shape[2] // 2 * 2]  # yuv420p needs even sizes
+
+    def close(self) -> None:
+        pass
 
 
 class _Renderer:
@@ -240,7 +266,7 @@ class Media:
 
     def _run(self) -> None:
         try:
-            renderer = _Renderer(self.source, self.size)
+            renderer = _StoredFrames(self.ds, self.size) if self.source.env_id == STORED_FRAMES else _Renderer(self.source, self.size)
             self.fps = 1.0 / renderer.dt
         except Exception as e:  # no EGL, unknown env, mismatched file: fall back to plots
             log.warning("video rendering unavailable (%s); showing plots of the state features instead", e)

@@ -12,12 +12,16 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from ..learning.config import FLAT_NAMES, RunConfig
+from ..learning.config import FLAT_NAMES, ConfigError, RunConfig
 from ..data.datasets import TrajectoryDataset
 from ..data.pairs import QuerySet
+from ..data.datasets.images import is_image_dataset
+from ..learning.image_config import image_defaults, uses_frames
+from ..learning.image_task import prepare_image_task
 from ..learning.task import Task, prepare_task
 
 __all__ = [
+    "image_annotation_config",
     "SessionError", "InvalidRequest", "Conflict", "QueryTimeout", "Segment", "Query", "ANSWERS", "ANNOTATOR_PATTERN",
     "check_annotator", "canonical_answer", "label_of", "dataset_fingerprint", "learner_record", "config_differences",
     "annotation_task", "request_sha", "segments_of",
@@ -213,14 +217,34 @@ def annotation_task(config: RunConfig, dataset: TrajectoryDataset) -> Task:
     """:func:`prefekf.learning.task.prepare_task` for a person to label. A dataset without rewards
     (and without success flags) has no synthetic annotator: the pairs are drawn as usual
     (the draw does not use rewards) from a copy with zero rewards, then every synthetic
-    label is set to NaN — no autopilot, no test curve."""
+    label is set to NaN — no autopilot, no test curve. On image data the task is the image
+    task (:func:`image_annotation_config` gives its config)."""
+    prepare = prepare_task
+    if is_image_dataset(dataset) and uses_frames(config, True):
+        prepare = prepare_image_task
     if dataset.rewards is not None or dataset.success is not None:
-        return prepare_task(config, dataset)
+        return prepare(config, dataset)
     zeros = dataclasses.replace(dataset, rewards=np.zeros(dataset.num_states, np.float32))
-    task = prepare_task(config, zeros)
+    task = prepare(config, zeros)
     nan = lambda qs: np.full(qs.size, np.nan, np.float32)  # noqa: E731
     return dataclasses.replace(task, dataset=dataset, pool_y=nan(task.pool), warmup_y=nan(task.warmup), test_y=nan(task.test),
                                flip_rate=float("nan"))
+
+
+def image_annotation_config(config: RunConfig, dataset: TrajectoryDataset, *, finetune_given: bool = False) -> RunConfig:
+    """The config a session on image data runs with: the image defaults applied
+    (:func:`prefekf.learning.image_config.image_defaults`) and no warm-up fine-tuning — the
+    queries' embeddings must exist before the first answer, so the backbone is the
+    pretrained encoder (or the weights file), frozen, and the warm-up answers fit the head
+    as on state data (docs/pixels.md). ``finetune_given``: ``--finetune-steps`` was passed
+    (a value above 0 is refused)."""
+    if not is_image_dataset(dataset):
+        return config
+    if finetune_given and config.image.finetune_steps > 0:
+        raise ConfigError("--finetune-steps: prefekf annotate on image data freezes the pretrained backbone before the first "
+                          "answer; pass 0 or leave it out")
+    config = image_defaults(config, True)[0]
+    return config.replace(finetune_steps=0) if uses_frames(config, True) else config
 
 
 def segments_of(qs: QuerySet, i: int) -> tuple[Segment, Segment]:

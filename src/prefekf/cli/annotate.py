@@ -55,7 +55,7 @@ def annotate(
         uvicorn = require("uvicorn", "app", "prefekf annotate")
         from ..app import AnnotationSession, Media, create_app, start_autopilot
         from ..app.guard import bind_socket
-        from ..app.records import check_annotator, dataset_fingerprint
+        from ..app.records import check_annotator, dataset_fingerprint, image_annotation_config
         from ..app.server import LOCAL_HOSTS, access_token
         from ..learning.config import RunConfig
         from ..data.datasets import load_dataset
@@ -71,6 +71,7 @@ def annotate(
         port = sock.getsockname()[1]
         console.print(f"loading {config.task.dataset}…", highlight=False)
         ds = load_dataset(config.task.dataset, seed=config.task.dataset_seed, require_rewards=False)
+        config = image_annotation_config(config, ds, finetune_given="finetune_steps" in settings)
         media = Media(ds, dataset_fingerprint(ds), render=render, cache_dir=media_dir)
         if media.kind == "plot" and render:
             console.print(f"showing plots of the state features ({media.reason})", highlight=False)

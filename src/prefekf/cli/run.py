@@ -19,7 +19,28 @@ def _first_use_note(dataset: str, seed: int) -> str:
     from ..data.datasets import builtin_cached
 
     cached = builtin_cached(dataset, seed=seed)
+    if cached is False and _pixel_task(dataset):
+        return "rendering frames (first use; cached afterwards)"
     return "generating dataset (first use; cached afterwards)" if cached is False else "loading dataset"
+
+
+def _pixel_task(dataset: str) -> str | None:
+    from ..data.datasets.mujoco_pixels import PIXEL_TASKS
+
+    name = dataset.strip().lower()
+    return name if name in PIXEL_TASKS else None
+
+
+def _render_first(dataset: str, seed: int, progress: Any, bar: Any) -> None:
+    """A built-in pixel task not cached yet is rendered here, with its progress on the bar."""
+    from ..data.datasets import builtin_cached
+    from ..data.datasets.mujoco_pixels import generate_pixel_task
+
+    name = _pixel_task(dataset)
+    if name is None or builtin_cached(name, seed=seed) is not False:
+        return
+    generate_pixel_task(name, seed=seed, progress=lambda done, total: progress.update(
+        bar, description=f"rendering frames {done:,}/{total:,} (first use; cached afterwards)"))
 
 
 def _config(settings: dict[str, Any], options: list[str], resume: Optional[Path]):
@@ -33,8 +54,9 @@ def _config(settings: dict[str, Any], options: list[str], resume: Optional[Path]
         files = read_run(resume, require_complete=False)
         return config_from_dict(files.config, where=str(Path(resume) / "config.json"))
     opts = parse_options(options)
-    if "hidden" in settings:
-        settings = {**settings, "hidden": parse_hidden(settings["hidden"], "--hidden")}
+    for name in ("hidden", "encoder_channels"):  # comma-separated integers
+        if name in settings:
+            settings = {**settings, name: parse_hidden(settings[name], "--" + name.replace("_", "-"))}
     return RunConfig(**settings, **({"method_options": opts} if opts else {}))
 
 
@@ -90,6 +112,7 @@ def run(
             progress.update(bar, completed=row["step"] + 1, ll=f"{row['test_loglik']:.4f}")
 
         try:
+            _render_first(config.task.dataset, config.task.dataset_seed, progress, bar)
             result = run_fn(config, target, overwrite=overwrite, resume=resume is not None, on_step=on_step, on_phase=on_phase)
         except user_errors() as e:
             progress.stop()

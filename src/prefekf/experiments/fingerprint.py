@@ -26,7 +26,8 @@ class FingerprintError(DatasetError):
 
 def dataset_fingerprint(ds: Any) -> str:
     """SHA-256 over ``ds``'s observations, rewards, trajectory bounds and success flags
-    (each with its dtype and shape; an absent field contributes its name only)."""
+    (each with its dtype and shape; an absent field contributes its name only), and for
+    image data the frames' digest (:attr:`~prefekf.data.datasets.images.ImageDataset.frames_digest`)."""
     h = hashlib.sha256()
     for name in _FIELDS:
         a = getattr(ds, name)
@@ -35,6 +36,9 @@ def dataset_fingerprint(ds: Any) -> str:
             a = np.ascontiguousarray(a)
             h.update(f"{a.dtype.str}{a.shape}".encode())
             h.update(a.tobytes())
+    frames = getattr(ds, "frames_digest", None)  # image data: the frames' share (docs/pixels.md)
+    if frames is not None:
+        h.update(b"frames" + frames.encode())
     return h.hexdigest()
 
 

@@ -32,7 +32,7 @@ from ..data.pairs import covered_rows
 from ..learning.config import RunConfig
 from ..learning.image_config import image_defaults, uses_frames
 from ..learning.image_finetune import embed_rows
-from ..learning.image_task import ImageTaskInfo, build_image_model, check_image_method, prepare_image_task
+from ..learning.image_task import ImageTaskInfo, build_image_model, prepare_image_task
 from ..learning.task import Task, prepare_task
 from ..maths.evaluation.reward_metrics import pearson, segment_returns, spearman
 from .rundir import RunDirError, load_arrays
@@ -53,7 +53,6 @@ def prepare_data_task(config: RunConfig, ds: Any, progress: Callable[[str, int, 
         return effective, task, {"model": "conv", **task.image.record, "defaults_applied": applied}
     if not ds.has_state:
         raise ConfigError(f"model=mlp: {config.task.dataset} holds frames only, no state vectors; use --model conv")
-    check_image_method(effective)
     return effective, prepare_task(effective, ds), {"model": "mlp", "defaults_applied": applied}
 
 
@@ -77,7 +76,7 @@ def read_encoder(path: Path, config: RunConfig) -> tuple[Any, dict[str, np.ndarr
     except (KeyError, ValueError, TypeError) as e:
         raise RunDirError(f"{path}: array 'meta_json' is missing or not the encoder's settings ({e})") from None
     model = build_image_model(config, shape)
-    template = model.encoder.init(jax.random.key(0))
+    template = jax.eval_shape(model.encoder.init, jax.random.key(0))
     params = {k[len("encoder/"):]: v for k, v in arrays.items() if k.startswith("encoder/")}
     for name, ref in template.items():
         a = params.get(name)
@@ -108,6 +107,10 @@ class FrameReward:
     def from_embeddings(self, e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         mean, std = self._head(self.thetas, jnp.asarray(e))
         return np.asarray(mean, np.float32), np.asarray(std, np.float32)
+
+    def of_dataset(self, ds: ImageDataset) -> tuple[np.ndarray, np.ndarray]:
+        """Per-step rewards ``(mean [T], std [T])`` of every step of an image dataset."""
+        return self.from_embeddings(embed_rows(self.image_model, self.params, ds, np.arange(ds.num_states), self.chunk))
 
     def __call__(self, frames: np.ndarray, episode_starts: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         frames = np.asarray(frames)

@@ -65,7 +65,7 @@ def finetune(key: jax.Array, model: ImageRewardModel, encoder_params: dict[str, 
              progress: Callable[[int, int], None] | None = None) -> tuple[dict[str, Any], np.ndarray]:
     """The fine-tuned parameters ``{"encoder", "head"}`` and the loss before each step."""
     k_head, k_steps = jax.random.split(key)
-    params = {"encoder": {k: jnp.asarray(v) for k, v in encoder_params.items()}, "head": model.head.init(k_head)}
+    params = {"encoder": {k: jnp.asarray(v) for k, v in encoder_params.items()}, "head": jax.jit(model.head.init)(k_head)}
     opt = optax.adam(lr) if optimizer == "adam" else optax.sgd(lr, momentum=0.9)
     frames_j, pairs_j = jnp.asarray(frames), jax.tree.map(jnp.asarray, pairs)
     n = pairs.y.shape[0]

@@ -136,7 +136,7 @@ def pretrain_encoder(encoder: Any, ds: ImageDataset, *, steps: int, batch: int, 
     anchors_j, max_delta_j = jnp.asarray(anchors.astype(np.int32)), jnp.asarray(max_delta.astype(np.int32))
     key = jax.random.key(0)
     k_enc, k_proj, k_steps = jax.random.split(key, 3)
-    params = {"encoder": encoder.init(k_enc),
+    params = {"encoder": jax.jit(encoder.init)(k_enc),
               "proj": jax.random.normal(k_proj, (encoder.embed_dim, _PROJ)) / jnp.sqrt(encoder.embed_dim)}
     opt = optax.adam(lr)
 
@@ -173,12 +173,12 @@ def initial_encoder(image: Any, encoder: Any, ds: ImageDataset,
                     progress: Callable[[str, int, int], None] | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """The encoder's starting parameters and a record of where they came from: the weights
     file, the (cached) self-supervised pretraining, or a random initialisation."""
-    template = encoder.init(jax.random.key(0))
+    template = jax.eval_shape(encoder.init, jax.random.key(0))  # names and shapes only
     if image.encoder_weights:
         params = load_encoder_weights(image.encoder_weights, encoder, template)
         return params, {"encoder_init": "weights", "weights_file": str(image.encoder_weights), "digest": params_digest(params)}
     if image.pretrain_steps == 0:
-        params = {k: np.asarray(v) for k, v in template.items()}
+        params = {k: np.asarray(v) for k, v in jax.jit(encoder.init)(jax.random.key(0)).items()}
         return params, {"encoder_init": "random", "digest": params_digest(params)}
     settings = {"encoder": repr(encoder), "steps": image.pretrain_steps, "batch": image.pretrain_batch, "lr": image.pretrain_lr,
                 "objective": "temporal-infonce-v1"}

@@ -14,7 +14,9 @@ timeouts, next observations and ``infos/*`` (``qpos``, ``qvel``, ...) copied, th
 and the provenance in the file's attributes: the run's config, method and acquisition,
 the prefekf git commit when known, the date, the transform, ``env_id`` and
 ``ref_min_score`` / ``ref_max_score`` (:func:`.reference_scores` of the source, so
-normalised scores work on the new file too).
+normalised scores work on the new file too). A reward learned from camera frames (a run
+on a built-in pixel task) relabels the task's state twin: each step gets the reward of its
+frame stack, and the file keeps the state vectors, not the frames (:func:`frame_rewards`).
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from .reference_scores import ENV_ID_ATTR, REF_MAX_ATTR, REF_MIN_ATTR, reference
 from .reward_transform import REWARD_CLIP, RewardTransform, transform_rewards
 from .transitions import TransitionsError, read_file_attrs
 
-__all__ = ["TRANSFORM_NAME", "git_commit", "learned_rewards", "read_d4rl_arrays", "relabel", "resolve_dataset"]
+__all__ = ["TRANSFORM_NAME", "frame_rewards", "git_commit", "learned_rewards", "read_d4rl_arrays", "relabel", "resolve_dataset"]
 
 TRANSFORM_NAME = "zscore_clip"
 _COPIED = ("actions", "terminals", "timeouts", "next_observations")
@@ -102,6 +104,23 @@ def learned_rewards(reward: LearnedReward, observations: np.ndarray, *, where: s
     mean, std = reward(obs)
     r, t = transform_rewards(mean)
     return r, mean, std, t
+
+
+def frame_rewards(reward: LearnedReward, name: str, seed: int, num_steps: int, *, where: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(mean [T], std [T])`` of a reward learned from frames on every step of the image
+    dataset ``name`` whose state twin is being relabelled (the built-in pixel tasks: the
+    frames and the state vectors of the same steps, docs/pixels.md).
+
+    Raises:
+        RewardSourceError: the dataset has no frames, or not one per step relabelled.
+    """
+    ds = load_dataset(name, seed=seed)
+    if getattr(ds, "frames", None) is None:
+        raise RewardSourceError(f"{reward.run_dir}: the run's reward takes camera frames; {where} has none (relabel a built-in "
+                                "pixel task, whose state twin gets the frames' rewards)")
+    if ds.num_states != num_steps:
+        raise RewardSourceError(f"{reward.run_dir}: {where} has {ds.num_states} frames for {num_steps} steps")
+    return reward.frames.of_dataset(ds)
 
 
 def _transform_record(t: RewardTransform) -> dict[str, Any]:
@@ -228,8 +247,12 @@ def relabel(run_dir: str | os.PathLike[str], out: str | os.PathLike[str], *, dat
         _check_own_dataset(reward, own_name, own_seed, src)
     arrays = read_d4rl_arrays(src)
     obs = arrays["observations"]
-    r, mean, std, t = learned_rewards(reward, obs, where=f"dataset {name}")
-    infos = {k: v for k, v in arrays.items() if k.startswith("infos/") and k not in ("infos/qpos", "infos/qvel")}
+    if reward.takes_frames:  # a reward of frames relabels the state twin (the frames stay out of the new file)
+        mean, std = frame_rewards(reward, name, own_seed if dataset is None else 0, obs.shape[0], where=f"dataset {name}")
+        r, t = transform_rewards(mean)
+    else:
+        r, mean, std, t = learned_rewards(reward, obs, where=f"dataset {name}")
+    infos = {k: v for k, v in arrays.items() if k.startswith("infos/") and k not in ("infos/qpos", "infos/qvel", "infos/pixels")}
     infos.update({"infos/learned_reward_mean": mean, "infos/learned_reward_std": std})
     md = _metadata(run_path, reward, name, src, t, reference_scores(src), read_file_attrs(src))
     return write_d4rl_hdf5(out, obs, arrays["actions"], r, arrays["terminals"],

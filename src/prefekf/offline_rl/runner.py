@@ -40,7 +40,7 @@ from . import iql
 from .learned_reward import RewardSourceError, load_reward
 from .multirun import CSV_COLUMNS, Checkpoint, RunSpec, run_schedule, train_runs
 from .reference_scores import env_id_of, reference_scores
-from .relabel import TRANSFORM_NAME, git_commit, learned_rewards, resolve_dataset
+from .relabel import TRANSFORM_NAME, frame_rewards, git_commit, learned_rewards, resolve_dataset
 from .reward_transform import transform_rewards
 from .transitions import Transitions, load_transitions, read_file_attrs
 
@@ -148,7 +148,10 @@ def load_reward_source(reward: str, transitions: Transitions, *, dataset: str, p
     if not p.is_dir() or run_kind(p) is None:
         raise RewardSourceError(f"--reward {src}: unknown reward source (expected gt, zero, a run directory or a .hdf5 file)")
     learned = load_reward(p)
-    r_obs = learned_rewards(learned, tr.obs, where=f"--dataset {dataset}")[1]
+    if learned.takes_frames:  # a reward of frames on the state twin of a built-in pixel task (docs/pixels.md)
+        r_obs = frame_rewards(learned, dataset, 0, tr.size, where=f"--dataset {dataset}")[0]
+    else:
+        r_obs = learned_rewards(learned, tr.obs, where=f"--dataset {dataset}")[1]
     return r_obs, {"source": "learned", "run_dir": str(p.resolve()), "method": learned.method,
                    "acquisition": learned.config.get("acquisition", {}).get("name"), "run_seed": learned.config.get("seed"),
                    "run_dataset": learned.config.get("task", {}).get("dataset"), "num_models": learned.num_models,

@@ -9,7 +9,8 @@ and the run defaults (budget 60, pool 150,000, test 3,000). The ``soar`` preset 
 folder of SOAR task folders (``--soar-root`` or ``$PREFEKF_SOAR_ROOT``): SOAR is real
 WidowX robot data (Zhou et al. 2024, "Autonomous improvement of instruction following
 skills via foundation models"), processed into success/failure folders; it is not
-shipped with prefekf.
+shipped with prefekf. The ``pixels`` preset is the paper's pixel comparison on the built-in
+pixel tasks (EKF, ensemble, dropout × InfoGain and random, B = 60; docs/pixels.md).
 """
 
 from __future__ import annotations
@@ -145,6 +146,16 @@ def _preset_soar(scale: dict) -> dict:
     return dict(tasks=tuple(tasks), methods=ALL_METHODS, acquisitions=("infogain",), base=base, _replace_base=True)
 
 
+def _preset_pixels(scale: dict) -> dict:
+    # the paper's pixel comparison (appendix "Reward learning from pixel data"): EKF, ensemble and
+    # dropout on frames, InfoGain and random; the run defaults (B = 60) at both scales, the image
+    # defaults for the rest (docs/pixels.md)
+    from ...data.datasets.mujoco_pixels import PIXEL_TASKS
+
+    return dict(tasks=tuple(PIXEL_TASKS), methods=("ekf", "ensemble", "dropout"), acquisitions=("infogain",), base={},
+                _replace_base=True)
+
+
 PRESETS: dict[str, Callable[[dict], dict]] = {
     "main": _preset_main,
     "acquisition": _preset_acquisition,
@@ -156,6 +167,7 @@ PRESETS: dict[str, Callable[[dict], dict]] = {
     "subspace-ablation": _preset_subspace_ablation,
     "calibration": _preset_calibration,
     "soar": _preset_soar,
+    "pixels": _preset_pixels,
 }
 
 

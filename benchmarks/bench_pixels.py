@@ -1,0 +1,179 @@
+"""Reward learning from pixels (BENCHMARKS.md, "Pixels"): what the default pixel run costs
+on this CPU, phase by phase, and how well the pixel methods learn.
+
+Parts (``--part``, repeatable; results in ``benchmarks/results/pixels-<stamp>.json``,
+rewritten after every run, so a killed benchmark keeps what it measured):
+
+- ``time``: ``prefekf run --dataset TASK`` at its defaults in a child process, twice: cold
+  (empty encoder and fine-tuning caches: pretraining included) and warm (the dataset and
+  the pretrained encoder cached, the fine-tuning not), each split into render (the
+  dataset's recorded first rendering), encoder pretraining, fine-tuning, embedding and the
+  loop (compile + updates + scoring), with the child's peak RSS.
+- ``quality``: B = 60, seeds ``--seeds``, on each task of ``--tasks``: active and random
+  PreferenceEKF, active ensemble and dropout on frames, the state EKF on the same steps
+  (``--model mlp``, the state twin), and active EKF with a randomly initialised encoder
+  (``--pretrain-steps 0``) against the self-supervised one. Final test log-likelihood,
+  accuracy, reward quality and time per run.
+- ``resnet18``: the cost of ``--encoder resnet18`` (84 px, 3 frames): embedding a batch
+  and one fine-tuning step (16 pairs × 10 steps), timed, and the default run's time
+  extrapolated from them (a full CPU run takes hours).
+
+``python benchmarks/bench_pixels.py --part time --part quality --part resnet18`` (about
+3 h on 2 quiet cores; each quality run 3–5 min). Runs are resumable: a results file given
+with ``--results`` skips the runs it already holds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from common import Results, child_main, gemm_gflops, markdown_table, run_child
+
+TASKS = ("halfcheetah-mixed-pixels", "walker2d-mixed-pixels")
+VARIANTS: dict[str, dict[str, Any]] = {
+    "ekf-active": {"method": "ekf", "acquisition": "infogain"},
+    "ekf-random": {"method": "ekf", "acquisition": "random"},
+    "ensemble-active": {"method": "ensemble", "acquisition": "infogain"},
+    "dropout-active": {"method": "dropout", "acquisition": "infogain"},
+    "state-ekf-active": {"method": "ekf", "acquisition": "infogain", "model": "mlp"},
+    "ekf-active-random-encoder": {"method": "ekf", "acquisition": "infogain", "pretrain_steps": 0},
+}
+
+
+def _one_run(args: dict[str, Any]) -> dict[str, Any]:
+    """Child: one run; its timings, metrics and peak memory."""
+    from prefekf.experiments.runner import run
+    from prefekf.learning.config import RunConfig
+
+    t0 = time.perf_counter()
+    res = run(RunConfig(**args["settings"]), args.get("out"), overwrite=True)
+    total = time.perf_counter() - t0
+    tim = res.summary["timing"]
+    image = (res.image or {}) if hasattr(res, "image") else {}
+    itim = image.get("timing") or {}
+    loop = sum(tim["compile_s"].values()) + tim["total_update_s"] + tim["total_acquire_s"] + tim["total_eval_s"] + tim["init_s"]
+    return {"total_s": total, "load_data_s": tim["load_data_s"], "prepare_task_s": tim["prepare_task_s"],
+            "render_first_s": res.task.dataset.metadata.get("render_seconds"), "pretrain_s": image.get("pretrain_s"),
+            "encoder_cached": image.get("cached"), "finetune_s": itim.get("finetune_s"), "embed_s": itim.get("embed_s"),
+            "loop_s": loop, "reward_quality_s": tim.get("reward_quality_s"),
+            "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, **res.summary["final"],
+            "warmup_loglik": res.summary["warmup_metrics"]["test_loglik"], **res.summary["reward_quality"],
+            "flip_rate": res.summary["task"]["label_flip_rate_test"]}
+
+
+def _resnet_cost(args: dict[str, Any]) -> dict[str, Any]:
+    """Child: ResNet18's embedding and fine-tuning step times (module docstring)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from common import best_of
+    from prefekf.maths.image_model import FramePairs, ImageRewardModel
+    from prefekf.maths.resnet18 import ResNet18
+    from prefekf.maths.reward_model import RewardMLP
+
+    net = ResNet18(frame_stack=3, image_size=84)
+    model = ImageRewardModel(net, RewardMLP(obs_dim=512, hidden=(256, 256)))
+    p = {"encoder": jax.jit(net.init)(jax.random.key(0)), "head": model.head.init(jax.random.key(1))}
+    frames = jnp.asarray(np.random.default_rng(0).integers(0, 256, (400, 84, 84, 3), dtype=np.uint8))
+    idx = jnp.asarray(np.stack([np.arange(64), np.arange(64) + 1, np.arange(64) + 2], 1).astype(np.int32))
+    embed_s = best_of(jax.jit(model.embed), p["encoder"], frames, idx, reps=2) / 64
+    seg = jnp.asarray(np.arange(16 * 10 * 3).reshape(16, 10, 3) % 400, jnp.int32)
+    pairs = FramePairs(seg, jnp.ones((16, 10)), seg[::-1], jnp.ones((16, 10)), jnp.ones(16), jnp.ones(16))
+    grad = jax.jit(jax.grad(lambda q: model.bt_loss(q, frames, pairs, 0.1)))
+    step_s = best_of(grad, p, reps=1)
+    return {"flops_per_frame": net.flops(), "embed_s_per_frame": embed_s, "finetune_step_s": step_s,
+            "default_run_estimate_s": 300 * step_s + 10_000 * embed_s}
+
+
+def _quality_rows(res: Results, tasks: list[str], seeds: list[int], budget: int) -> None:
+    rows = res.data.setdefault("quality", {})
+    for seed in seeds:  # one whole seed first, so a cut-short benchmark still compares every variant
+        for task in tasks:
+            for name, variant in VARIANTS.items():
+                key = f"{task}/{name}/seed{seed}"
+                if key in rows:
+                    continue
+                settings = {"dataset": task, "budget": budget, "seed": seed, "compile_cache": True, **variant}
+                rows[key] = {"task": task, "variant": name, "seed": seed, **run_child(__file__, "run", {"settings": settings})}
+                res.save()
+                print(key, {k: rows[key][k] for k in ("test_loglik", "total_s")}, flush=True)
+
+
+def _time_rows(res: Results, task: str) -> None:
+    cache = Path(os.environ.get("PREFEKF_CACHE_DIR") or Path.home() / ".cache" / "prefekf")
+    for label in ("cold", "warm"):
+        if label in res.data.get("time", {}):
+            continue
+        if label == "cold":
+            shutil.rmtree(cache / "encoders", ignore_errors=True)
+        shutil.rmtree(cache / "finetuned", ignore_errors=True)  # fine-tuning is part of every run
+        with tempfile.TemporaryDirectory() as d:
+            out = run_child(__file__, "run", {"settings": {"dataset": task}, "out": str(Path(d) / "run")})
+        res.data.setdefault("time", {})[label] = out
+        res.save()
+        print(label, out, flush=True)
+
+
+def _summary(data: dict[str, Any]) -> str:
+    import numpy as np
+
+    by: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in data.get("quality", {}).values():
+        by.setdefault((r["task"], r["variant"]), []).append(r)
+    rows = []
+    for (task, variant), rs in sorted(by.items()):
+        ll = np.array([r["test_loglik"] for r in rs])
+        rows.append({"task": task, "variant": variant, "n": len(rs), "ll": ll.mean(), "se": ll.std(ddof=1) / np.sqrt(len(ll)) if len(ll) > 1
+                     else None, "acc": np.mean([r["test_acc"] for r in rs]),
+                     "corr": np.mean([r["segment_return_pearson"] or np.nan for r in rs]),
+                     "min": np.mean([r["total_s"] for r in rs]) / 60})
+    return markdown_table(rows, [("task", "task", "s"), ("variant", "variant", "s"), ("seeds", "n", "d"),
+                                 ("test log-lik", "ll", ".3f"), ("± s.e.", "se", ".3f"), ("accuracy", "acc", ".3f"),
+                                 ("return corr.", "corr", ".2f"), ("min/run", "min", ".1f")])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--child", nargs=2, metavar=("KIND", "JSON"))
+    ap.add_argument("--part", action="append", choices=("time", "quality", "resnet18"), default=[])
+    ap.add_argument("--tasks", nargs="+", default=list(TASKS))
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    ap.add_argument("--budget", type=int, default=60)
+    ap.add_argument("--results", type=Path, help="Continue this results file.")
+    ap.add_argument("--summary", type=Path, help="Print the quality table of a results file and exit.")
+    a = ap.parse_args()
+    if child_main(a.child, {"run": _one_run, "resnet18": _resnet_cost}):
+        return
+    if a.summary is not None:
+        print(_summary(json.loads(a.summary.read_text())))
+        return
+    res = Results("pixels", path=a.results)
+    if a.results is not None and a.results.is_file():
+        res.data.update({k: v for k, v in json.loads(a.results.read_text()).items() if k != "machine"})
+    res.data.setdefault("gemm_gflops", gemm_gflops())
+    for part in a.part:
+        if part == "time":
+            _time_rows(res, a.tasks[0])
+        elif part == "quality":
+            _quality_rows(res, a.tasks, a.seeds, a.budget)
+        elif "resnet18" not in res.data:
+            res.data["resnet18"] = run_child(__file__, "resnet18", {})
+        res.save()
+    print(f"results: {res.path}")
+    if res.data.get("quality"):
+        print(_summary(res.data))
+    sys.stdout.flush()
+
+
+if __name__ == "__main__":
+    main()
