@@ -3,6 +3,8 @@ redraws all M from the current belief, so the weights are uniform); with more gr
 first pass equals exact scoring and later passes cost 1/R of a pass; baselines fall back
 to exact scoring."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -16,8 +18,18 @@ BASE = dict(dataset="synthetic", segment_length=10, pool_size=600, test_size=200
             precision="float32")
 
 
+_RESULTS: dict = {}
+
+
 def _run(**kw):
-    return prefekf.run(RunConfig(**{**BASE, **kw}))
+    """A run of BASE with ``kw``. Runs are deterministic, so a config that several tests
+    here run (the exact-scoring reference, the rolling refresh) runs once and they read its
+    result (nothing mutates one)."""
+    config = RunConfig(**{**BASE, **kw})
+    key = json.dumps(config.to_dict(), sort_keys=True)
+    if key not in _RESULTS:
+        _RESULTS[key] = prefekf.run(config)
+    return _RESULTS[key]
 
 
 @pytest.mark.parametrize("acquisition", ["infogain", "random"])
