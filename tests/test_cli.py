@@ -205,14 +205,18 @@ def test_a_run_whose_metrics_turn_non_finite_stops_failed(tmp_path, monkeypatch)
     assert marker["status"] == "failed" and "test_loglik" in marker["error"]
 
 
-def test_progress_names_its_phases_and_no_third_party_warning_reaches_the_user(tmp_path):
-    import subprocess
-    import sys
-
+def test_progress_names_its_phases():
     phases = []
     prefekf.run(prefekf.RunConfig(dataset="synthetic", segment_length=10, budget=1, pool_size=300, test_size=100, num_samples=8,
                                   subspace_dim=10), on_phase=phases.append)
     assert phases[:2] == ["loading dataset", "preparing queries"] and phases[-3:] == ["compiling", "warm-up", "querying"]
+
+
+@pytest.mark.slow  # a whole `prefekf run` process: the warnings filter is the process's
+def test_no_third_party_warning_reaches_the_user(tmp_path):
+    import subprocess
+    import sys
+
     res = subprocess.run([sys.executable, "-m", "prefekf.cli", "run", *S, "--out", str(tmp_path / "r")], capture_output=True,
                          text=True, timeout=300)
     assert res.returncode == 0, res.stderr

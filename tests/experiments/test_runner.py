@@ -62,8 +62,10 @@ def test_sigkill_at_any_point_resumes_to_the_same_final_metrics(tmp_path):
         assert summary["asked"] == read_run(ref).summary["asked"]
 
 
-@pytest.mark.parametrize(("scoring", "groups", "refit"), [("exact", 4, 0), ("amortised", 4, 0), ("amortised", 8, 0),
-                                                          ("amortised", 4, 2)])
+@pytest.mark.parametrize(("scoring", "groups", "refit"), [
+    # the fast loop keeps the case that covers the most (amortised scoring, a re-fit at the cut)
+    pytest.param("exact", 4, 0, marks=pytest.mark.slow), pytest.param("amortised", 4, 0, marks=pytest.mark.slow),
+    pytest.param("amortised", 8, 0, marks=pytest.mark.slow), ("amortised", 4, 2)])
 def test_resume_in_process_equals_uninterrupted(tmp_path, scoring, groups, refit):
     """The checkpoint after step k restores the exact state (with amortised scoring, the
     scoring cache too): continuing from it gives the same rows as running through (the
