@@ -43,6 +43,8 @@ GRID = list(range(0, 61, 10))
 FIXED = {"method.options.obs_noise": "fixed"}
 MOMENT = {"method.options.obs_noise": "moment"}
 REFIT = {"method.options.refit_every": 20, "method.options.refit_steps": 2000}
+#: a cheap re-fit every 10 labels: 300 SGD steps started at the posterior mean
+WARM_REFIT = {"method.options.refit_every": 10, "method.options.refit_steps": 300, "method.options.refit_start": "mean"}
 VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "base": ("infogain", FIXED),
     "moment": ("infogain", MOMENT),
@@ -65,6 +67,9 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "energy0.99": ("infogain", {**FIXED, "method.options.subspace_energy": 0.99}),
     "energy0.99+epigq": ("epig", {**FIXED, "method.options.subspace_energy": 0.99, "epig_estimator": "quadratic"}),
     "epigq+power": ("epig", {**FIXED, "epig_estimator": "quadratic", "selection": "power"}),
+    "refit+epigq": ("epig", {**FIXED, **REFIT, "epig_estimator": "quadratic"}),
+    "warmrefit": ("infogain", {**FIXED, **WARM_REFIT}),
+    "warmrefit+epigq": ("epig", {**FIXED, **WARM_REFIT, "epig_estimator": "quadratic"}),
 }
 
 

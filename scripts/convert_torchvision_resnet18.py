@@ -2,7 +2,7 @@
 ``torch.save``) into a weights file for ``prefekf run --encoder resnet18 --encoder-weights
 FILE`` (docs/pixels.md, "Weights files").
 
-    pip install "prefekf[convert]"          # torch, CPU build (pinned; no CUDA download)
+    pip install torch --index-url https://download.pytorch.org/whl/cpu   # CPU build; PyPI's wheel pulls CUDA
     python scripts/convert_torchvision_resnet18.py resnet18-f37072fd.pth resnet18.safetensors
 
 The checkpoint must already be on this machine: nothing is downloaded. The parameter names
@@ -26,7 +26,7 @@ def convert(src: Path, dst: Path) -> Path:
     try:
         import torch
     except ImportError:
-        raise SystemExit("this converter needs torch: pip install 'prefekf[convert]'") from None
+        raise SystemExit("this converter needs torch: pip install torch --index-url https://download.pytorch.org/whl/cpu") from None
     state = torch.load(src, map_location="cpu", weights_only=True)
     arrays = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in state.items()
               if not k.startswith("fc.") and not k.endswith("num_batches_tracked")}

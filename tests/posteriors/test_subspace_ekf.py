@@ -564,3 +564,26 @@ def test_prior_curvature_is_the_sequential_kalman_covariance_of_the_warmup(obs_n
             P = P - np.outer(P @ g, g @ P) / (g @ P @ g + v)
     np.testing.assert_allclose(np.asarray(s.cov), P, rtol=2e-5, atol=1e-9)  # the fit itself runs in float32
     assert np.max(np.abs(np.asarray(s0.cov) - P)) > 1e-4  # the plain prior ignores the warm-up's curvature
+
+
+def test_a_warm_started_refit_runs_sgd_from_the_posterior_mean():
+    """``refit_start="mean"``: the re-fit's SGD starts at A μ + θ* of the belief that has
+    just filtered the label (checked against ``svd_subspace`` from that point on every label
+    held), where ``"init"`` starts at the network's initialisation."""
+    from prefekf.posteriors.subspace_ekf import refit_sgd_config
+
+    model = RewardMLP(obs_dim=3, hidden=(8,))
+    sgd = SGDConfig(num_steps=40, burnin=0)
+    plain = make_ekf(model, EKFConfig(subspace_dim=5, sgd=sgd))
+    warm_refit = make_ekf(model, EKFConfig(subspace_dim=5, sgd=sgd, refit_every=1, refit_steps=30, refit_start="mean"))
+    warm, new = _pairs(jax.random.key(0), 3), _pairs(jax.random.key(1), 2)
+    row = jax.tree.map(lambda a: a[0], new)
+    s0 = warm_refit.init(jax.random.key(2), warm, 3 + 2)
+    s1, _ = jax.jit(warm_refit.update)(jax.random.key(10), s0, row)
+    filtered, _ = plain.update(None, EKFState(*s0[:4]), row)
+    start = filtered.basis @ filtered.mean + filtered.offset
+    held = jax.tree.map(lambda *a: jnp.concatenate(a), warm, jax.tree.map(lambda a: a[:1], new))
+    ref = svd_subspace(jax.random.key(10), model, start, held, 5, refit_sgd_config(sgd, 30), 1.0)
+    np.testing.assert_allclose(np.asarray(s1.offset), np.asarray(ref.offset), rtol=1e-5, atol=1e-6)
+    from_init = svd_subspace(jax.random.key(10), model, s0.theta0, held, 5, refit_sgd_config(sgd, 30), 1.0)
+    assert np.max(np.abs(np.asarray(from_init.offset) - np.asarray(ref.offset))) > 1e-3  # the start matters

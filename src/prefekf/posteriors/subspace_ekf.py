@@ -48,7 +48,9 @@ Options beyond the paper (off by default; measurements in BENCHMARKS.md):
   + queried, kept in a fixed-capacity buffer): ``refit_steps`` SGD steps from the same
   initial network give a new θ* and basis, and the belief restarts at the prior N(0, W)
   around them, as after the warm-up (the labels are in θ*; they are not filtered again).
-  Between re-fits the filter is the plain EKF. Motivation: with the subspace fixed by 8
+  Between re-fits the filter is the plain EKF. ``refit_start="mean"`` starts each re-fit's
+  SGD from the posterior mean A μ + θ* instead (it already explains the labels, so far
+  fewer steps serve). Motivation: with the subspace fixed by 8
   warm-up pairs the EKF falls behind retraining baselines as labels accumulate, and a
   warm-up re-run on all 68 labels of a finished run closes most of that gap
   (BENCHMARKS.md, "PreferenceEKF vs the baselines at B = 60"). The belief changes basis at
@@ -78,6 +80,7 @@ __all__ = ["EKFConfig", "EKFState", "EKFVBState", "EKFRefitState", "EKFInfo", "E
            "OBS_NOISE_MODES", "PRIOR_VAR_MODES", "EVIDENCE_GRID"]
 
 OBS_NOISE_MODES = ("fixed", "vb", "moment")
+REFIT_STARTS = ("init", "mean")
 PRIOR_VAR_MODES = ("fixed", "evidence")
 #: ``prior_var_mode="evidence"``: W candidates, geomspace(lo, hi, n).
 EVIDENCE_GRID = (1e-3, 10.0, 41)
@@ -111,6 +114,8 @@ class EKFConfig:
                                "subspace, belief reset to the prior there); 0 = never (the paper).")
     refit_steps: int = setting(2000, ge=2, help="refit_every > 0: SGD steps of each re-fit (iterates thinned to as many "
                                "as the warm-up keeps).")
+    refit_start: str = setting("init", choices=REFIT_STARTS, help="refit_every > 0: where each re-fit's SGD starts: init (the "
+                               "network's initialisation, as the warm-up) or mean (the posterior mean A μ + θ*, warm-started).")
     prior_curvature: bool = setting(False, help="Start from the Laplace covariance of the labels θ* was fitted to "
                                     "(warm-up, and every re-fit) instead of the prior W·I.")
     sgd: SGDConfig = setting(factory=SGDConfig, help="SGD of the subspace warm-up.")
@@ -351,7 +356,8 @@ def _refit_method(parts: _Parts) -> PosteriorMethod:
         since = state.since_refit + 1
 
         def refitted(_):
-            return parts.fitted_belief(key, state.theta0, data.pairs, refit_sgd)
+            start = state.theta0 if config.refit_start == "init" else filtered.basis @ filtered.mean + filtered.offset
+            return parts.fitted_belief(key, start, data.pairs, refit_sgd)
 
         belief = jax.lax.cond(since >= config.refit_every, refitted, lambda _: filtered, None)
         since = jnp.where(since >= config.refit_every, 0, since).astype(jnp.int32)
