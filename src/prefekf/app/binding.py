@@ -7,7 +7,7 @@ import json
 import os
 from pathlib import Path
 
-from ..learning.config import RunConfig
+from ..learning.config import RunConfig, without_added_defaults
 from ..data.datasets import TrajectoryDataset
 from .records import config_differences, learner_record
 from .store import AnswerStore, StoreClaim, StoreError
@@ -23,7 +23,7 @@ def store_meta(config: RunConfig, dataset: TrajectoryDataset, fingerprint: str, 
 
 def check_store_meta(path: Path, meta: dict[str, str], expected: dict[str, str], config: RunConfig) -> None:
     """StoreError naming the first way the store at ``path`` was made differently."""
-    diffs = config_differences(json.loads(meta["config"]), learner_record(config))
+    diffs = config_differences(without_added_defaults(json.loads(meta["config"])), learner_record(config))
     if diffs:
         raise StoreError(f"{path}: made with other learner settings: {'; '.join(diffs)}; use the store's settings or another --store")
     if meta.get("shared_posterior") != expected["shared_posterior"]:

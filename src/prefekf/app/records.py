@@ -136,8 +136,9 @@ def dataset_fingerprint(ds: TrajectoryDataset) -> str:
 
 def learner_record(config: RunConfig) -> dict[str, Any]:
     """The settings a store is bound to: every setting but the runtime knobs (which do not
-    change results)."""
-    d = config.to_dict()
+    change results); a setting added since at its old behaviour is left out
+    (:meth:`RunConfig.identity`), so a store made before it existed still opens."""
+    d = config.identity()
     d.pop("runtime", None)
     return d
 

@@ -34,7 +34,7 @@ from .image_config import ImageConfig
 
 __all__ = [
     "ConfigError", "RunConfig", "TaskConfig", "ModelConfig", "MethodConfig", "AcquisitionConfig", "RuntimeConfig", "ImageConfig",
-    "FLAT_NAMES", "SECTIONS", "ADDED_SETTINGS", "resolve_flat", "config_from_dict",
+    "FLAT_NAMES", "SECTIONS", "ADDED_SETTINGS", "without_added_defaults", "resolve_flat", "config_from_dict",
 ]
 
 
@@ -343,14 +343,7 @@ class RunConfig:
         reproducing the behaviour from before they existed: what names a run (sweep run
         ids) and binds an annotation store, so that adding a setting renames no old run
         and refuses no old store."""
-        tree = self.to_dict()
-        for path, legacy in ADDED_SETTINGS.items():
-            node = tree
-            for p in path[:-1]:
-                node = node.get(p, {})
-            if path[-1] in node and node[path[-1]] == legacy:
-                del node[path[-1]]
-        return tree
+        return without_added_defaults(self.to_dict())
 
 
 #: Settings added after run directories, sweeps and stores already existed → the value
@@ -359,6 +352,19 @@ ADDED_SETTINGS: dict[tuple[str, ...], Any] = {
     ("acquisition", "epig_targets"): 256,   # only read by --acquisition epig
     ("acquisition", "epig_estimator"): "exact",
 }
+
+
+def without_added_defaults(tree: dict[str, Any]) -> dict[str, Any]:
+    """``tree`` (a :meth:`RunConfig.to_dict` form, changed in place and returned) without
+    the :data:`ADDED_SETTINGS` that hold their legacy value: one spelling for a record
+    written before a setting existed and one written after."""
+    for path, legacy in ADDED_SETTINGS.items():
+        node = tree
+        for p in path[:-1]:
+            node = node.get(p, {}) if isinstance(node, dict) else {}
+        if isinstance(node, dict) and path[-1] in node and node[path[-1]] == legacy:
+            del node[path[-1]]
+    return tree
 
 
 def config_from_dict(d: Mapping[str, Any], *, where: str = "config.json") -> RunConfig:

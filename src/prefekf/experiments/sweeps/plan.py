@@ -136,7 +136,7 @@ def _planned(spec: SweepSpec, dataset: str, seed: int, method: str, acq: str, ax
     if isinstance(settings.get("hidden"), int):
         settings["hidden"] = (settings["hidden"],)
     config = RunConfig(dataset=dataset, seed=seed, method=method, acquisition=acq, method_options=opts, **settings)
-    digest = hashlib.sha1(json.dumps(json_safe(config.to_dict()), sort_keys=True).encode()).hexdigest()[:8]
+    digest = hashlib.sha1(json.dumps(json_safe(config.identity()), sort_keys=True).encode()).hexdigest()[:8]
     label = task_label(dataset)
     parts = [method, acq] + [f"{_AXIS_SHORT.get(a.split('.')[-1], a.split('.')[-1])}-{fmt_value(v)}" for a, v in applied.items()]
     run_id = f"{label}/{'_'.join(parts)}_seed{seed}_{digest}"
