@@ -12,7 +12,8 @@ rewritten after every run, so a killed benchmark keeps what it measured):
 - ``quality``: B = 60, seeds ``--seeds``, on each task of ``--tasks``: active and random
   PreferenceEKF, active ensemble and dropout on frames, the state EKF on the same steps
   (``--model mlp``, the state twin), and active EKF with a randomly initialised encoder
-  (``--pretrain-steps 0``) against the self-supervised one. Final test log-likelihood,
+  (``--pretrain-steps 0``) against the self-supervised one, and the paper's mean-pooled
+  embeddings (``--pooling mean``) against per-frame rewards. Final test log-likelihood,
   accuracy, reward quality and time per run.
 - ``resnet18``: the cost of ``--encoder resnet18`` (84 px, 3 frames): embedding a batch
   and one fine-tuning step (16 pairs × 10 steps), timed, and the default run's time
@@ -46,6 +47,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "dropout-active": {"method": "dropout", "acquisition": "infogain"},
     "state-ekf-active": {"method": "ekf", "acquisition": "infogain", "model": "mlp"},
     "ekf-active-random-encoder": {"method": "ekf", "acquisition": "infogain", "pretrain_steps": 0},
+    "ekf-active-mean-pooling": {"method": "ekf", "acquisition": "infogain", "pooling": "mean"},
 }
 
 
