@@ -1,8 +1,10 @@
-"""Settings added after runs and stores existed rename no run and refuse no store.
+"""Settings added after runs and stores existed rename no run, refuse no store, and leave
+old records running as they ran (``option_defaults``: a record without it ran with the
+paper's options).
 
 The reference is the published B = 60 sweep (docs/results/sweep.json, planned before the
-EPIG settings existed): planning its spec today must give the same run ids, which is what
-lets ``prefekf sweep --resume`` skip its finished runs."""
+EPIG and option-defaults settings existed): resuming its folder today must plan the same
+run ids, which is what lets a resumed sweep skip its finished runs."""
 
 from __future__ import annotations
 
@@ -11,22 +13,45 @@ from pathlib import Path
 
 import pytest
 
-from prefekf.app.binding import check_store_meta
-from prefekf.app.store import StoreError
+from prefekf.app.binding import check_store_meta, claim_store
+from prefekf.app.store import AnswerStore, StoreError
+from prefekf.experiments.sweeps.execute import _with_recorded_option_defaults
 from prefekf.experiments.sweeps.plan import plan
 from prefekf.experiments.sweeps.spec import SweepSpec
-from prefekf.learning.config import ADDED_SETTINGS, RunConfig
+from prefekf.learning.config import ADDED_SETTINGS, RunConfig, config_from_dict
 
 RESULTS = Path(__file__).resolve().parents[2] / "docs" / "results"
 
 
 @pytest.mark.parametrize("record", ["sweep.json", "refit20/sweep.json"])
-def test_the_published_sweeps_plan_to_their_recorded_run_ids(record):
+def test_a_published_sweep_folder_resumes_with_its_recorded_run_ids(record, tmp_path):
     recorded = json.loads((RESULTS / record).read_text())
+    (tmp_path / "sweep.json").write_text(json.dumps(recorded))
     spec = dict(recorded["spec"])
     spec["tasks"] = [t for t in spec["tasks"] if not t.startswith("/")]  # SOAR paths of that machine
-    planned = {p.run_id for p in plan(SweepSpec(**spec))}
+    resumed = _with_recorded_option_defaults(SweepSpec(**spec), tmp_path)
+    assert resumed.base["option_defaults"] == "paper"
+    planned = {p.run_id for p in plan(resumed)}
     assert planned and planned <= {r["run_id"] for r in recorded["runs"]}
+    fresh = {p.run_id for p in plan(SweepSpec(**spec)) if "/ekf_" in p.run_id}
+    assert fresh and not fresh & planned  # today's defaults re-fit: other runs, other ids
+    baselines = {p.run_id for p in plan(SweepSpec(**spec)) if "/ekf_" not in p.run_id}
+    assert baselines <= planned  # the option defaults change nothing for the baselines
+
+
+def test_a_recorded_config_without_option_defaults_runs_the_papers_filter():
+    new = RunConfig()
+    assert new.method.option_defaults == "refit"
+    ekf = new.method.method_config()
+    assert (ekf.refit_every, ekf.refit_steps, ekf.refit_start) == (10, 300, "mean")
+    old = new.to_dict()
+    del old["method"]["option_defaults"]
+    legacy = config_from_dict(old).method.method_config()
+    assert (legacy.refit_every, legacy.refit_steps, legacy.refit_start) == (0, 2000, "init")
+    assert config_from_dict(old) == RunConfig(option_defaults="paper")
+    assert config_from_dict(new.to_dict()) == new  # a record made today keeps its value
+    given = RunConfig(option_defaults="paper", method_options={"refit_every": 5}).method.method_config()
+    assert (given.refit_every, given.refit_steps) == (5, 2000)  # given options win over either set
 
 
 def test_an_added_setting_at_its_legacy_value_leaves_the_identity_unchanged():
@@ -46,7 +71,7 @@ def _meta(record: dict) -> tuple[dict[str, str], dict[str, str]]:
 
 @pytest.mark.parametrize("spelling", ["before the settings existed", "written with their legacy values"])
 def test_a_store_bound_before_or_after_a_setting_was_added_still_opens(tmp_path, spelling):
-    config = RunConfig()
+    config = RunConfig(option_defaults="paper")  # what such a store was made with
     record = config.to_dict()
     record.pop("runtime", None)
     if spelling == "before the settings existed":
@@ -62,3 +87,28 @@ def test_a_store_made_with_another_value_of_an_added_setting_is_refused(tmp_path
     meta, expected = _meta(record)
     with pytest.raises(StoreError, match="epig"):
         check_store_meta(tmp_path / "labels.sqlite", meta, expected, RunConfig())
+
+
+def _store(path, config: RunConfig) -> None:
+    record = config.to_dict()
+    record.pop("runtime", None)
+    if config.method.option_defaults == "paper":
+        del record["method"]["option_defaults"]  # as a store made before the setting existed
+    meta, _ = _meta(record)
+    AnswerStore.claim(path).open(meta).close()
+
+
+def test_an_old_store_continues_with_the_papers_options_unless_they_are_chosen(tmp_path):
+    path = tmp_path / "labels.sqlite"
+    _store(path, RunConfig(option_defaults="paper"))
+    expected_of = lambda c: _meta({})[1]  # noqa: E731  (the config part is compared from the config)
+    claim, config = claim_store(path, expected_of, RunConfig(), adopt_option_defaults=True)
+    claim.release()
+    assert config == RunConfig(option_defaults="paper")
+    with pytest.raises(StoreError, match="option-defaults"):
+        claim_store(path, expected_of, RunConfig(), adopt_option_defaults=False)  # chosen explicitly: refused
+    path2 = tmp_path / "new.sqlite"
+    _store(path2, RunConfig())
+    claim, config = claim_store(path2, expected_of, RunConfig(), adopt_option_defaults=True)
+    claim.release()
+    assert config == RunConfig()

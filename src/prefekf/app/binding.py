@@ -6,8 +6,9 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
+from typing import Callable
 
-from ..learning.config import RunConfig, without_added_defaults
+from ..learning.config import RunConfig, with_added_legacy
 from ..data.datasets import TrajectoryDataset
 from .records import config_differences, learner_record
 from .store import AnswerStore, StoreClaim, StoreError
@@ -23,7 +24,8 @@ def store_meta(config: RunConfig, dataset: TrajectoryDataset, fingerprint: str, 
 
 def check_store_meta(path: Path, meta: dict[str, str], expected: dict[str, str], config: RunConfig) -> None:
     """StoreError naming the first way the store at ``path`` was made differently."""
-    diffs = config_differences(without_added_defaults(json.loads(meta["config"])), learner_record(config))
+    # both sides spell every added setting (a record from before one: its legacy value)
+    diffs = config_differences(with_added_legacy(json.loads(meta["config"])), with_added_legacy(learner_record(config)))
     if diffs:
         raise StoreError(f"{path}: made with other learner settings: {'; '.join(diffs)}; use the store's settings or another --store")
     if meta.get("shared_posterior") != expected["shared_posterior"]:
@@ -34,15 +36,22 @@ def check_store_meta(path: Path, meta: dict[str, str], expected: dict[str, str],
                          f"{meta.get('dataset_fingerprint', '')[:12]}…; now {expected['dataset']}, {expected['dataset_fingerprint'][:12]}…)")
 
 
-def claim_store(path: str | os.PathLike, expected: dict[str, str], config: RunConfig) -> StoreClaim:
-    """The store's writer lock, an existing store checked against ``expected`` (see
-    :meth:`AnswerStore.claim`: a refusal changes no file); :meth:`StoreClaim.open` it
-    once the session is ready to write."""
+def claim_store(path: str | os.PathLike, expected_of: Callable[[RunConfig], dict[str, str]], config: RunConfig, *,
+                adopt_option_defaults: bool = False) -> tuple[StoreClaim, RunConfig]:
+    """The store's writer lock and the session's config, an existing store checked against
+    ``expected_of(config)`` (see :meth:`AnswerStore.claim`: a refusal changes no file);
+    :meth:`StoreClaim.open` it once the session is ready to write. With
+    ``adopt_option_defaults`` an existing store's ``option_defaults`` replaces the config's
+    (a store made before the setting existed: ``paper``), so it continues as it was made."""
     claim = AnswerStore.claim(path)
     try:
         if claim.meta is not None:
-            check_store_meta(claim.path, claim.meta, expected, config)
+            recorded = with_added_legacy(json.loads(claim.meta["config"])).get("method", {})
+            stored = recorded.get("option_defaults") if isinstance(recorded, dict) else None
+            if adopt_option_defaults and stored is not None and stored != config.method.option_defaults:
+                config = config.replace(option_defaults=stored)
+            check_store_meta(claim.path, claim.meta, expected_of(config), config)
     except BaseException:
         claim.release()
         raise
-    return claim
+    return claim, config

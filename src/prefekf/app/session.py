@@ -68,11 +68,15 @@ class AnnotationSession:
     """See the module docstring. ``store=None`` keeps the answers in a temporary file;
     ``engine`` reuses the compiled steps of another session with the same config;
     ``on_media(segments, rank)`` hears the segments about to be shown (rank 0: the query
-    shown now; 1 + k: the query after the k-th likeliest answer), to render them early."""
+    shown now; 1 + k: the query after the k-th likeliest answer), to render them early.
+    ``adopt_option_defaults``: an existing store continues with the option defaults it was
+    made with (``method.option_defaults``; a store from before that setting: ``paper``)
+    instead of refusing the config's; false when the caller chose them explicitly."""
 
     def __init__(self, config: RunConfig, store: str | os.PathLike | None = None, *, annotator: str = "default",
                  shared_posterior: bool = False, speculate: bool = True, dataset: TrajectoryDataset | None = None,
-                 on_media: Callable[[list, int], None] | None = None, engine: Engine | None = None):
+                 on_media: Callable[[list, int], None] | None = None, engine: Engine | None = None,
+                 adopt_option_defaults: bool = True):
         self.config, self.default_annotator = config, check_annotator(annotator)
         self.shared, self.speculate, self._on_media = bool(shared_posterior), bool(speculate), on_media
         if engine is not None and (engine.config != config or (dataset is not None and engine.task.dataset is not dataset)):
@@ -81,8 +85,11 @@ class AnnotationSession:
             dataset = engine.task.dataset
         ds = dataset if dataset is not None else load_dataset(config.task.dataset, seed=config.task.dataset_seed, require_rewards=False)
         self.dataset, self.fingerprint = ds, dataset_fingerprint(ds)
-        claim = self._claim_store(store)  # checked, nothing changed yet: a refusal leaves the files as they were
+        claim = self._claim_store(store, adopt_option_defaults)  # checked, nothing changed yet: a refusal leaves the files as they were
+        config = self.config  # an existing store's option defaults (see claim_store)
         try:
+            if engine is not None and engine.config != config:
+                raise ValueError("engine: compiled for another config than the store's")
             self.task = annotation_task(config, ds) if engine is None else engine.task
             self.engine = Engine(config, self.task) if engine is None else engine
             self.store = claim.open(self._meta())
@@ -106,13 +113,15 @@ class AnnotationSession:
     def _meta(self) -> dict[str, str]:
         return store_meta(self.config, self.dataset, self.fingerprint, self.shared)
 
-    def _claim_store(self, path: str | os.PathLike | None) -> StoreClaim:
+    def _claim_store(self, path: str | os.PathLike | None, adopt_option_defaults: bool) -> StoreClaim:
         if path is None:
             import tempfile
 
             self._tmp = tempfile.TemporaryDirectory(prefix="prefekf-annotate-")
             path = Path(self._tmp.name) / "answers.db"
-        return claim_store(path, self._meta(), self.config)
+        claim, self.config = claim_store(path, lambda c: store_meta(c, self.dataset, self.fingerprint, self.shared), self.config,
+                                         adopt_option_defaults=adopt_option_defaults)
+        return claim
 
     def _rebuild(self, key: str, upto: int | None = None) -> _Posterior:
         """A posterior from its recorded answers (the store is the truth), those up to

@@ -77,7 +77,8 @@ def annotate(
             console.print(f"showing plots of the state features ({media.reason})", highlight=False)
         console.print("preparing queries and compiling the step functions…", highlight=False)
         session = AnnotationSession(config, store, annotator=annotator, shared_posterior=shared_posterior, speculate=speculate,
-                                    dataset=ds, on_media=media.prerender)
+                                    dataset=ds, on_media=media.prerender,
+                                    adopt_option_defaults="option_defaults" not in settings)
     except BaseException as e:
         if sock is not None:
             sock.close()

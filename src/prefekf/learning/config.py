@@ -26,6 +26,7 @@ are generated from these names (``--pool-size``). :data:`FLAT_NAMES` lists them.
 from __future__ import annotations
 
 import dataclasses
+import json
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -34,7 +35,7 @@ from .image_config import ImageConfig
 
 __all__ = [
     "ConfigError", "RunConfig", "TaskConfig", "ModelConfig", "MethodConfig", "AcquisitionConfig", "RuntimeConfig", "ImageConfig",
-    "FLAT_NAMES", "SECTIONS", "ADDED_SETTINGS", "without_added_defaults", "resolve_flat", "config_from_dict",
+    "FLAT_NAMES", "SECTIONS", "ADDED_SETTINGS", "without_added_defaults", "with_added_legacy", "resolve_flat", "config_from_dict",
 ]
 
 
@@ -42,6 +43,12 @@ def _methods():
     from ..posteriors import METHODS
 
     return sorted(METHODS)
+
+
+def _option_defaults():
+    from ..posteriors import OPTION_DEFAULTS
+
+    return list(OPTION_DEFAULTS)
 
 
 def _epig_estimators():
@@ -134,6 +141,9 @@ class MethodConfig:
     num_samples: int | None = setting(None, ge=1, help="Models per acquisition/prediction M (default: the method's, 100; ensemble 5).")
     same_compute: bool = setting(False, help="Baselines: gradient steps per update matched to the EKF update's cost on this machine.")
     options: dict[str, Any] = setting(factory=dict, cli=False, help="Method options KEY=VALUE.")
+    option_defaults: str = setting("refit", choices=_option_defaults, help="Defaults under the given options: refit "
+                                   "(PreferenceEKF re-fits its subspace every 10 labels, warm-started) or paper (the "
+                                   "paper's fixed subspace); the baselines are the same in both.")
 
     def __post_init__(self) -> None:
         check(self, "method")
@@ -144,7 +154,7 @@ class MethodConfig:
         from ..posteriors import method_config
 
         try:
-            return method_config(self.name, self.options, num_samples=self.num_samples)
+            return method_config(self.name, self.options, num_samples=self.num_samples, defaults=self.option_defaults)
         except ConfigError:
             raise
         except (TypeError, ValueError) as e:
@@ -343,7 +353,12 @@ class RunConfig:
         reproducing the behaviour from before they existed: what names a run (sweep run
         ids) and binds an annotation store, so that adding a setting renames no old run
         and refuses no old store."""
-        return without_added_defaults(self.to_dict())
+        tree = without_added_defaults(self.to_dict())
+        from ..posteriors import OPTION_DEFAULTS
+
+        if not OPTION_DEFAULTS[self.method.option_defaults].get(self.method.name):
+            tree["method"].pop("option_defaults", None)  # the same options as the paper's for this method
+        return tree
 
 
 #: Settings added after run directories, sweeps and stores already existed → the value
@@ -351,6 +366,7 @@ class RunConfig:
 ADDED_SETTINGS: dict[tuple[str, ...], Any] = {
     ("acquisition", "epig_targets"): 256,   # only read by --acquisition epig
     ("acquisition", "epig_estimator"): "exact",
+    ("method", "option_defaults"): "paper",  # a record without it ran with the paper's options
 }
 
 
@@ -386,6 +402,22 @@ def config_from_dict(d: Mapping[str, Any], *, where: str = "config.json") -> Run
                     opts.setdefault(k, d.pop(k))
             d["method_options"] = opts
     try:
-        return RunConfig.from_dict(d)
+        return RunConfig.from_dict(with_added_legacy(d))
     except ConfigError as e:
         raise ConfigError(f"{where}: {e}") from None
+
+
+def with_added_legacy(d: Mapping[str, Any]) -> dict[str, Any]:
+    """A recorded config (nested or flat) with each :data:`ADDED_SETTINGS` it does not
+    hold set to its legacy value: a record made before a setting existed runs as it ran."""
+    d = json.loads(json.dumps(dict(d)))
+    flat_of = {path: flat for flat, path in FLAT_NAMES.items()}
+    for path, legacy in ADDED_SETTINGS.items():
+        section, name = path
+        flat = flat_of.get(path, name)
+        if isinstance(d.get(section), dict):
+            if flat not in d:
+                d[section].setdefault(name, legacy)
+        else:
+            d.setdefault(flat, legacy)
+    return d

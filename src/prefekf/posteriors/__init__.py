@@ -27,7 +27,7 @@ from .retraining import reduced_compute
 from .subspace_ekf import EKFConfig, make_ekf
 
 __all__ = [
-    "PosteriorMethod", "InitFn", "UpdateFn", "SampleFn", "METHODS", "method_config", "make_method", "reduced_compute",
+    "PosteriorMethod", "InitFn", "UpdateFn", "SampleFn", "METHODS", "OPTION_DEFAULTS", "method_config", "make_method", "reduced_compute",
     "EKFConfig", "make_ekf", "EnsembleConfig", "make_ensemble", "DropoutConfig", "make_dropout", "LaplaceConfig",
     "make_laplace", "LLMCMCConfig", "make_llmcmc",
 ]
@@ -42,16 +42,31 @@ METHODS: dict[str, tuple[Callable[..., PosteriorMethod], type]] = {
 
 _ALIASES: dict[str, dict[str, str]] = {"ensemble": {"num_samples": "num_members"}}
 
+#: Named sets of option defaults (``--option-defaults``), applied under the given options.
+#: ``paper``: every method's config as the paper has it. ``refit`` (what ``prefekf run``,
+#: sweeps and the annotation app use): PreferenceEKF re-fits its subspace every 10 labels
+#: with 300 SGD steps warm-started at the posterior mean — with the subspace fixed by the
+#: 8 warm-up pairs its own InfoGain queries taught it less than random pairs
+#: (BENCHMARKS.md, "Active querying: diagnosis"). The baselines are the same in both.
+OPTION_DEFAULTS: dict[str, dict[str, dict[str, Any]]] = {
+    "paper": {},
+    "refit": {"ekf": {"refit_every": 10, "refit_steps": 300, "refit_start": "mean"}},
+}
 
-def method_config(name: str, options: dict[str, Any] | None = None, *, num_samples: int | None = None) -> Any:
-    """Method ``name``'s frozen config: paper defaults, then ``options`` (field names of its
-    config class, nested dataclasses as dicts), then ``num_samples`` if given and not set in
-    ``options``. Raises ConfigError naming an unknown method or option."""
+
+def method_config(name: str, options: dict[str, Any] | None = None, *, num_samples: int | None = None,
+                  defaults: str = "paper") -> Any:
+    """Method ``name``'s frozen config: paper defaults, then the option set ``defaults`` of
+    :data:`OPTION_DEFAULTS`, then ``options`` (field names of its config class, nested
+    dataclasses as dicts), then ``num_samples`` if given and not set in ``options``. Raises
+    ConfigError naming an unknown method or option."""
     if name not in METHODS:
         raise ConfigError(f"method={name!r}: unknown posterior method; known: {', '.join(sorted(METHODS))}")
+    if defaults not in OPTION_DEFAULTS:
+        raise ConfigError(f"option_defaults={defaults!r}: unknown; known: {', '.join(OPTION_DEFAULTS)}")
     _, config_cls = METHODS[name]
     aliases = _ALIASES.get(name, {})
-    opts = {aliases.get(k, k): v for k, v in (options or {}).items()}
+    opts = {**OPTION_DEFAULTS[defaults].get(name, {}), **{aliases.get(k, k): v for k, v in (options or {}).items()}}
     if num_samples is not None:
         opts.setdefault(aliases.get("num_samples", "num_samples"), num_samples)
     fields = {f.name for f in dataclasses.fields(config_cls)}

@@ -20,6 +20,8 @@ the spec, machine, date, Ray address and counts.
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import logging
 import os
 import shutil
@@ -205,9 +207,26 @@ def run_sweep(
 ) -> SweepResult:
     """Run every incomplete run of ``spec`` into ``out`` (RESULTS_DIR) and return the counts
     (keyword arguments: :func:`run_jobs`)."""
+    spec = _with_recorded_option_defaults(spec, Path(out))
     planned = plan(spec)
-    record = {"name": spec.name, "grid": spec_summary(spec), "spec": spec.to_dict()}
+    record = {"name": spec.name, "grid": spec_summary(spec), "spec": spec.to_dict(),
+              "option_defaults": spec.base.get("option_defaults", RunConfig().method.option_defaults)}
     return run_jobs(planned, out, record, execute=_execute, **kwargs)
+
+
+def _with_recorded_option_defaults(spec: SweepSpec, out: Path) -> SweepSpec:
+    """An existing sweep folder resumes with the option defaults its sweep.json records (a
+    folder made before that setting existed: ``paper``), unless the spec chooses them."""
+    if "option_defaults" in spec.base or "option_defaults" in spec.grid or any(
+            "option_defaults" in o for o in spec.method_overrides.values()):
+        return spec
+    try:
+        record = json.loads((out / "sweep.json").read_text())
+    except (OSError, ValueError):
+        return spec  # a new folder (an unreadable record is refused later, as before)
+    if not isinstance(record, dict):
+        return spec
+    return dataclasses.replace(spec, base={**spec.base, "option_defaults": record.get("option_defaults", "paper")})
 
 
 def run_jobs(
