@@ -101,10 +101,14 @@ def test_warmup_skip_leaves_the_pair_out_of_the_belief(make_session, tiny_engine
         y[qs[k].index] = 1.0 if (qs[k].left == "a") == (a == "left") else 0.0
     w = np.ones(4, np.float32)
     w[qs[1].index] = 0.0
+    states = []
     for y_skipped in (0.0, 1.0):  # whatever its label, the skipped pair has no weight
         y[qs[1].index] = y_skipped
         pairs = jax.tree.map(jnp.asarray, e.task.pairs(e.task.warmup, y)._replace(w=w))
-        assert s.state()["posterior_digest"] == posterior_digest(e.compiled.init(e.k_init, pairs))
+        states.append(e.compiled.init(e.k_init, pairs))
+    belief = lambda st: posterior_digest((st.mean, st.cov, st.offset, st.basis))  # noqa: E731
+    assert belief(states[0]) == belief(states[1])  # (a re-fitting filter keeps the pair, weight 0, in its buffer)
+    assert s.state()["posterior_digest"] in {posterior_digest(st) for st in states}
     pairs = jax.tree.map(jnp.asarray, e.task.pairs(e.task.warmup, y))
     assert s.state()["posterior_digest"] != posterior_digest(e.compiled.init(e.k_init, pairs))
 

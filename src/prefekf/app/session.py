@@ -31,6 +31,7 @@ import hashlib
 import json
 import logging
 import os
+import tempfile
 import threading
 import time
 import uuid
@@ -46,7 +47,7 @@ from .engine import Engine, Position
 from .records import (Conflict, InvalidRequest, Query, QueryTimeout, annotation_task, canonical_answer, check_annotator,
                       dataset_fingerprint, label_of, request_sha, segments_of)
 from .store import StoreClaim, now_iso
-from .tracked import Durations, TrackedPosterior as _Posterior
+from .tracked import Durations, TrackedPosterior as _Posterior, next_candidate
 from .worker import SPECULATIVE, URGENT, Worker
 
 __all__ = ["AnnotationSession", "AnswerUndone"]
@@ -68,10 +69,9 @@ class AnnotationSession:
     """See the module docstring. ``store=None`` keeps the answers in a temporary file;
     ``engine`` reuses the compiled steps of another session with the same config;
     ``on_media(segments, rank)`` hears the segments about to be shown (rank 0: the query
-    shown now; 1 + k: the query after the k-th likeliest answer), to render them early.
-    ``adopt_option_defaults``: an existing store continues with the option defaults it was
-    made with (``method.option_defaults``; a store from before that setting: ``paper``)
-    instead of refusing the config's; false when the caller chose them explicitly."""
+    shown now; 1 + k: the query after the k-th likeliest answer), to render them early;
+    ``adopt_option_defaults``: an existing store goes on with its own option defaults
+    (:func:`~prefekf.app.binding.claim_store`), for a caller that did not choose them."""
 
     def __init__(self, config: RunConfig, store: str | os.PathLike | None = None, *, annotator: str = "default",
                  shared_posterior: bool = False, speculate: bool = True, dataset: TrajectoryDataset | None = None,
@@ -79,17 +79,16 @@ class AnnotationSession:
                  adopt_option_defaults: bool = True):
         self.config, self.default_annotator = config, check_annotator(annotator)
         self.shared, self.speculate, self._on_media = bool(shared_posterior), bool(speculate), on_media
-        if engine is not None and (engine.config != config or (dataset is not None and engine.task.dataset is not dataset)):
-            raise ValueError("engine: compiled for another config or dataset")
-        if engine is not None:
-            dataset = engine.task.dataset
+        if engine is not None and dataset is not None and engine.task.dataset is not dataset:
+            raise ValueError("engine: compiled for another dataset")
+        dataset = engine.task.dataset if engine is not None else dataset
         ds = dataset if dataset is not None else load_dataset(config.task.dataset, seed=config.task.dataset_seed, require_rewards=False)
         self.dataset, self.fingerprint = ds, dataset_fingerprint(ds)
         claim = self._claim_store(store, adopt_option_defaults)  # checked, nothing changed yet: a refusal leaves the files as they were
-        config = self.config  # an existing store's option defaults (see claim_store)
+        config = self.config  # with an existing store's option defaults (see claim_store)
         try:
             if engine is not None and engine.config != config:
-                raise ValueError("engine: compiled for another config than the store's")
+                raise ValueError("engine: compiled for another config (or the store's option defaults)")
             self.task = annotation_task(config, ds) if engine is None else engine.task
             self.engine = Engine(config, self.task) if engine is None else engine
             self.store = claim.open(self._meta())
@@ -99,8 +98,8 @@ class AnnotationSession:
         try:
             self._cv = threading.Condition(threading.RLock())
             self._posteriors: dict[str, _Posterior] = {}
-            #: transitions served by a finished speculation (hit), one still running at the answer (late), or computed after it
-            self.speculation = {"hit": 0, "late": 0, "miss": 0}  # (miss); changed under the lock only
+            #: transitions served by a finished speculation (hit), one still running at the answer (late), or computed
+            self.speculation = {"hit": 0, "late": 0, "miss": 0}  # after it (miss); changed under the lock only
             self._timing = Durations()
             self.worker = Worker()
             for key in self.store.posteriors():
@@ -110,17 +109,14 @@ class AnnotationSession:
             raise
 
     # -- opening
-    def _meta(self) -> dict[str, str]:
-        return store_meta(self.config, self.dataset, self.fingerprint, self.shared)
+    def _meta(self, config: RunConfig | None = None) -> dict[str, str]:
+        return store_meta(config or self.config, self.dataset, self.fingerprint, self.shared)
 
     def _claim_store(self, path: str | os.PathLike | None, adopt_option_defaults: bool) -> StoreClaim:
         if path is None:
-            import tempfile
-
             self._tmp = tempfile.TemporaryDirectory(prefix="prefekf-annotate-")
             path = Path(self._tmp.name) / "answers.db"
-        claim, self.config = claim_store(path, lambda c: store_meta(c, self.dataset, self.fingerprint, self.shared), self.config,
-                                         adopt_option_defaults=adopt_option_defaults)
+        claim, self.config = claim_store(path, self._meta, self.config, adopt_option_defaults=adopt_option_defaults)
         return claim
 
     def _rebuild(self, key: str, upto: int | None = None) -> _Posterior:
@@ -181,25 +177,9 @@ class AnnotationSession:
                      score=None if cand is None else cand.score, prob=None if cand is None else cand.prob)
 
     def _candidate(self, post: _Posterior, annotator: str):
-        """What to ask ``annotator`` next: ("done",), ("wait",), ("compute", exclude) or
-        ("ask", phase, index, candidate). Called with the lock held and no transition running."""
-        pos, others = post.pos, [q for a, q in post.pending.items() if a != annotator]
-        if post.committed >= self.total:
-            return ("done",)
-        if post.committed + len(others) >= self.total:
-            return ("wait",)  # the last queries of a shared budget are out with others
-        if len(pos.warm) < self.engine.num_warmup:
-            taken = {i for i, _ in pos.warm} | {q.index for q in others if q.phase == "warmup"}
-            free = [i for i in range(self.engine.num_warmup) if i not in taken]
-            return ("ask", "warmup", free[0], None) if free else ("wait",)
-        if pos.nxt is None:
-            return ("done",)  # the pool is exhausted
-        busy = {q.index for q in others if q.phase == "pool"}
-        if pos.nxt.index not in busy:
-            return ("ask", "pool", pos.nxt.index, pos.nxt)
-        mask = np.zeros(self.task.pool.size, bool)
-        mask[list(busy)] = True
-        return ("compute", mask)
+        """What to ask ``annotator`` next (:func:`~prefekf.app.tracked.next_candidate`);
+        called with the lock held and no transition running."""
+        return next_candidate(post, annotator, self.total, self.engine.num_warmup, self.task.pool.size)
 
     # -- the public API
     def next_query(self, annotator: str | None = None, *, timeout: float = 60.0) -> Query | None:

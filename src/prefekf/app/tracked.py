@@ -1,14 +1,16 @@
-"""What an :class:`~prefekf.app.session.AnnotationSession` keeps of one posterior."""
+"""What an :class:`~prefekf.app.session.AnnotationSession` keeps of one posterior, and what it asks next."""
 
 from __future__ import annotations
 
 import threading
 from typing import Any
 
+import numpy as np
+
 from .engine import Position, posterior_digest
 from .records import Query
 
-__all__ = ["TrackedPosterior", "Durations"]
+__all__ = ["TrackedPosterior", "Durations", "next_candidate"]
 
 
 class TrackedPosterior:
@@ -47,3 +49,27 @@ class Durations:
     def __getitem__(self, name: str) -> float:
         with self._lock:
             return self._means[name]
+
+
+def next_candidate(post: TrackedPosterior, annotator: str, total: int, num_warmup: int, pool_size: int) -> tuple:
+    """What to ask ``annotator`` next on ``post`` (T = ``total`` answers, the first
+    ``num_warmup`` on the warm-up pairs): ("done",), ("wait",), ("compute", exclude mask
+    [pool_size]) or ("ask", phase, index, candidate), with the other annotators' pending
+    queries left out of what they may be asked."""
+    pos, others = post.pos, [q for a, q in post.pending.items() if a != annotator]
+    if post.committed >= total:
+        return ("done",)
+    if post.committed + len(others) >= total:
+        return ("wait",)  # the last queries of a shared budget are out with others
+    if len(pos.warm) < num_warmup:
+        taken = {i for i, _ in pos.warm} | {q.index for q in others if q.phase == "warmup"}
+        free = [i for i in range(num_warmup) if i not in taken]
+        return ("ask", "warmup", free[0], None) if free else ("wait",)
+    if pos.nxt is None:
+        return ("done",)  # the pool is exhausted
+    busy = {q.index for q in others if q.phase == "pool"}
+    if pos.nxt.index not in busy:
+        return ("ask", "pool", pos.nxt.index, pos.nxt)
+    mask = np.zeros(pool_size, bool)
+    mask[list(busy)] = True
+    return ("compute", mask)

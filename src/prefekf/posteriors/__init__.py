@@ -52,12 +52,15 @@ OPTION_DEFAULTS: dict[str, dict[str, dict[str, Any]]] = {
     "paper": {},
     "refit": {"ekf": {"refit_every": 10, "refit_steps": 300, "refit_start": "mean"}},
 }
+#: Given options that an option set gives way to: the re-fit cannot restart the learned
+#: noise belief of ``obs_noise="vb"``, so a VB filter keeps the paper's fixed subspace.
+_OPTION_SET_YIELDS: dict[str, tuple[tuple[str, Any], ...]] = {"ekf": (("obs_noise", "vb"),)}
 
 
 def method_config(name: str, options: dict[str, Any] | None = None, *, num_samples: int | None = None,
                   defaults: str = "paper") -> Any:
     """Method ``name``'s frozen config: paper defaults, then the option set ``defaults`` of
-    :data:`OPTION_DEFAULTS`, then ``options`` (field names of its config class, nested
+    :data:`OPTION_DEFAULTS` (unless ``options`` give one it yields to), then ``options`` (field names of its config class, nested
     dataclasses as dicts), then ``num_samples`` if given and not set in ``options``. Raises
     ConfigError naming an unknown method or option."""
     if name not in METHODS:
@@ -66,7 +69,11 @@ def method_config(name: str, options: dict[str, Any] | None = None, *, num_sampl
         raise ConfigError(f"option_defaults={defaults!r}: unknown; known: {', '.join(OPTION_DEFAULTS)}")
     _, config_cls = METHODS[name]
     aliases = _ALIASES.get(name, {})
-    opts = {**OPTION_DEFAULTS[defaults].get(name, {}), **{aliases.get(k, k): v for k, v in (options or {}).items()}}
+    given = {aliases.get(k, k): v for k, v in (options or {}).items()}
+    option_set = OPTION_DEFAULTS[defaults].get(name, {})
+    if any(given.get(k) == v for k, v in _OPTION_SET_YIELDS.get(name, ())):
+        option_set = {}
+    opts = {**option_set, **given}
     if num_samples is not None:
         opts.setdefault(aliases.get("num_samples", "num_samples"), num_samples)
     fields = {f.name for f in dataclasses.fields(config_cls)}

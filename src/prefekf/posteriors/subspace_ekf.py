@@ -50,10 +50,12 @@ Options beyond the paper (off by default; measurements in BENCHMARKS.md):
   around them, as after the warm-up (the labels are in θ*; they are not filtered again).
   Between re-fits the filter is the plain EKF. ``refit_start="mean"`` starts each re-fit's
   SGD from the posterior mean A μ + θ* instead (it already explains the labels, so far
-  fewer steps serve). Motivation: with the subspace fixed by 8
-  warm-up pairs the EKF falls behind retraining baselines as labels accumulate, and a
-  warm-up re-run on all 68 labels of a finished run closes most of that gap
-  (BENCHMARKS.md, "PreferenceEKF vs the baselines at B = 60"). The belief changes basis at
+  fewer steps serve). Motivation: with the subspace fixed by 8 warm-up pairs the filter's
+  own InfoGain labels teach it no more than random pairs, and it falls behind retraining
+  baselines as labels accumulate (BENCHMARKS.md, "Active querying: diagnosis"). The
+  config's defaults here are the paper's (no re-fit); runs built from a ``RunConfig``
+  take the option set ``refit`` of :data:`prefekf.posteriors.OPTION_DEFAULTS` (every 10
+  labels, 300 steps from the mean) unless told ``option_defaults="paper"``. The belief changes basis at
   a re-fit, which invalidates the models amortised scoring caches: the method says so
   (``rebases``) and the scoring redraws all M models after each re-fit (one full pass).
 """
