@@ -33,19 +33,28 @@ def test_a_published_sweep_folder_resumes_with_its_recorded_run_ids(record, tmp_
     assert resumed.base["option_defaults"] == "paper"
     planned = {p.run_id for p in plan(resumed)}
     assert planned and planned <= {r["run_id"] for r in recorded["runs"]}
-    fresh = {p.run_id for p in plan(SweepSpec(**spec)) if "/ekf_" in p.run_id}
-    assert fresh and not fresh & planned  # today's defaults re-fit: other runs, other ids
-    baselines = {p.run_id for p in plan(SweepSpec(**spec)) if "/ekf_" not in p.run_id}
-    assert baselines <= planned  # the option defaults change nothing for the baselines
+    assert {p.run_id for p in plan(SweepSpec(**spec))} == planned  # the default is still the paper's
+    refit = SweepSpec(**{**spec, "base": {**spec["base"], "option_defaults": "refit"}})
+    fresh = {p.run_id for p in plan(refit) if "/ekf_" in p.run_id}
+    assert fresh and not fresh & planned  # the re-fitting filter: other runs, other ids
+    assert {p.run_id for p in plan(refit) if "/ekf_" not in p.run_id} <= planned  # the baselines: the same runs
+
+
+def test_a_sweep_folder_made_with_the_refit_defaults_resumes_with_them(tmp_path):
+    (tmp_path / "sweep.json").write_text(json.dumps({"name": "x", "option_defaults": "refit"}))
+    resumed = _with_recorded_option_defaults(SweepSpec(tasks=("synthetic",)), tmp_path)
+    assert resumed.base["option_defaults"] == "refit"
+    chosen = SweepSpec(tasks=("synthetic",), base={"option_defaults": "paper"})
+    assert _with_recorded_option_defaults(chosen, tmp_path) is chosen  # a spec that chooses keeps its choice
 
 
 def test_a_recorded_config_without_option_defaults_runs_the_papers_filter():
-    new = RunConfig()
-    assert new.method.option_defaults == "refit"
+    assert RunConfig().method.option_defaults == "paper"
+    new = RunConfig(option_defaults="refit")
     ekf = new.method.method_config()
     assert (ekf.refit_every, ekf.refit_steps, ekf.refit_start) == (10, 300, "mean")
     old = new.to_dict()
-    del old["method"]["option_defaults"]
+    del old["method"]["option_defaults"]  # as a record from before the setting
     legacy = config_from_dict(old).method.method_config()
     assert (legacy.refit_every, legacy.refit_steps, legacy.refit_start) == (0, 2000, "init")
     assert config_from_dict(old) == RunConfig(option_defaults="paper")
@@ -102,13 +111,14 @@ def test_an_old_store_continues_with_the_papers_options_unless_they_are_chosen(t
     path = tmp_path / "labels.sqlite"
     _store(path, RunConfig(option_defaults="paper"))
     expected_of = lambda c: _meta({})[1]  # noqa: E731  (the config part is compared from the config)
-    claim, config = claim_store(path, expected_of, RunConfig(), adopt_option_defaults=True)
+    refit = RunConfig(option_defaults="refit")
+    claim, config = claim_store(path, expected_of, refit, adopt_option_defaults=True)
     claim.release()
     assert config == RunConfig(option_defaults="paper")
     with pytest.raises(StoreError, match="option-defaults"):
-        claim_store(path, expected_of, RunConfig(), adopt_option_defaults=False)  # chosen explicitly: refused
+        claim_store(path, expected_of, refit, adopt_option_defaults=False)  # chosen explicitly: refused
     path2 = tmp_path / "new.sqlite"
-    _store(path2, RunConfig())
+    _store(path2, refit)
     claim, config = claim_store(path2, expected_of, RunConfig(), adopt_option_defaults=True)
     claim.release()
-    assert config == RunConfig()
+    assert config == refit  # a store made with the re-fit goes on with it

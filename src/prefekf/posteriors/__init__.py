@@ -43,11 +43,11 @@ METHODS: dict[str, tuple[Callable[..., PosteriorMethod], type]] = {
 _ALIASES: dict[str, dict[str, str]] = {"ensemble": {"num_samples": "num_members"}}
 
 #: Named sets of option defaults (``--option-defaults``), applied under the given options.
-#: ``paper``: every method's config as the paper has it. ``refit`` (what ``prefekf run``,
-#: sweeps and the annotation app use): PreferenceEKF re-fits its subspace every 10 labels
-#: with 300 SGD steps warm-started at the posterior mean — with the subspace fixed by the
-#: 8 warm-up pairs its own InfoGain queries taught it less than random pairs
-#: (BENCHMARKS.md, "Active querying: diagnosis"). The baselines are the same in both.
+#: ``paper`` (the default): every method's config as the paper has it. ``refit``:
+#: PreferenceEKF re-fits its subspace every 10 labels with 300 SGD steps warm-started at
+#: the posterior mean — better for both acquisitions on the tuning and the reported data,
+#: at about 2.6× the run time (BENCHMARKS.md, "Active querying: diagnosis"). The
+#: baselines are the same in both. A record without the setting means ``paper``.
 OPTION_DEFAULTS: dict[str, dict[str, dict[str, Any]]] = {
     "paper": {},
     "refit": {"ekf": {"refit_every": 10, "refit_steps": 300, "refit_start": "mean"}},

@@ -53,9 +53,8 @@ Options beyond the paper (off by default; measurements in BENCHMARKS.md):
   fewer steps serve). Motivation: with the subspace fixed by 8 warm-up pairs the filter's
   own InfoGain labels teach it no more than random pairs, and it falls behind retraining
   baselines as labels accumulate (BENCHMARKS.md, "Active querying: diagnosis"). The
-  config's defaults here are the paper's (no re-fit); runs built from a ``RunConfig``
-  take the option set ``refit`` of :data:`prefekf.posteriors.OPTION_DEFAULTS` (every 10
-  labels, 300 steps from the mean) unless told ``option_defaults="paper"``. The belief changes basis at
+  option set ``refit`` of :data:`prefekf.posteriors.OPTION_DEFAULTS` (``--option-defaults
+  refit``: every 10 labels, 300 steps from the mean) names the measured choice. The belief changes basis at
   a re-fit, which invalidates the models amortised scoring caches: the method says so
   (``rebases``) and the scoring redraws all M models after each re-fit (one full pass).
 """
