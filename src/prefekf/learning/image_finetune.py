@@ -34,12 +34,11 @@ from ..data.datasets import cache_root
 from ..data.datasets.images import ImageDataset, frame_stack_rows
 from ..data.pairs import QuerySet
 from ..maths.image_model import FramePairs, ImageRewardModel
-from .image_pretrain import dataset_digest, load_params, save_params
+from .image_pretrain import dataset_digest, load_params, optimise_in_chunks, save_params
 
 __all__ = ["frame_pairs", "finetune", "cached_finetune", "embed_rows", "FINETUNE_KEY"]
 
 FINETUNE_KEY = 0xF17E
-_CHUNK = 25
 
 
 def frame_pairs(ds: ImageDataset, qs: QuerySet, y: np.ndarray, max_len: int, k: int) -> tuple[np.ndarray, FramePairs]:
@@ -74,24 +73,7 @@ def finetune(key: jax.Array, model: ImageRewardModel, encoder_params: dict[str, 
         idx = jax.random.randint(k, (batch,), 0, n)
         return model.bt_loss(p, frames_j, jax.tree.map(lambda a: a[idx], pairs_j), beta)
 
-    @jax.jit
-    def chunk(p, s, keys):
-        def step(carry, k):
-            p, s = carry
-            loss, g = jax.value_and_grad(loss_fn)(p, k)
-            u, s = opt.update(g, s, p)
-            return (optax.apply_updates(p, u), s), loss
-
-        (p, s), losses = jax.lax.scan(step, (p, s), keys)
-        return p, s, losses
-
-    state, keys, losses = opt.init(params), jax.random.split(k_steps, max(steps, 1)), []
-    for start in range(0, steps, _CHUNK):
-        params, state, part = chunk(params, state, keys[start: start + _CHUNK])
-        losses.append(np.asarray(part))
-        if progress is not None:
-            progress(min(start + _CHUNK, steps), steps)
-    return params, np.concatenate(losses) if losses else np.zeros(0, np.float32)
+    return optimise_in_chunks(k_steps, loss_fn, opt, params, steps, progress)
 
 
 def cached_finetune(seed: int, model: ImageRewardModel, encoder_params: dict[str, Any], init_record: dict[str, Any],

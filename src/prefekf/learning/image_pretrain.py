@@ -32,7 +32,7 @@ from ..data.datasets.images import ImageDataset, frame_stack_rows, trajectory_of
 from ..maths.image_model import stack_frames
 from .encoder_weights import load_encoder_weights
 
-__all__ = ["initial_encoder", "pretrain_encoder", "random_shift", "info_nce", "dataset_digest", "params_digest",
+__all__ = ["initial_encoder", "pretrain_encoder", "optimise_in_chunks", "random_shift", "info_nce", "dataset_digest", "params_digest",
            "save_params", "load_params", "MAX_PRETRAIN_FRAMES"]
 
 log = logging.getLogger(__name__)
@@ -149,6 +149,17 @@ def pretrain_encoder(encoder: Any, ds: ImageDataset, *, steps: int, batch: int, 
         zb = encoder.apply(p["encoder"], random_shift(k_b, stack_frames(frames, stack_idx[b])))
         return info_nce(za @ p["proj"], zb @ p["proj"])
 
+    params, losses = optimise_in_chunks(k_steps, loss_fn, opt, params, steps, progress)
+    log.info("encoder pretraining: final InfoNCE loss %.3f", float(losses[-1]) if steps else float("nan"))
+    return {k: np.asarray(v) for k, v in params["encoder"].items()}
+
+
+def optimise_in_chunks(key: jax.Array, loss_fn: Callable[[Any, jax.Array], jax.Array], opt: optax.GradientTransformation,
+                       params: Any, steps: int, progress: Callable[[int, int], None] | None = None) -> tuple[Any, np.ndarray]:
+    """``steps`` optimiser steps on ``loss_fn(params, key_t)`` (one key per step, split from
+    ``key``), scanned in jitted chunks of 25 so ``progress(done, steps)`` hears between
+    them; the parameters after the last step and the loss before each step [steps]."""
+
     @jax.jit
     def chunk(p, s, keys):
         def step(carry, k):
@@ -160,13 +171,13 @@ def pretrain_encoder(encoder: Any, ds: ImageDataset, *, steps: int, batch: int, 
         (p, s), losses = jax.lax.scan(step, (p, s), keys)
         return p, s, losses
 
-    state, keys = opt.init(params), jax.random.split(k_steps, max(steps, 1))
+    state, keys, losses = opt.init(params), jax.random.split(key, max(steps, 1)), []
     for start in range(0, steps, _CHUNK):
-        params, state, losses = chunk(params, state, keys[start: start + _CHUNK])
+        params, state, part = chunk(params, state, keys[start: start + _CHUNK])
+        losses.append(np.asarray(part))
         if progress is not None:
             progress(min(start + _CHUNK, steps), steps)
-    log.info("encoder pretraining: final InfoNCE loss %.3f", float(losses[-1]) if steps else float("nan"))
-    return {k: np.asarray(v) for k, v in params["encoder"].items()}
+    return params, np.concatenate(losses) if losses else np.zeros(0, np.float32)
 
 
 def initial_encoder(image: Any, encoder: Any, ds: ImageDataset,
