@@ -97,11 +97,12 @@ def _resnet_cost(args: dict[str, Any]) -> dict[str, Any]:
             "default_run_estimate_s": 300 * step_s + 10_000 * embed_s}
 
 
-def _quality_rows(res: Results, tasks: list[str], seeds: list[int], budget: int) -> None:
+def _quality_rows(res: Results, tasks: list[str], seeds: list[int], budget: int, variants: list[str]) -> None:
     rows = res.data.setdefault("quality", {})
     for seed in seeds:  # one whole seed first, so a cut-short benchmark still compares every variant
         for task in tasks:
-            for name, variant in VARIANTS.items():
+            for name in variants:
+                variant = VARIANTS[name]
                 key = f"{task}/{name}/seed{seed}"
                 if key in rows:
                     continue
@@ -151,6 +152,8 @@ def main() -> None:
     ap.add_argument("--tasks", nargs="+", default=list(TASKS))
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--budget", type=int, default=60)
+    ap.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS),
+                    help="The quality part's variants (default: all).")
     ap.add_argument("--results", type=Path, help="Continue this results file.")
     ap.add_argument("--summary", type=Path, help="Print the quality table of a results file and exit.")
     a = ap.parse_args()
@@ -167,7 +170,7 @@ def main() -> None:
         if part == "time":
             _time_rows(res, a.tasks[0])
         elif part == "quality":
-            _quality_rows(res, a.tasks, a.seeds, a.budget)
+            _quality_rows(res, a.tasks, a.seeds, a.budget, a.variants)
         elif "resnet18" not in res.data:
             res.data["resnet18"] = run_child(__file__, "resnet18", {})
         res.save()

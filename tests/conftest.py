@@ -16,7 +16,16 @@ import tempfile
 
 import pytest
 
-from prefekf.data.datasets import make_synthetic
+# Tests compile hundreds of small programs and run most of them for milliseconds, so
+# LLVM's optimisation passes are a large share of the suite's time. XLA at optimisation
+# level 0 computes the same functions (rounding may differ in the last bits, as it does
+# between machines, which no test relies on); set before JAX starts its CPU backend, and
+# inherited by every subprocess a test starts. A developer's own XLA_FLAGS come first.
+_XLA_TEST_FLAG = "--xla_backend_optimization_level=0"
+if _XLA_TEST_FLAG.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_XLA_TEST_FLAG}".strip()
+
+from prefekf.data.datasets import make_synthetic  # noqa: E402
 
 #: Set by the process that created the cache folder (pytest, or the xdist controller), so
 #: that worker processes and the subprocesses tests start use the same one.

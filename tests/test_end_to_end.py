@@ -45,6 +45,7 @@ SOAR_TASKS = {  # (selection rule, method options, bound on the final test log-l
 }
 
 
+@pytest.mark.slow
 @needs_soar
 @pytest.mark.parametrize("name", sorted(SOAR_TASKS))
 def test_soar_run_beats_chance(name):
@@ -87,7 +88,7 @@ def test_every_baseline_active_variant_learns_on_synthetic(name):
 
 
 @pytest.mark.parametrize(("name", "acq"), [("ensemble", "disagreement"), ("dropout", "entropy"), ("laplace", "random"),
-                                           ("llmcmc", "disagreement")])
+                                           pytest.param("llmcmc", "disagreement", marks=pytest.mark.slow)])
 def test_baselines_run_through_the_public_api_with_other_acquisitions(name, acq):
     """Acquisition functions only see the [Q, M] probabilities, so one pairing per
     function and method covers the combinations (InfoGain: the test above)."""

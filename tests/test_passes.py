@@ -86,6 +86,7 @@ def test_the_methods_default_m_sets_the_groups_when_no_m_is_given():
     assert res.summary["timing"]["scoring_passes"] == pytest.approx(1 + 1 / 10)
 
 
+@pytest.mark.slow
 def test_a_refit_makes_amortised_scoring_redraw_every_model():
     """PreferenceEKF re-fitting every 2 labels changes its subspace: the pass after each
     re-fit redraws all M models from the new belief (uniform weights, ESS = M, a full pass

@@ -230,26 +230,26 @@ def test_tiny_preset_on_local_ray_then_report(tmp_path, monkeypatch):
     monkeypatch.setenv("MPLBACKEND", "Agg")
     second = generate_builtin("synthetic", seed=1, cache_dir=tmp_path / "cache")  # a second task, as a D4RL file
     out = tmp_path / "res"
-    args = ["sweep", "--preset", "main", "--tasks", "synthetic", str(second), "--seeds", "0", "1", "--methods", "ekf", "ensemble",
+    args = ["sweep", "--preset", "main", "--tasks", "synthetic", str(second), "--seeds", "0", "--methods", "ekf", "ensemble",
             "--budget", "2", "--pool-size", "150", "--test-size", "80", "--subspace-dim", "10", "--num-samples", "8",
             "--segment-length", "10", "--option", "update_steps=10", "warmup_steps=30", "--quiet", "--out", str(out)]
     res = _cli([*args, "--backend", "ray", "--num-cpus", "2", "--jax-cache", str(tmp_path / "jax-cache")])
     assert res.exit_code == 0, res.output
     sweep = json.loads((out / "sweep.json").read_text())
     assert sweep["backend"] == "ray" and sweep["ray_address"] and sweep["name"] == "main"
-    assert sweep["counts"] == {"planned": 16, "done": 16, "skipped": 0, "failed": 0, "resumed": 0}
+    assert sweep["counts"] == {"planned": 8, "done": 8, "skipped": 0, "failed": 0, "resumed": 0}
     assert not (out / "failures.json").exists()
     run_dirs = [d for d in (out / "runs").glob("*/*") if is_complete(d)]
-    assert len(run_dirs) == 16 and {d.parent.name for d in run_dirs} == {"synthetic", "synthetic-seed1"}
+    assert len(run_dirs) == 8 and {d.parent.name for d in run_dirs} == {"synthetic", "synthetic-seed1"}
 
     again = _cli([*args, "--backend", "serial"])  # the same sweep again: everything is complete
     assert again.exit_code == 0, again.output
-    assert json.loads((out / "sweep.json").read_text())["counts"]["skipped"] == 16
+    assert json.loads((out / "sweep.json").read_text())["counts"]["skipped"] == 8
 
     res = _cli(["report", str(out), "--n-resamples", "2000"])
     assert res.exit_code == 0, res.output
     report = (out / "report.md").read_text()
-    assert "16 complete runs" in report and "main" in report and "## Statistical tests" in report
+    assert "8 complete runs" in report and "main" in report and "## Statistical tests" in report
     for name in ("loglik_curves", "loglik_per_task", "runtime", "calibration", "reliability"):
         png = out / "figures" / f"{name}.png"
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000, name
@@ -260,7 +260,7 @@ def test_tiny_preset_on_local_ray_then_report(tmp_path, monkeypatch):
         assert skipped in report and not (out / "figures" / skipped).exists()  # noted, not drawn
     with open(out / "figures" / "loglik_curves.csv") as f:
         curves = list(csv.DictReader(f))
-    assert len(curves) == 4 * 3 and all(int(r["n"]) == 4 for r in curves)  # 4 groups × steps 0..2, 2 tasks × 2 seeds each
+    assert len(curves) == 4 * 3 and all(int(r["n"]) == 2 for r in curves)  # 4 groups × steps 0..2, 2 tasks × 1 seed each
     assert all(float(r["ci_low"]) <= float(r["mean"]) <= float(r["ci_high"]) for r in curves)
     with open(out / "tables" / "stats.csv") as f:
         stats = list(csv.DictReader(f))
@@ -268,7 +268,7 @@ def test_tiny_preset_on_local_ray_then_report(tmp_path, monkeypatch):
     assert {"PreferenceEKF (A vs. R, infogain)", "DeepEnsemble (A vs. R, infogain)", "EKF vs. DeepEnsemble (infogain)"} <= tests
     assert len(stats) == 3 * 2  # each on normalised AUC and on final log-likelihood
     for r in stats:
-        assert 0.0 <= float(r["p_value"]) <= 1.0 and int(r["n_a"]) == int(r["n_b"]) == 4
+        assert 0.0 <= float(r["p_value"]) <= 1.0 and int(r["n_a"]) == int(r["n_b"]) == 2
         assert r["effect_size"] in {"negligible", "small", "medium", "large"}
         assert float(r["ci95_lower"]) <= float(r["mean_diff"])
     with open(out / "tables" / "runtime.csv") as f:

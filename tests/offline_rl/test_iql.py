@@ -131,6 +131,7 @@ def _point_mass_return(policy_fn) -> float:
     return float(total.mean())
 
 
+@pytest.mark.slow
 def test_iql_near_optimal_on_point_mass_and_zero_reward_is_not():
     """Optimum: a = clip(−x / 0.25, ±1) (reach 0, stay). The data are a random walk, so
     behaviour cloning — what zero-reward IQL reduces to — stays put on average."""
