@@ -16,22 +16,17 @@ matches and its metadata names this recipe, seed and size).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
-import logging
 import os
 from pathlib import Path
 from typing import Any
 
 from .base import DatasetError, TrajectoryDataset
-from .cache import cache_root, check_cache_file
-from .d4rl_hdf5 import load_d4rl_hdf5, write_d4rl_hdf5
+from .cache import cache_root
+from .generated_file import Generation, ensure_file, load_file, options_suffix
 from .maze_layout import MAX_EPISODE_STEPS
 from .maze_recipe import RECIPE_VERSION, MazeRecipe, generate_maze_arrays, maze_recipe_identity
 
 __all__ = ["MAZE_TASKS", "DEFAULT_NUM_STATES", "cached_path", "generate_maze", "load_maze"]
-
-log = logging.getLogger(__name__)
 
 #: The default size: that of the generated MuJoCo tasks, so a pool costs the same (D4RL's
 #: maze2d files hold 1–4M steps; BENCHMARKS.md, "Maze2D").
@@ -69,9 +64,7 @@ def _recipe(name: str, options: dict[str, Any]) -> MazeRecipe:
 def cached_path(name: str, *, seed: int = 0, num_states: int = DEFAULT_NUM_STATES,
                 cache_dir: str | os.PathLike[str] | None = None, **options: Any) -> Path:
     """Where the generated file for these settings lives (it may not exist yet)."""
-    recipe, base = _recipe(name, options), MAZE_TASKS[name]
-    changed = {k: getattr(recipe, k) for k in _OPTION_NAMES if getattr(recipe, k) != getattr(base, k)}
-    suffix = "-" + hashlib.sha1(json.dumps(changed, sort_keys=True).encode()).hexdigest()[:8] if changed else ""
+    suffix = options_suffix(_recipe(name, options), MAZE_TASKS[name], _OPTION_NAMES)
     return cache_root(cache_dir) / "datasets" / f"{name}-seed{int(seed)}-n{int(num_states)}-r{RECIPE_VERSION}{suffix}.hdf5"
 
 
@@ -98,31 +91,11 @@ def _ensure_cached(name: str, *, seed: int, num_states: int, cache_dir: Any, for
         raise ValueError(f"num_states must be >= 1, got {num_states}")
     recipe = _recipe(name, options)
     path = cached_path(name, seed=seed, num_states=num_states, cache_dir=cache_dir, **options)
-    if not force and path.is_file():
-        try:
-            ds = load_d4rl_hdf5(path, name=name, verify_checksum=True)
-            _check_cached(ds, name, seed, num_states, recipe)
-            return path, ds
-        except DatasetError as exc:
-            log.warning("cached dataset %s is stale or damaged (%s); regenerating", path, exc)
-    check_cache_file(path)
-    log.info("generating %s (seed=%d, num_states=%d) into %s", name, seed, num_states, path)
-    arrays, md = generate_maze_arrays(name, int(seed), int(num_states), recipe)
-    write_d4rl_hdf5(path, arrays["observations"], arrays["actions"], arrays["rewards"], arrays["terminals"],
-                    arrays["timeouts"], qpos=arrays["qpos"], qvel=arrays["qvel"],
-                    next_observations=arrays["next_observations"], metadata=md, extra_fields=arrays["extra"])
-    log.info("generated %s in %.1f s: %d episodes, %d goals", name, md["generation_seconds"], md["num_trajectories"],
-             md["goals_reached"])
-    return path, None
-
-
-def _check_cached(ds: TrajectoryDataset, name: str, seed: int, num_states: int, recipe: MazeRecipe) -> None:
-    md = ds.metadata
-    for k, v in maze_recipe_identity(name, seed, num_states, recipe).items():
-        if md.get(k) != v:
-            raise DatasetError(f"{ds.source}: metadata '{k}' is {md.get(k)!r}, expected {v!r}")
-    if ds.num_states != num_states:
-        raise DatasetError(f"{ds.source}: field 'observations' has {ds.num_states} rows, expected {num_states}")
+    gen = Generation(name, int(seed), int(num_states), maze_recipe_identity(name, seed, num_states, recipe),
+                     generate=lambda: generate_maze_arrays(name, int(seed), int(num_states), recipe),
+                     extra_fields=lambda arrays: arrays["extra"],
+                     summary=lambda md: f"{md['num_trajectories']} episodes, {md['goals_reached']} goals")
+    return ensure_file(path, gen, force=force)
 
 
 def load_maze(name: str, *, seed: int = 0, num_states: int = DEFAULT_NUM_STATES,
@@ -132,14 +105,4 @@ def load_maze(name: str, *, seed: int = 0, num_states: int = DEFAULT_NUM_STATES,
     (:data:`~prefekf.data.datasets.maze_layout.OBS_NAMES`), the task's rewards, and the
     maze (``maze_map``, ``eval_goal_cell``, ``env_id``, …) and ``cache_path`` in ``metadata``."""
     kw = dict(seed=seed, num_states=num_states, cache_dir=cache_dir, **options)
-    path, ds = _ensure_cached(name, force=force, **kw)
-    if ds is None:
-        try:
-            ds = load_d4rl_hdf5(path, name=name, verify_checksum=True)
-        except DatasetError as exc:
-            log.warning("generated dataset %s unreadable (%s); regenerating", path, exc)
-            path, _ = _ensure_cached(name, force=True, **kw)
-            ds = load_d4rl_hdf5(path, name=name, verify_checksum=True)
-    md = dict(ds.metadata)
-    md["cache_path"] = str(path)
-    return dataclasses.replace(ds, kind="generated", source=f"builtin:{name}", metadata=md)
+    return load_file(name, lambda again: _ensure_cached(name, force=again, **kw), force=force)

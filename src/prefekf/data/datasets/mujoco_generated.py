@@ -25,9 +25,6 @@ is reported, never removed.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
-import logging
 import os
 from pathlib import Path
 from typing import Any
@@ -35,8 +32,8 @@ from typing import Any
 import numpy as np
 
 from .base import DatasetError, TrajectoryDataset
-from .cache import cache_root, check_cache_file
-from .d4rl_hdf5 import load_d4rl_hdf5, write_d4rl_hdf5
+from .cache import cache_root
+from .generated_file import Generation, ensure_file, load_file, options_suffix
 from .mujoco_recipe import RECIPE_VERSION, GenRecipe, generate_arrays, recipe_identity
 
 __all__ = [
@@ -49,8 +46,6 @@ __all__ = [
     "generate_mujoco",
     "load_generated",
 ]
-
-log = logging.getLogger(__name__)
 
 DEFAULT_NUM_STATES = 50_000
 
@@ -93,12 +88,7 @@ def cached_path(
     **options: Any,
 ) -> Path:
     """Where the generated file for these settings lives (it may not exist yet)."""
-    recipe = _recipe(name, options)
-    base = GENERATED_TASKS[name]
-    changed = {k: getattr(recipe, k) for k in _OPTION_NAMES if getattr(recipe, k) != getattr(base, k)}
-    suffix = ""
-    if changed:
-        suffix = "-" + hashlib.sha1(json.dumps(changed, sort_keys=True).encode()).hexdigest()[:8]
+    suffix = options_suffix(_recipe(name, options), GENERATED_TASKS[name], _OPTION_NAMES)
     fname = f"{name}-seed{int(seed)}-n{int(num_states)}-r{RECIPE_VERSION}{suffix}.hdf5"
     return cache_root(cache_dir) / "datasets" / fname
 
@@ -146,40 +136,13 @@ def _ensure_cached(
         raise ValueError(f"num_states must be >= 1, got {num_states}")
     recipe = _recipe(name, options)
     path = cached_path(name, seed=seed, num_states=num_states, cache_dir=cache_dir, **options)
-    if not force and path.is_file():
-        try:
-            ds = load_d4rl_hdf5(path, name=name, verify_checksum=True)
-            _check_cached(ds, name, seed, num_states, recipe)
-            return path, ds
-        except DatasetError as exc:
-            log.warning("cached dataset %s is stale or damaged (%s); regenerating", path, exc)
-    check_cache_file(path)  # before the generation, not after it
-    log.info("generating %s (seed=%d, num_states=%d) into %s", name, seed, num_states, path)
-    arrays, md = _generate_arrays(name, int(seed), int(num_states), recipe)
-    write_d4rl_hdf5(
-        path,
-        arrays["observations"],
-        arrays["actions"],
-        arrays["rewards"],
-        arrays["terminals"],
-        arrays["timeouts"],
-        qpos=arrays["qpos"],
-        qvel=arrays["qvel"],
-        next_observations=arrays["next_observations"],
-        metadata=md,
-        extra_fields={"infos/epsilon": arrays["epsilon"], "infos/policy": arrays["policy"]},
+    gen = Generation(
+        name, int(seed), int(num_states), recipe_identity(name, seed, num_states, recipe),
+        generate=lambda: _generate_arrays(name, int(seed), int(num_states), recipe),
+        extra_fields=lambda arrays: {"infos/epsilon": arrays["epsilon"], "infos/policy": arrays["policy"]},
+        summary=lambda md: f"{md['num_trajectories']} trajectories",
     )
-    log.info("generated %s in %.1f s: %d trajectories", name, md["generation_seconds"], md["num_trajectories"])
-    return path, None
-
-
-def _check_cached(ds: TrajectoryDataset, name: str, seed: int, num_states: int, recipe: GenRecipe) -> None:
-    md = ds.metadata
-    for k, v in recipe_identity(name, seed, num_states, recipe).items():
-        if md.get(k) != v:
-            raise DatasetError(f"{ds.source}: metadata '{k}' is {md.get(k)!r}, expected {v!r}")
-    if ds.num_states != num_states:
-        raise DatasetError(f"{ds.source}: field 'observations' has {ds.num_states} rows, expected {num_states}")
+    return ensure_file(path, gen, force=force)
 
 
 def load_generated(
@@ -203,14 +166,4 @@ def load_generated(
         DatasetError: see :func:`generate_mujoco`.
     """
     kw = dict(seed=seed, num_states=num_states, cache_dir=cache_dir, **options)
-    path, ds = _ensure_cached(name, force=force, **kw)
-    if ds is None:
-        try:
-            ds = load_d4rl_hdf5(path, name=name, verify_checksum=True)
-        except DatasetError as exc:  # e.g. the file was damaged between writing and reading
-            log.warning("generated dataset %s unreadable (%s); regenerating", path, exc)
-            path, _ = _ensure_cached(name, force=True, **kw)
-            ds = load_d4rl_hdf5(path, name=name, verify_checksum=True)
-    md = dict(ds.metadata)
-    md["cache_path"] = str(path)
-    return dataclasses.replace(ds, kind="generated", source=f"builtin:{name}", metadata=md)
+    return load_file(name, lambda again: _ensure_cached(name, force=again, **kw), force=force)
