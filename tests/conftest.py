@@ -6,7 +6,8 @@ misses, but the program is the same and the persistent cache hits). A cached exe
 is the same binary, so results are unchanged. The folder is a fresh temporary one for
 each run (never the user's cache folder: ``enable_compile_cache`` keeps a folder that is
 already configured), is handed to every subprocess the tests start through the
-environment, and is removed at the end."""
+environment, and is removed at the end; so is the generated-dataset cache when
+``PREFEKF_CACHE_DIR`` is unset, as in CI."""
 
 from __future__ import annotations
 
@@ -16,14 +17,19 @@ import tempfile
 
 import pytest
 
-# Tests compile hundreds of small programs and run most of them for milliseconds, so
-# LLVM's optimisation passes are a large share of the suite's time. XLA at optimisation
-# level 0 computes the same functions (rounding may differ in the last bits, as it does
-# between machines, which no test relies on); set before JAX starts its CPU backend, and
-# inherited by every subprocess a test starts. A developer's own XLA_FLAGS come first.
-_XLA_TEST_FLAG = "--xla_backend_optimization_level=0"
-if _XLA_TEST_FLAG.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_XLA_TEST_FLAG}".strip()
+# Tests compile thousands of small programs and run most of them for milliseconds, so
+# compilation is most of the suite's time (BENCHMARKS.md, "Test suite"). Two XLA:CPU
+# settings make it cheaper and compute the same functions (rounding may differ in the last
+# bits, as it does between machines, which no test relies on): LLVM at optimisation level
+# 0, and XLA's classic loop emitters for fused elementwise code instead of the newer MLIR
+# fusion emitters, which take longer to compile small programs (the two together: the
+# fast loop 6:02 -> 4:06 on 2 cores, the second alone about a third of it).
+# Set before JAX starts its CPU backend, and inherited by every subprocess a test starts.
+# A flag the developer already set in XLA_FLAGS wins.
+_XLA_TEST_FLAGS = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
+for _flag in _XLA_TEST_FLAGS:
+    if _flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_flag}".strip()
 
 from prefekf.data.datasets import make_synthetic  # noqa: E402
 
@@ -42,6 +48,10 @@ def pytest_configure(config):
         folder = tempfile.mkdtemp(prefix="prefekf-tests-jax-cache-")
         os.environ[_OWNER] = str(os.getpid())
         _created.append(folder)
+    if not os.environ.get("PREFEKF_CACHE_DIR"):
+        # generated datasets go to a throwaway folder, as in CI, never the user's cache
+        os.environ["PREFEKF_CACHE_DIR"] = tempfile.mkdtemp(prefix="prefekf-tests-data-cache-")
+        _created.append(os.environ["PREFEKF_CACHE_DIR"])
     # the environment: subprocesses (prefekf run, annotate servers, Ray workers) read it at import
     os.environ["JAX_COMPILATION_CACHE_DIR"] = folder
     os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"

@@ -87,9 +87,12 @@ def test_one_run_program_is_the_plain_iql_loop_and_floors_are_the_terminal_rewar
     state = iql.init(jax.random.key(3), tr.obs_dim, tr.act_dim, cfg, obs_mean=mu, obs_std=sd)
     for i in range(2):
         state, info = _train(jax.random.fold_in(jax.random.key(3), i), state, data, 10, cfg)
+    # the same keys, data and update order: equal up to float32 rounding (the two are
+    # different XLA programs, whose fusions may round differently in the last bit; the
+    # tests' XLA settings, tests/conftest.py, do make them differ by one ulp)
     for a, b in zip(_leaves(iql.policy_of(state)), _leaves(res.runs[0].policy)):
-        np.testing.assert_array_equal(a, b)
-    assert res.runs[0].rows[-1]["q_mean"] == float(info.q_mean[-1])
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+    assert res.runs[0].rows[-1]["q_mean"] == pytest.approx(float(info.q_mean[-1]), rel=1e-6)
     assert res.train_s == pytest.approx(sum(r["train_s"] for r in res.runs[0].rows))
 
 
