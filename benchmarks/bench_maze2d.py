@@ -22,7 +22,15 @@ Parts (``--part``, repeatable; default all):
   1,000, InfoGain, seed 0), each in its own process, on ``halfcheetah-mixed`` and on
   ``maze2d-umaze``: the ratio of their times says what the mazes add to the preset.
 
-``python benchmarks/bench_maze2d.py`` (``--quick``: 3,000 states, small pools, EKF only).
+* ``tuning``: PreferenceEKF at B = 60 on the three sparse mazes' **tuning data** (dataset
+  seed 1; the reported comparison uses seed 0), pool 20,000, test 1,000, run seeds
+  ``--seeds``, InfoGain and random, for the warm-up and filter settings of
+  :data:`TUNING_VARIANTS` (each a set of ``method.options``): the test log-likelihood after
+  the warm-up and after the last label, and the final accuracy. In this process, one run
+  after another (about 15 s a run on 2 cores); ``--results FILE`` continues a file.
+
+``python benchmarks/bench_maze2d.py`` (``--quick``: 3,000 states, small pools, EKF only;
+``tuning`` is not in the default parts).
 """
 
 from __future__ import annotations
@@ -153,6 +161,61 @@ def part_main_time(quick: bool) -> dict[str, Any]:
     return out
 
 
+#: ``--part tuning``: name → the EKF's ``method.options`` (sgd.learning_rate is 3e-3 by
+#: default, obs_noise fixed, prior_var_mode fixed).
+TUNING_VARIANTS: dict[str, dict[str, Any]] = {
+    "default": {},
+    "lr1e-4": {"sgd.learning_rate": 1e-4},
+    "lr3e-4": {"sgd.learning_rate": 3e-4},
+    "steps100": {"sgd.num_steps": 100},
+    "evidence": {"prior_var_mode": "evidence"},
+    "moment": {"obs_noise": "moment"},
+    "lr3e-4+moment": {"sgd.learning_rate": 3e-4, "obs_noise": "moment"},
+    "lr1e-4+moment": {"sgd.learning_rate": 1e-4, "obs_noise": "moment"},
+}
+_TUNING_RANDOM = ("default", "lr1e-4", "lr3e-4", "lr3e-4+moment")
+
+
+def part_tuning(rows: dict[str, Any], seeds: list[int], save: Any) -> dict[str, Any]:
+    import prefekf
+
+    for name, options in TUNING_VARIANTS.items():
+        for acquisition in ("infogain", "random") if name in _TUNING_RANDOM else ("infogain",):
+            for task in TASKS[:3]:
+                for seed in seeds:
+                    key = f"{task}/{name}/{acquisition}/s{seed}"
+                    if key in rows:
+                        continue
+                    t0 = time.perf_counter()
+                    cfg = prefekf.RunConfig(dataset=task, dataset_seed=1, seed=seed, budget=60, pool_size=20_000,
+                                            test_size=1000, acquisition=acquisition, compile_cache=True,
+                                            **{f"method.options.{k}": v for k, v in options.items()})
+                    res = prefekf.run(cfg)
+                    rows[key] = {"task": task, "variant": name, "acquisition": acquisition, "seed": seed,
+                                 "warmup_loglik": res.rows[0]["test_loglik"], "final_loglik": res.rows[-1]["test_loglik"],
+                                 "final_acc": res.rows[-1]["test_acc"], "seconds": round(time.perf_counter() - t0, 1)}
+                    save()
+                    print(key, rows[key]["warmup_loglik"], rows[key]["final_loglik"], flush=True)
+    return rows
+
+
+def _tuning_table(rows: dict[str, Any]) -> str:
+    by: dict[tuple[str, str], dict[str, list[dict[str, Any]]]] = {}
+    for r in rows.values():
+        by.setdefault((r["variant"], r["acquisition"]), {}).setdefault(r["task"], []).append(r)
+    out = []
+    for (variant, acq), tasks in by.items():
+        row: dict[str, Any] = {"variant": variant, "acq": acq}
+        for task, rs in tasks.items():
+            short = task.split("-")[1]
+            row[short] = (f"{np.mean([r['warmup_loglik'] for r in rs]):.3f} → {np.mean([r['final_loglik'] for r in rs]):.3f}"
+                          f" (n={len(rs)})")
+        row["mean"] = np.mean([np.mean([r["final_loglik"] for r in rs]) for rs in tasks.values()])
+        out.append(row)
+    return markdown_table(out, [("variant", "variant", "s"), ("queries", "acq", "s"), ("umaze", "umaze", "s"),
+                                ("medium", "medium", "s"), ("large", "large", "s"), ("mean final", "mean", ".3f")])
+
+
 def write_reference(generated: dict[str, Any]) -> None:
     """Record the generated hashes as the reference build of the Maze2D tasks."""
     import gymnasium_robotics
@@ -188,11 +251,14 @@ def _print(results: dict[str, Any]) -> None:
         print(markdown_table(results["main-time"].values(), [
             ("method", "method", "s"), ("task", "task", "s"), ("total s", "total_s", ".1f"), ("final LL", "final_loglik", ".3f"),
             ("EPIC", "epic", ".3f")]))
+    if "tuning" in results:
+        print(_tuning_table(results["tuning"]))
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--part", action="append", choices=["generate", "oracle", "references", "main-time"])
+    ap.add_argument("--part", action="append", choices=["generate", "oracle", "references", "main-time", "tuning"])
+    ap.add_argument("--results", type=Path, help="continue this results file (the tuning part skips the runs it holds)")
     ap.add_argument("--cache-dir", default=None, help="dataset cache (default prefekf's)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--write-reference", action="store_true", help="record the generated hashes as the reference build")
@@ -202,7 +268,9 @@ def main() -> None:
     if child_main(a.child, {"run": _child_run}):
         return
     num_states = 3_000 if a.quick else 50_000
-    res = Results("maze2d", quick=a.quick)
+    res = Results("maze2d", quick=a.quick, path=a.results)
+    if a.results is not None and a.results.is_file():
+        res.data.update({k: v for k, v in json.loads(a.results.read_text()).items() if k != "machine"})
     for part in a.part or ["generate", "oracle", "references", "main-time"]:
         t0 = time.perf_counter()
         if part == "generate":
@@ -213,6 +281,8 @@ def main() -> None:
             res.data["oracle"] = part_oracle(a.cache_dir, num_states, a.quick)
         elif part == "references":
             res.data["references"] = part_references(a.cache_dir, num_states, a.quick)
+        elif part == "tuning":
+            res.data["tuning"] = part_tuning(res.data.setdefault("tuning", {}), a.seeds, res.save)
         else:
             res.data["main-time"] = part_main_time(a.quick)
         print(f"[{part}: {time.perf_counter() - t0:.0f} s]", flush=True)
