@@ -28,6 +28,9 @@ Parts (``--part``, repeatable; default all):
   :data:`TUNING_VARIANTS` (each a set of ``method.options``): the test log-likelihood after
   the warm-up and after the last label, and the final accuracy. In this process, one run
   after another (about 15 s a run on 2 cores); ``--results FILE`` continues a file.
+  Beside them (key ``fit``), how well the reward MLP fits each maze from many labels: the
+  warm-up alone on 100, 500 and 2,000 pairs with 4,000 SGD steps of 16 pairs (run seed 0),
+  its test log-likelihood and accuracy.
 
 ``python benchmarks/bench_maze2d.py`` (``--quick``: 3,000 states, small pools, EKF only;
 ``tuning`` is not in the default parts).
@@ -199,6 +202,27 @@ def part_tuning(rows: dict[str, Any], seeds: list[int], save: Any) -> dict[str, 
     return rows
 
 
+def part_fit(rows: dict[str, Any], save: Any) -> dict[str, Any]:
+    """The reward MLP fitted to many labelled pairs (module docstring, ``tuning``)."""
+    import prefekf
+
+    for task in TASKS[:3]:
+        for warmup in (100, 500, 2000):
+            key = f"{task}/w{warmup}"
+            if key in rows:
+                continue
+            t0 = time.perf_counter()
+            cfg = prefekf.RunConfig(dataset=task, dataset_seed=1, seed=0, budget=1, warmup=warmup, pool_size=20_000,
+                                    test_size=1000, acquisition="random", compile_cache=True,
+                                    **{"method.options.sgd.num_steps": 4000, "method.options.sgd.batch_size": 16})
+            res = prefekf.run(cfg)
+            rows[key] = {"task": task, "warmup": warmup, "test_loglik": res.rows[0]["test_loglik"],
+                         "test_acc": res.rows[0]["test_acc"], "seconds": round(time.perf_counter() - t0, 1)}
+            save()
+            print(key, rows[key]["test_loglik"], flush=True)
+    return rows
+
+
 def _tuning_table(rows: dict[str, Any]) -> str:
     by: dict[tuple[str, str], dict[str, list[dict[str, Any]]]] = {}
     for r in rows.values():
@@ -253,6 +277,9 @@ def _print(results: dict[str, Any]) -> None:
             ("EPIC", "epic", ".3f")]))
     if "tuning" in results:
         print(_tuning_table(results["tuning"]))
+    if "fit" in results:
+        print(markdown_table(results["fit"].values(), [("task", "task", "s"), ("warm-up pairs", "warmup", "d"),
+                                                      ("test LL", "test_loglik", ".3f"), ("accuracy", "test_acc", ".3f")]))
 
 
 def main() -> None:
@@ -283,6 +310,7 @@ def main() -> None:
             res.data["references"] = part_references(a.cache_dir, num_states, a.quick)
         elif part == "tuning":
             res.data["tuning"] = part_tuning(res.data.setdefault("tuning", {}), a.seeds, res.save)
+            res.data["fit"] = part_fit(res.data.setdefault("fit", {}), res.save)
         else:
             res.data["main-time"] = part_main_time(a.quick)
         print(f"[{part}: {time.perf_counter() - t0:.0f} s]", flush=True)
