@@ -30,7 +30,8 @@ Parts (``--part``, repeatable; default all):
   after another (about 15 s a run on 2 cores); ``--results FILE`` continues a file.
   Beside them (key ``fit``), how well the reward MLP fits each maze from many labels: the
   warm-up alone on 100, 500 and 2,000 pairs with 4,000 SGD steps of 16 pairs (run seed 0),
-  its test log-likelihood and accuracy.
+  and on umaze's 2,000 pairs with 20,000 steps, learning rate 1e-2, or a 256-256 network;
+  test log-likelihood and accuracy.
 
 ``python benchmarks/bench_maze2d.py`` (``--quick``: 3,000 states, small pools, EKF only;
 ``tuning`` is not in the default parts).
@@ -206,20 +207,25 @@ def part_fit(rows: dict[str, Any], save: Any) -> dict[str, Any]:
     """The reward MLP fitted to many labelled pairs (module docstring, ``tuning``)."""
     import prefekf
 
-    for task in TASKS[:3]:
-        for warmup in (100, 500, 2000):
-            key = f"{task}/w{warmup}"
-            if key in rows:
-                continue
-            t0 = time.perf_counter()
-            cfg = prefekf.RunConfig(dataset=task, dataset_seed=1, seed=0, budget=1, warmup=warmup, pool_size=20_000,
-                                    test_size=1000, acquisition="random", compile_cache=True,
-                                    **{"method.options.sgd.num_steps": 4000, "method.options.sgd.batch_size": 16})
-            res = prefekf.run(cfg)
-            rows[key] = {"task": task, "warmup": warmup, "test_loglik": res.rows[0]["test_loglik"],
-                         "test_acc": res.rows[0]["test_acc"], "seconds": round(time.perf_counter() - t0, 1)}
-            save()
-            print(key, rows[key]["test_loglik"], flush=True)
+    fits = [(task, warmup, (64, 64), 4000, 3e-3) for task in TASKS[:3] for warmup in (100, 500, 2000)]
+    # on umaze with 2,000 pairs: longer, faster, wider
+    fits += [(TASKS[0], 2000, (64, 64), 20_000, 3e-3), (TASKS[0], 2000, (256, 256), 4000, 3e-3),
+             (TASKS[0], 2000, (64, 64), 4000, 1e-2)]
+    for task, warmup, hidden, steps, lr in fits:
+        key = f"{task}/w{warmup}" + ("" if (hidden, steps, lr) == ((64, 64), 4000, 3e-3) else f"/h{hidden[0]}/n{steps}/lr{lr:g}")
+        if key in rows:
+            continue
+        t0 = time.perf_counter()
+        cfg = prefekf.RunConfig(dataset=task, dataset_seed=1, seed=0, budget=1, warmup=warmup, pool_size=20_000,
+                                test_size=1000, acquisition="random", compile_cache=True, hidden=hidden,
+                                **{"method.options.sgd.num_steps": steps, "method.options.sgd.batch_size": 16,
+                                   "method.options.sgd.learning_rate": lr})
+        res = prefekf.run(cfg)
+        rows[key] = {"task": task, "warmup": warmup, "hidden": list(hidden), "sgd_steps": steps, "sgd_lr": lr,
+                     "test_loglik": res.rows[0]["test_loglik"], "test_acc": res.rows[0]["test_acc"],
+                     "seconds": round(time.perf_counter() - t0, 1)}
+        save()
+        print(key, rows[key]["test_loglik"], flush=True)
     return rows
 
 
@@ -279,6 +285,7 @@ def _print(results: dict[str, Any]) -> None:
         print(_tuning_table(results["tuning"]))
     if "fit" in results:
         print(markdown_table(results["fit"].values(), [("task", "task", "s"), ("warm-up pairs", "warmup", "d"),
+                                                      ("SGD steps", "sgd_steps", "d"), ("lr", "sgd_lr", "g"),
                                                       ("test LL", "test_loglik", ".3f"), ("accuracy", "test_acc", ".3f")]))
 
 
