@@ -284,7 +284,8 @@ def _print(results: dict[str, Any]) -> None:
     if "tuning" in results:
         print(_tuning_table(results["tuning"]))
     if "fit" in results:
-        print(markdown_table(results["fit"].values(), [("task", "task", "s"), ("warm-up pairs", "warmup", "d"),
+        fits = [{**r, "net": "-".join(map(str, r.get("hidden", [64, 64])))} for r in results["fit"].values()]
+        print(markdown_table(fits, [("task", "task", "s"), ("warm-up pairs", "warmup", "d"), ("hidden", "net", "s"),
                                                       ("SGD steps", "sgd_steps", "d"), ("lr", "sgd_lr", "g"),
                                                       ("test LL", "test_loglik", ".3f"), ("accuracy", "test_acc", ".3f")]))
 
