@@ -14,7 +14,10 @@ rewritten after every run, so a killed benchmark keeps what it measured):
   (``--model mlp``, the state twin), and active EKF with a randomly initialised encoder
   (``--pretrain-steps 0``) against the self-supervised one, and the paper's mean-pooled
   embeddings (``--pooling mean``) against per-frame rewards. Final test log-likelihood,
-  accuracy, reward quality and time per run.
+  accuracy, reward quality and time per run. The ``*-resnet18`` variants (``--encoder
+  resnet18``: EKF active and random, ensemble, dropout) are for a GPU and run only when
+  named: ``--part quality --variants ekf-active-resnet18 ekf-random-resnet18
+  ensemble-active-resnet18 dropout-active-resnet18``.
 - ``resnet18``: the cost of ``--encoder resnet18`` (84 px, 3 frames): embedding a batch
   and one fine-tuning step (16 pairs × 10 steps), timed, and the default run's time
   extrapolated from them (a full CPU run takes hours).
@@ -48,7 +51,13 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "state-ekf-active": {"method": "ekf", "acquisition": "infogain", "model": "mlp"},
     "ekf-active-random-encoder": {"method": "ekf", "acquisition": "infogain", "pretrain_steps": 0},
     "ekf-active-mean-pooling": {"method": "ekf", "acquisition": "infogain", "pooling": "mean"},
+    # the paper's backbone: hours a run on 2 CPU cores, minutes on a GPU (not in the default set)
+    "ekf-active-resnet18": {"method": "ekf", "acquisition": "infogain", "encoder": "resnet18"},
+    "ekf-random-resnet18": {"method": "ekf", "acquisition": "random", "encoder": "resnet18"},
+    "ensemble-active-resnet18": {"method": "ensemble", "acquisition": "infogain", "encoder": "resnet18"},
+    "dropout-active-resnet18": {"method": "dropout", "acquisition": "infogain", "encoder": "resnet18"},
 }
+DEFAULT_VARIANTS = [name for name in VARIANTS if not name.endswith("-resnet18")]
 
 
 def _one_run(args: dict[str, Any]) -> dict[str, Any]:
@@ -152,8 +161,8 @@ def main() -> None:
     ap.add_argument("--tasks", nargs="+", default=list(TASKS))
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--budget", type=int, default=60)
-    ap.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS),
-                    help="The quality part's variants (default: all).")
+    ap.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=DEFAULT_VARIANTS,
+                    help="The quality part's variants (default: all but the *-resnet18 ones).")
     ap.add_argument("--results", type=Path, help="Continue this results file.")
     ap.add_argument("--summary", type=Path, help="Print the quality table of a results file and exit.")
     a = ap.parse_args()
