@@ -22,8 +22,8 @@ import pytest
 # settings make it cheaper and compute the same functions (rounding may differ in the last
 # bits, as it does between machines, which no test relies on): LLVM at optimisation level
 # 0, and XLA's classic loop emitters for fused elementwise code instead of the newer MLIR
-# fusion emitters, which take longer to compile small programs (the two together: the
-# fast loop 6:02 -> 4:06 on 2 cores, the second alone about a third of it).
+# fusion emitters, which take longer to compile small programs (BENCHMARKS.md, "Test
+# suite", measures each).
 # Set before JAX starts its CPU backend, and inherited by every subprocess a test starts.
 # A flag the developer already set in XLA_FLAGS wins.
 _XLA_TEST_FLAGS = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
