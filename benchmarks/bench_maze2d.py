@@ -178,6 +178,8 @@ TUNING_VARIANTS: dict[str, dict[str, Any]] = {
     "lr1e-4+moment": {"sgd.learning_rate": 1e-4, "obs_noise": "moment"},
 }
 _TUNING_RANDOM = ("default", "lr1e-4", "lr3e-4", "lr3e-4+moment")
+#: Settings of every ``tuning`` and ``fit`` run: the tuning data at the B = 60 sizes.
+_TUNING_BASE = dict(dataset_seed=1, pool_size=20_000, test_size=1000, compile_cache=True)
 
 
 def part_tuning(rows: dict[str, Any], seeds: list[int], save: Any) -> dict[str, Any]:
@@ -191,8 +193,7 @@ def part_tuning(rows: dict[str, Any], seeds: list[int], save: Any) -> dict[str, 
                     if key in rows:
                         continue
                     t0 = time.perf_counter()
-                    cfg = prefekf.RunConfig(dataset=task, dataset_seed=1, seed=seed, budget=60, pool_size=20_000,
-                                            test_size=1000, acquisition=acquisition, compile_cache=True,
+                    cfg = prefekf.RunConfig(dataset=task, seed=seed, budget=60, acquisition=acquisition, **_TUNING_BASE,
                                             **{f"method.options.{k}": v for k, v in options.items()})
                     res = prefekf.run(cfg)
                     rows[key] = {"task": task, "variant": name, "acquisition": acquisition, "seed": seed,
@@ -216,8 +217,8 @@ def part_fit(rows: dict[str, Any], save: Any) -> dict[str, Any]:
         if key in rows:
             continue
         t0 = time.perf_counter()
-        cfg = prefekf.RunConfig(dataset=task, dataset_seed=1, seed=0, budget=1, warmup=warmup, pool_size=20_000,
-                                test_size=1000, acquisition="random", compile_cache=True, hidden=hidden,
+        cfg = prefekf.RunConfig(dataset=task, seed=0, budget=1, warmup=warmup, acquisition="random", hidden=hidden,
+                                **_TUNING_BASE,
                                 **{"method.options.sgd.num_steps": steps, "method.options.sgd.batch_size": 16,
                                    "method.options.sgd.learning_rate": lr})
         res = prefekf.run(cfg)
@@ -303,9 +304,7 @@ def main() -> None:
     if child_main(a.child, {"run": _child_run}):
         return
     num_states = 3_000 if a.quick else 50_000
-    res = Results("maze2d", quick=a.quick, path=a.results)
-    if a.results is not None and a.results.is_file():
-        res.data.update({k: v for k, v in json.loads(a.results.read_text()).items() if k != "machine"})
+    res = Results("maze2d", quick=a.quick, path=a.results, resume=True)
     for part in a.part or ["generate", "oracle", "references", "main-time"]:
         t0 = time.perf_counter()
         if part == "generate":

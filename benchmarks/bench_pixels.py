@@ -171,9 +171,7 @@ def main() -> None:
     if a.summary is not None:
         print(_summary(json.loads(a.summary.read_text())))
         return
-    res = Results("pixels", path=a.results)
-    if a.results is not None and a.results.is_file():
-        res.data.update({k: v for k, v in json.loads(a.results.read_text()).items() if k != "machine"})
+    res = Results("pixels", path=a.results, resume=True)
     res.data.setdefault("gemm_gflops", gemm_gflops())
     for part in a.part:
         if part == "time":

@@ -141,12 +141,16 @@ class Results:
     """A results file ``benchmarks/results/NAME-<YYYYmmdd-HHMM>[-quick].json`` (or ``path``)
     whose first key is :func:`machine_info`. Fill :attr:`data`; :meth:`save` rewrites the
     file atomically (call it after every part, so a killed benchmark keeps what it
-    measured) and records the load average at that moment."""
+    measured) and records the load average at that moment. With ``resume``, a ``path`` that
+    exists is continued: its parts are loaded (the machine block is this machine's)."""
 
-    def __init__(self, name: str, *, quick: bool = False, path: str | os.PathLike[str] | None = None):
+    def __init__(self, name: str, *, quick: bool = False, path: str | os.PathLike[str] | None = None,
+                 resume: bool = False):
         stamp = time.strftime("%Y%m%d-%H%M")
         self.path = Path(path) if path is not None else RESULTS_DIR / f"{name}-{stamp}{'-quick' if quick else ''}.json"
         self.data: dict[str, Any] = {"machine": machine_info()}
+        if resume and path is not None and self.path.is_file():
+            self.data.update({k: v for k, v in json.loads(self.path.read_text()).items() if k != "machine"})
 
     def save(self) -> Path:
         self.data["machine"]["loadavg_end"] = os.getloadavg()[0]
