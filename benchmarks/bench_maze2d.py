@@ -31,7 +31,9 @@ Parts (``--part``, repeatable; default all):
   Beside them (key ``fit``), how well the reward MLP fits each maze from many labels: the
   warm-up alone on 100, 500 and 2,000 pairs with 4,000 SGD steps of 16 pairs (run seed 0),
   and on umaze's 2,000 pairs with 20,000 steps, learning rate 1e-2, or a 256-256 network;
-  test log-likelihood and accuracy.
+  test log-likelihood and accuracy. The reward model's inputs (``task.features``,
+  :mod:`prefekf.data.features`) are the observation itself unless a variant names
+  ``goal-relative``; the main fits are repeated with ``goal-relative``.
 
 ``python benchmarks/bench_maze2d.py`` (``--quick``: 3,000 states, small pools, EKF only;
 ``tuning`` is not in the default parts).
@@ -166,7 +168,7 @@ def part_main_time(quick: bool) -> dict[str, Any]:
 
 
 #: ``--part tuning``: name → the EKF's ``method.options`` (sgd.learning_rate is 3e-3 by
-#: default, obs_noise fixed, prior_var_mode fixed).
+#: default, obs_noise fixed, prior_var_mode fixed), and ``features`` the reward model's inputs.
 TUNING_VARIANTS: dict[str, dict[str, Any]] = {
     "default": {},
     "lr1e-4": {"sgd.learning_rate": 1e-4},
@@ -176,8 +178,15 @@ TUNING_VARIANTS: dict[str, dict[str, Any]] = {
     "moment": {"obs_noise": "moment"},
     "lr3e-4+moment": {"sgd.learning_rate": 3e-4, "obs_noise": "moment"},
     "lr1e-4+moment": {"sgd.learning_rate": 1e-4, "obs_noise": "moment"},
+    # the goal-relative reward-model inputs (prefekf.data.features); the variants above
+    # use the observation itself, as every run did before the features existed
+    "goal-relative": {"features": "goal-relative"},
+    "goal-relative+moment": {"features": "goal-relative", "obs_noise": "moment"},
+    "goal-relative+lr3e-4+moment": {"features": "goal-relative", "sgd.learning_rate": 3e-4, "obs_noise": "moment"},
+    "goal-relative+lr1e-3+moment": {"features": "goal-relative", "sgd.learning_rate": 1e-3, "obs_noise": "moment"},
 }
-_TUNING_RANDOM = ("default", "lr1e-4", "lr3e-4", "lr3e-4+moment")
+_TUNING_RANDOM = ("default", "lr1e-4", "lr3e-4", "lr3e-4+moment", "goal-relative", "goal-relative+moment",
+                  "goal-relative+lr3e-4+moment", "goal-relative+lr1e-3+moment")
 #: Settings of every ``tuning`` and ``fit`` run: the tuning data at the B = 60 sizes.
 _TUNING_BASE = dict(dataset_seed=1, pool_size=20_000, test_size=1000, compile_cache=True)
 
@@ -193,8 +202,10 @@ def part_tuning(rows: dict[str, Any], seeds: list[int], save: Any) -> dict[str, 
                     if key in rows:
                         continue
                     t0 = time.perf_counter()
-                    cfg = prefekf.RunConfig(dataset=task, seed=seed, budget=60, acquisition=acquisition, **_TUNING_BASE,
-                                            **{f"method.options.{k}": v for k, v in options.items()})
+                    opts = dict(options)
+                    features = opts.pop("features", "observation")
+                    cfg = prefekf.RunConfig(dataset=task, seed=seed, budget=60, acquisition=acquisition, features=features,
+                                            **_TUNING_BASE, **{f"method.options.{k}": v for k, v in opts.items()})
                     res = prefekf.run(cfg)
                     rows[key] = {"task": task, "variant": name, "acquisition": acquisition, "seed": seed,
                                  "warmup_loglik": res.rows[0]["test_loglik"], "final_loglik": res.rows[-1]["test_loglik"],
@@ -208,21 +219,24 @@ def part_fit(rows: dict[str, Any], save: Any) -> dict[str, Any]:
     """The reward MLP fitted to many labelled pairs (module docstring, ``tuning``)."""
     import prefekf
 
-    fits = [(task, warmup, (64, 64), 4000, 3e-3) for task in TASKS[:3] for warmup in (100, 500, 2000)]
+    plain = ((64, 64), 4000, 3e-3)
+    fits = [(task, warmup, *plain, features) for features in ("observation", "goal-relative") for task in TASKS[:3]
+            for warmup in (100, 500, 2000)]
     # on umaze with 2,000 pairs: longer, faster, wider
-    fits += [(TASKS[0], 2000, (64, 64), 20_000, 3e-3), (TASKS[0], 2000, (256, 256), 4000, 3e-3),
-             (TASKS[0], 2000, (64, 64), 4000, 1e-2)]
-    for task, warmup, hidden, steps, lr in fits:
-        key = f"{task}/w{warmup}" + ("" if (hidden, steps, lr) == ((64, 64), 4000, 3e-3) else f"/h{hidden[0]}/n{steps}/lr{lr:g}")
+    fits += [(TASKS[0], 2000, (64, 64), 20_000, 3e-3, "observation"), (TASKS[0], 2000, (256, 256), 4000, 3e-3, "observation"),
+             (TASKS[0], 2000, (64, 64), 4000, 1e-2, "observation")]
+    for task, warmup, hidden, steps, lr, features in fits:
+        key = (f"{task}/w{warmup}" + ("" if (hidden, steps, lr) == plain else f"/h{hidden[0]}/n{steps}/lr{lr:g}")
+               + ("" if features == "observation" else f"/{features}"))
         if key in rows:
             continue
         t0 = time.perf_counter()
         cfg = prefekf.RunConfig(dataset=task, seed=0, budget=1, warmup=warmup, acquisition="random", hidden=hidden,
-                                **_TUNING_BASE,
+                                features=features, **_TUNING_BASE,
                                 **{"method.options.sgd.num_steps": steps, "method.options.sgd.batch_size": 16,
                                    "method.options.sgd.learning_rate": lr})
         res = prefekf.run(cfg)
-        rows[key] = {"task": task, "warmup": warmup, "hidden": list(hidden), "sgd_steps": steps, "sgd_lr": lr,
+        rows[key] = {"task": task, "warmup": warmup, "hidden": list(hidden), "sgd_steps": steps, "sgd_lr": lr, "features": features,
                      "test_loglik": res.rows[0]["test_loglik"], "test_acc": res.rows[0]["test_acc"],
                      "seconds": round(time.perf_counter() - t0, 1)}
         save()
@@ -285,8 +299,10 @@ def _print(results: dict[str, Any]) -> None:
     if "tuning" in results:
         print(_tuning_table(results["tuning"]))
     if "fit" in results:
-        fits = [{**r, "net": "-".join(map(str, r.get("hidden", [64, 64])))} for r in results["fit"].values()]
-        print(markdown_table(fits, [("task", "task", "s"), ("warm-up pairs", "warmup", "d"), ("hidden", "net", "s"),
+        fits = [{"features": "observation", **r, "net": "-".join(map(str, r.get("hidden", [64, 64])))}
+                for r in results["fit"].values()]
+        print(markdown_table(fits, [("task", "task", "s"), ("features", "features", "s"), ("warm-up pairs", "warmup", "d"),
+                                    ("hidden", "net", "s"),
                                                       ("SGD steps", "sgd_steps", "d"), ("lr", "sgd_lr", "g"),
                                                       ("test LL", "test_loglik", ".3f"), ("accuracy", "test_acc", ".3f")]))
 

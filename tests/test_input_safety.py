@@ -40,6 +40,7 @@ def world(tmp_path_factory):
     (["--dataset", "synthetic", "--pool-size", "100000000"], "pool_size"),
     (["--dataset", "synthetic", "--budget", "100000"], "budget"),
     (["--dataset", "/nonexistent/file.hdf5"], "/nonexistent/file.hdf5"),
+    (["--dataset", "synthetic", "--features", "goal-relative"], "task.features='goal-relative' needs a Maze2D dataset"),
 ])
 def test_a_refused_run_leaves_no_directory(tmp_path, args, needle):
     flags = [f for i, f in enumerate(S) if f != "--subspace-dim" and (i == 0 or S[i - 1] != "--subspace-dim")]
@@ -141,6 +142,8 @@ def _meta(**changes):
     (lambda a: a.__setitem__("normalizer_mean", a["normalizer_mean"][:2]), "array 'normalizer_mean' has shape (2,)"),
     (_meta(warmup=3), "meta_json field 'warmup' is 3; the run's config.json gives 8"),
     (_meta(obs_dim="x"), "meta_json field 'obs_dim' is 'x'"),
+    (_meta(features="bogus"), "meta_json field 'features' is 'bogus'"),
+    (_meta(features="goal-relative"), "'goal-relative', which makes 9 inputs, but field 'obs_dim' is"),
 ])
 def test_a_damaged_posterior_is_refused_by_name(world, tmp_path, edit, needle):
     d = _damaged(world, tmp_path, edit)

@@ -176,7 +176,7 @@ def _prepare(labels, annotator, settings, out_dir, overwrite: bool):
     task = annotation_task(config, ds)
     _check_pairs(task, rows, where)
     _check_order(rows, task.warmup.size, config.budget, where)
-    check_memory(config, ds.obs_dim, task.max_len)
+    check_memory(config, int(task.states.shape[1]), task.max_len)
     return rows, config, ds, task, Engine(config, task)
 
 

@@ -32,6 +32,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .datasets.base import TrajectoryDataset
+from .features import input_features
 
 __all__ = [
     "QueryError",
@@ -99,16 +100,19 @@ class QuerySet(NamedTuple):
 
 @dataclass(frozen=True)
 class Normalizer:
-    """Feature-wise normalisation fitted on training states: x̃ = (x − mean) / std, and
+    """The reward model's input from raw observations: the input features
+    (:mod:`prefekf.data.features`; ``observation``: the observation itself) normalised
+    feature-wise with statistics fitted on training states, x̃ = (f(x) − mean) / std, and
     with ``clip`` set, x̃ clipped to [−clip, clip] (robust to rare outlying states: early
     falls in walker2d-mixed reach 29σ; see :data:`NORMALIZATIONS`)."""
 
-    mean: np.ndarray           # [D]
-    std: np.ndarray            # [D]
+    mean: np.ndarray           # [F] (F = D for the observation itself)
+    std: np.ndarray            # [F]
     clip: float | None = None  # bound on |x̃|; None: plain z-score
+    features: str = "observation"  # a concrete feature map of prefekf.data.features
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        out = (x - self.mean) / self.std
+        out = (input_features(self.features, x) - self.mean) / self.std
         if self.clip is not None:
             out = np.clip(out, -self.clip, self.clip)
         return out.astype(np.float32)
@@ -145,11 +149,12 @@ def split_trajectories(dataset: TrajectoryDataset, test_fraction: float, rng: np
     return SplitData(np.sort(np.concatenate(train)), np.sort(np.concatenate(test)))
 
 
-def fit_normalizer(dataset: TrajectoryDataset, traj_idx: np.ndarray, eps: float = 1e-6, *, clip: float | None = None) -> Normalizer:
-    """Mean/std over the states of the given (training) trajectories only (``clip``: see
-    :class:`Normalizer`)."""
+def fit_normalizer(dataset: TrajectoryDataset, traj_idx: np.ndarray, eps: float = 1e-6, *, clip: float | None = None,
+                   features: str = "observation") -> Normalizer:
+    """Mean/std over the states of the given (training) trajectories only (``clip``,
+    ``features``: see :class:`Normalizer`)."""
     rows = np.concatenate([np.arange(s, s + n) for s, n in zip(dataset.starts[traj_idx], dataset.lengths[traj_idx])])
-    return fit_normalizer_rows(dataset.observations, rows, eps, clip=clip)
+    return fit_normalizer_rows(dataset.observations, rows, eps, clip=clip, features=features)
 
 
 def covered_rows(num_states: int, sets: list["QuerySet"]) -> np.ndarray:
@@ -162,15 +167,17 @@ def covered_rows(num_states: int, sets: list["QuerySet"]) -> np.ndarray:
     return np.flatnonzero(np.cumsum(diff[:-1]) > 0)
 
 
-def fit_normalizer_rows(observations: np.ndarray, rows: np.ndarray, eps: float = 1e-6, *, clip: float | None = None) -> Normalizer:
-    """Mean/std over ``observations[rows]`` (the training states); ``clip`` bounds |x̃|."""
+def fit_normalizer_rows(observations: np.ndarray, rows: np.ndarray, eps: float = 1e-6, *, clip: float | None = None,
+                        features: str = "observation") -> Normalizer:
+    """Mean/std of the ``features`` of ``observations[rows]`` (the training states);
+    ``clip`` bounds |x̃|."""
     if rows.size == 0:
         raise QueryError("no training states to fit the feature normalisation on")
-    x = observations[rows].astype(np.float64)
+    x = input_features(features, observations[rows]).astype(np.float64)
     mean = x.mean(axis=0)
     std = x.std(axis=0)
     std = np.where(std < eps, 1.0, std)  # constant features: centre only
-    return Normalizer(mean.astype(np.float32), std.astype(np.float32), None if clip is None else float(clip))
+    return Normalizer(mean.astype(np.float32), std.astype(np.float32), None if clip is None else float(clip), features)
 
 
 def valid_segment_starts(dataset: TrajectoryDataset, traj_idx: np.ndarray, length: int) -> tuple[np.ndarray, np.ndarray]:

@@ -3,7 +3,10 @@
 
 Layout: ``state_0 … state_{n-1}`` (the method state's leaves in ``jax.tree`` order),
 ``normalizer_mean`` / ``normalizer_std`` ``[obs_dim]`` (and ``normalizer_clip``), and
-``meta_json`` (``obs_dim``, ``warmup``, ``max_len``, ``capacity``, ``num_leaves``).
+``meta_json`` (``obs_dim`` — the reward model's input size —, ``warmup``, ``max_len``,
+``capacity``, ``num_leaves``, and ``features``, the input features of
+:mod:`prefekf.data.features`; a file without it, from before they existed, used the
+observation itself).
 
 Reading checks everything a later computation would trip over, and names the file and
 the array in one line: the meta fields against the run's ``config.json`` (warm-up size,
@@ -27,6 +30,7 @@ from ..learning.config import ConfigError, RunConfig
 from ..learning.loop import build_method
 from ..maths.reward_model import LabelledPairs, RewardMLP
 from ..posteriors import PosteriorMethod
+from ..data.features import FEATURES, MAZE_OBS_DIM as _MAZE_OBS_DIM, feature_dim
 from ..data.pairs import Normalizer
 from .rundir import RunDirError, load_arrays
 
@@ -43,7 +47,8 @@ def posterior_arrays(state: Any, model: RewardMLP, task: Any, capacity: int) -> 
     arrays["normalizer_std"] = task.normalizer.std
     if task.normalizer.clip is not None:
         arrays["normalizer_clip"] = np.asarray(task.normalizer.clip, np.float64)
-    meta = {"obs_dim": model.obs_dim, "warmup": task.warmup.size, "max_len": task.max_len, "capacity": capacity, "num_leaves": len(leaves)}
+    meta = {"obs_dim": model.obs_dim, "warmup": task.warmup.size, "max_len": task.max_len, "capacity": capacity, "num_leaves": len(leaves),
+            "features": task.normalizer.features}
     arrays["meta_json"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
     return arrays
 
@@ -56,7 +61,7 @@ def state_layout(method: PosteriorMethod, obs_dim: int, warmup: int, max_len: in
     return jax.eval_shape(lambda k, w: method.init(k, w, capacity), jax.random.key(0), warm)
 
 
-def _meta(arrays: dict[str, np.ndarray], where: Path) -> dict[str, int]:
+def _meta(arrays: dict[str, np.ndarray], where: Path) -> dict[str, Any]:
     try:
         meta = json.loads(bytes(arrays["meta_json"]).decode())
     except KeyError:
@@ -69,7 +74,9 @@ def _meta(arrays: dict[str, np.ndarray], where: Path) -> dict[str, int]:
         v = meta.get(k)
         if isinstance(v, bool) or not isinstance(v, int) or v < (1 if k in ("obs_dim", "max_len") else 0):
             raise RunDirError(f"{where}: meta_json field {k!r} is {v!r}; expected a non-negative integer")
-    return {k: int(meta[k]) for k in _META_INTS}
+    out: dict[str, Any] = {k: int(meta[k]) for k in _META_INTS}
+    out["features"] = meta.get("features", "observation")
+    return out
 
 
 def _check_meta(meta: dict[str, int], config: RunConfig, config_json: dict[str, Any], where: Path) -> None:
@@ -88,7 +95,17 @@ def _finite(name: str, a: np.ndarray, where: Path) -> None:
                           "rerun the run with --overwrite")
 
 
-def _normalizer(arrays: dict[str, np.ndarray], obs_dim: int, where: Path) -> Normalizer:
+def _features(meta: dict[str, Any], where: Path) -> str:
+    features = meta["features"]
+    if not isinstance(features, str) or features not in FEATURES or features == "auto":
+        raise RunDirError(f"{where}: meta_json field 'features' is {features!r}; expected observation or goal-relative")
+    if features == "goal-relative" and meta["obs_dim"] != feature_dim(features, _MAZE_OBS_DIM):
+        raise RunDirError(f"{where}: meta_json field 'features' is 'goal-relative', which makes "
+                          f"{feature_dim(features, _MAZE_OBS_DIM)} inputs, but field 'obs_dim' is {meta['obs_dim']}")
+    return features
+
+
+def _normalizer(arrays: dict[str, np.ndarray], obs_dim: int, features: str, where: Path) -> Normalizer:
     for name in ("normalizer_mean", "normalizer_std"):
         if name not in arrays:
             raise RunDirError(f"{where}: missing array {name!r}")
@@ -104,7 +121,7 @@ def _normalizer(arrays: dict[str, np.ndarray], obs_dim: int, where: Path) -> Nor
         if c.shape != () or not np.isfinite(c) or float(c) <= 0:
             raise RunDirError(f"{where}: array 'normalizer_clip' must be one positive number")
         clip = float(c)
-    return Normalizer(arrays["normalizer_mean"], arrays["normalizer_std"], clip)
+    return Normalizer(arrays["normalizer_mean"], arrays["normalizer_std"], clip, features)
 
 
 def _leaves(arrays: dict[str, np.ndarray], layout: Any, meta: dict[str, int], method: str, version: Any, where: Path) -> list[np.ndarray]:
@@ -133,7 +150,7 @@ def read_posterior(path: Path, config: RunConfig, config_json: dict[str, Any],
     arrays = load_arrays(path)
     meta = _meta(arrays, path)
     _check_meta(meta, config, config_json, path)
-    normalizer = _normalizer(arrays, meta["obs_dim"], path)
+    normalizer = _normalizer(arrays, meta["obs_dim"], _features(meta, path), path)
     try:
         model, method = build_method(config, meta["obs_dim"], meta["max_len"])
     except ConfigError as e:

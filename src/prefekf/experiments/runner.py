@@ -24,6 +24,7 @@ from ..data.datasets import load_dataset
 from ..learning.loop import METRIC_COLUMNS, LoopCheckpoint, LoopResult, build_method, resolve_beta, run_loop
 from ..maths.reward_model import RewardMLP
 from ..posteriors import PosteriorMethod
+from ..data.features import feature_dim
 from ..data.pairs import Normalizer
 from ..learning.image_config import image_defaults
 from ..learning.task import Task
@@ -114,6 +115,7 @@ def reward_function(model: RewardMLP, method: PosteriorMethod, state: Any, norma
     width]`` activations).
     """
     n = n or method.num_samples
+    obs_dim = model.obs_dim - feature_dim(normalizer.features, 0)  # the raw observation's size
     key = jax.random.fold_in(jax.random.key(seed), 0x5E7A) if key is None else key
     thetas = method.sample(key, state, n)
 
@@ -124,8 +126,8 @@ def reward_function(model: RewardMLP, method: PosteriorMethod, state: Any, norma
 
     def reward(observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         obs = np.asarray(observations, np.float32)
-        if obs.ndim != 2 or obs.shape[1] != model.obs_dim:
-            raise ValueError(f"observations have shape {obs.shape}; the run's reward takes [T, {model.obs_dim}]")
+        if obs.ndim != 2 or feature_dim(normalizer.features, obs.shape[1]) != model.obs_dim:
+            raise ValueError(f"observations have shape {obs.shape}; the run's reward takes [T, {obs_dim}]")
         T, size = obs.shape[0], chunk
         mean, std = np.zeros(T, np.float32), np.zeros(T, np.float32)
         for i in range(0, T, size):

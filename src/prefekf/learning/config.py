@@ -87,6 +87,12 @@ def _normalizations():
     return NORMALIZATIONS
 
 
+def _features():
+    from ..data.features import FEATURES
+
+    return FEATURES
+
+
 def _oracle_norms():
     from ..data.oracles import ORACLE_NORMS
 
@@ -109,6 +115,9 @@ class TaskConfig:
     normalize: str = setting("zscore", choices=_normalizations,
                              help="Input normalisation fitted on training states: zscore, or clip (z-score clipped at ±--normalize-clip).")
     normalize_clip: float = setting(5.0, gt=0.0, help="Bound of --normalize clip, in training standard deviations.")
+    features: str = setting("auto", choices=_features,
+                            help="Reward-model inputs: observation, goal-relative (Maze2D: plus goal − position and its length) "
+                                 "or auto (goal-relative on Maze2D, else observation).")
     oracle_beta: float = setting(7.0, gt=0.0, help="Synthetic annotator temperature β.")
     oracle_norm: str = setting("zscore", choices=_oracle_norms, help="Return normalisation before the annotator: zscore or minmax.")
 

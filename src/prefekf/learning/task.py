@@ -26,6 +26,7 @@ import numpy as np
 from .config import RunConfig
 from ..data.datasets import TrajectoryDataset, load_dataset
 from ..maths.reward_model import LabelledPairs
+from ..data.features import resolve_features
 from ..data.oracles import make_annotator
 from ..data.pairs import (
     DEFAULT_POOL_SIZE,
@@ -237,10 +238,12 @@ def prepare_task(config: RunConfig, dataset: TrajectoryDataset | None = None) ->
     warm, pool = q.warmup(tc.warmup), q.pool(tc.warmup)
     train_traj, test_traj = q.train_traj, q.test_traj
     clip = tc.normalize_clip if tc.normalize == "clip" else None
+    features = resolve_features(tc.features, ds)
     if tc.test_split == "trajectories":
-        normalizer = fit_normalizer(ds, train_traj, clip=clip)
+        normalizer = fit_normalizer(ds, train_traj, clip=clip, features=features)
     else:  # only states some training segment covers; a state only test pairs use stays out
-        normalizer = fit_normalizer_rows(ds.observations, covered_rows(ds.observations.shape[0], [warm, pool]), clip=clip)
+        normalizer = fit_normalizer_rows(ds.observations, covered_rows(ds.observations.shape[0], [warm, pool]), clip=clip,
+                                         features=features)
         train_traj, test_traj = covered_trajectories(q.both), covered_trajectories(q.test)
     return Task(dataset=ds, mode=q.mode.name, max_len=q.mode.max_len, normalizer=normalizer, states=normalizer(ds.observations),
                 pool=pool, pool_y=q.both_y[tc.warmup:], warmup=warm, warmup_y=q.both_y[: tc.warmup], test=q.test,
