@@ -103,6 +103,7 @@ def _store(path, config: RunConfig) -> None:
     record.pop("runtime", None)
     if config.method.option_defaults == "paper":
         del record["method"]["option_defaults"]  # as a store made before the setting existed
+    del record["task"]["features"]  # made before the input features existed
     meta, _ = _meta(record)
     AnswerStore.claim(path).open(meta).close()
 
@@ -122,3 +123,15 @@ def test_an_old_store_continues_with_the_papers_options_unless_they_are_chosen(t
     claim, config = claim_store(path2, expected_of, RunConfig(), adopt_option_defaults=True)
     claim.release()
     assert config == refit  # a store made with the re-fit goes on with it
+
+
+def test_the_input_features_rename_only_the_builtin_maze_runs():
+    # auto is the observation itself on every task but the built-in mazes: their ids, and the
+    # stores bound to them, stay as they were before the setting
+    for dataset in ("halfcheetah-mixed", "default", "synthetic", "/data/hopper-medium.hdf5"):
+        assert "features" not in RunConfig(dataset=dataset).identity()["task"]
+        assert "features" not in RunConfig(dataset=dataset, features="observation").identity()["task"]
+    assert RunConfig(dataset="maze2d-umaze").identity()["task"]["features"] == "auto"
+    old = RunConfig(dataset="maze2d-umaze").to_dict()
+    del old["task"]["features"]  # a maze run recorded before the setting fed the observation itself
+    assert config_from_dict(old).task.features == "observation"

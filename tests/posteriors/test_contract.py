@@ -26,6 +26,18 @@ def test_registry_names_and_overrides():
     assert cfg.update_steps == 12 and cfg.warmup_steps == 420
 
 
+def test_the_maze_option_set_merges_nested_options_key_by_key():
+    from prefekf.posteriors import method_config
+    from prefekf.posteriors.ensemble import EnsembleConfig
+
+    paper, maze = method_config("ekf"), method_config("ekf", defaults="maze")
+    assert (paper.sgd.learning_rate, paper.obs_noise) == (3e-3, "fixed")
+    assert (maze.sgd.learning_rate, maze.obs_noise) == (3e-4, "moment") and maze.sgd.num_steps == paper.sgd.num_steps
+    given = method_config("ekf", {"sgd": {"num_steps": 50}, "obs_noise": "fixed"}, defaults="maze")
+    assert (given.sgd.learning_rate, given.sgd.num_steps, given.obs_noise) == (3e-4, 50, "fixed")  # the set's lr stays
+    assert method_config("ensemble", defaults="maze") == EnsembleConfig()  # the baselines keep their defaults
+
+
 @pytest.mark.parametrize("name", sorted(METHODS))
 def test_contract(name):
     b = built(name)

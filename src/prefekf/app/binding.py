@@ -8,7 +8,7 @@ import os
 from pathlib import Path
 from typing import Callable
 
-from ..learning.config import RunConfig, with_added_legacy
+from ..learning.config import RunConfig, with_added_legacy, with_concrete_features
 from ..data.datasets import TrajectoryDataset
 from .records import config_differences, learner_record
 from .store import AnswerStore, StoreClaim, StoreError
@@ -25,7 +25,8 @@ def store_meta(config: RunConfig, dataset: TrajectoryDataset, fingerprint: str, 
 def check_store_meta(path: Path, meta: dict[str, str], expected: dict[str, str], config: RunConfig) -> None:
     """StoreError naming the first way the store at ``path`` was made differently."""
     # both sides spell every added setting (a record from before one: its legacy value)
-    diffs = config_differences(with_added_legacy(json.loads(meta["config"])), with_added_legacy(learner_record(config)))
+    recorded = with_concrete_features(with_added_legacy(json.loads(meta["config"])))
+    diffs = config_differences(recorded, with_added_legacy(learner_record(config)))
     if diffs:
         raise StoreError(f"{path}: made with other learner settings: {'; '.join(diffs)}; use the store's settings or another --store")
     if meta.get("shared_posterior") != expected["shared_posterior"]:

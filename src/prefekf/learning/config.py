@@ -362,12 +362,26 @@ class RunConfig:
         reproducing the behaviour from before they existed: what names a run (sweep run
         ids) and binds an annotation store, so that adding a setting renames no old run
         and refuses no old store."""
-        tree = without_added_defaults(self.to_dict())
+        tree = without_added_defaults(with_concrete_features(self.to_dict()))
         from ..posteriors import OPTION_DEFAULTS
 
         if not OPTION_DEFAULTS[self.method.option_defaults].get(self.method.name):
             tree["method"].pop("option_defaults", None)  # the same options as the paper's for this method
         return tree
+
+
+def with_concrete_features(tree: dict[str, Any]) -> dict[str, Any]:
+    """``tree`` (a recorded config's nested form, changed in place and returned) with
+    ``task.features=auto`` spelled ``observation`` where it is that — every dataset but the
+    built-in mazes — so a run or store named before the setting keeps its name (a maze
+    *file* under ``auto`` changed behaviour without a new name; the built-in names did)."""
+    task = tree.get("task")
+    if isinstance(task, dict) and task.get("features") == "auto" and isinstance(task.get("dataset"), str):
+        from ..data.datasets.maze_generated import MAZE_TASKS
+
+        if task["dataset"].strip().lower() not in MAZE_TASKS:
+            task["features"] = "observation"
+    return tree
 
 
 #: Settings added after run directories, sweeps and stores already existed → the value
@@ -376,6 +390,7 @@ ADDED_SETTINGS: dict[tuple[str, ...], Any] = {
     ("acquisition", "epig_targets"): 256,   # only read by --acquisition epig
     ("acquisition", "epig_estimator"): "exact",
     ("method", "option_defaults"): "paper",  # a record without it ran with the paper's options
+    ("task", "features"): "observation",     # a record without it fed the observation itself
 }
 
 

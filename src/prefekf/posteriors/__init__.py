@@ -46,15 +46,29 @@ _ALIASES: dict[str, dict[str, str]] = {"ensemble": {"num_samples": "num_members"
 #: ``paper`` (the default): every method's config as the paper has it. ``refit``:
 #: PreferenceEKF re-fits its subspace every 10 labels with 300 SGD steps warm-started at
 #: the posterior mean — better for both acquisitions on the tuning and the reported data,
-#: at about 2.6× the run time (BENCHMARKS.md, "Active querying: diagnosis"). The
-#: baselines are the same in both. A record without the setting means ``paper``.
+#: at about 2.6× the run time (BENCHMARKS.md, "Active querying: diagnosis"). ``maze``:
+#: PreferenceEKF's warm-up SGD at learning rate 3e-4 (not 3e-3) and moment-matched
+#: measurement noise, for the sparse Maze2D tasks, where a faster warm-up fits the tie
+#: pairs' coin flips and fixed noise lets InfoGain's labels pull the fit below chance (the
+#: best of the settings tried on the mazes' tuning data; BENCHMARKS.md, "Maze2D"). The
+#: baselines are the same in all. A record without the setting means ``paper``.
 OPTION_DEFAULTS: dict[str, dict[str, dict[str, Any]]] = {
     "paper": {},
     "refit": {"ekf": {"refit_every": 10, "refit_steps": 300, "refit_start": "mean"}},
+    "maze": {"ekf": {"sgd": {"learning_rate": 3e-4}, "obs_noise": "moment"}},
 }
 #: Given options that an option set gives way to: the re-fit cannot restart the learned
 #: noise belief of ``obs_noise="vb"``, so a VB filter keeps the paper's fixed subspace.
 _OPTION_SET_YIELDS: dict[str, tuple[tuple[str, Any], ...]] = {"ekf": (("obs_noise", "vb"),)}
+
+
+def _merged(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """``base`` updated by ``over``, nested option dicts key by key (a given
+    ``sgd.num_steps`` keeps an option set's ``sgd.learning_rate``)."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merged(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
 
 
 def method_config(name: str, options: dict[str, Any] | None = None, *, num_samples: int | None = None,
@@ -73,7 +87,7 @@ def method_config(name: str, options: dict[str, Any] | None = None, *, num_sampl
     option_set = OPTION_DEFAULTS[defaults].get(name, {})
     if any(given.get(k) == v for k, v in _OPTION_SET_YIELDS.get(name, ())):
         option_set = {}
-    opts = {**option_set, **given}
+    opts = _merged(option_set, given)
     if num_samples is not None:
         opts.setdefault(aliases.get("num_samples", "num_samples"), num_samples)
     fields = {f.name for f in dataclasses.fields(config_cls)}
