@@ -90,6 +90,11 @@ def test_spec_file_and_flags_override(tmp_path, suffix):
     typo.write_text("metods = ['ekf']\n" if suffix == ".toml" else "metods: [ekf]\n")
     with pytest.raises(ConfigError, match="metods"):
         sweeps.resolve_spec(spec_file=typo)
+    # --methods narrows the grid: the overrides of the methods it leaves out go with them
+    narrowed = sweeps.resolve_spec(spec_file=path, methods=["ekf"])
+    assert narrowed.method_overrides == {} and {r.config.method.name for r in sweeps.plan(narrowed)} == {"ekf"}
+    with pytest.raises(ConfigError, match="method_overrides.ensemble: method not in this sweep"):
+        sweeps.plan(spec.replace(methods=("ekf",)))  # a spec that names an override of a method it lacks: a typo guard
 
 
 def test_presets_small_and_paper_scale(tmp_path):

@@ -15,6 +15,8 @@ pixel tasks (EKF, ensemble, dropout × InfoGain and random, B = 60; docs/pixels.
 
 from __future__ import annotations
 
+import dataclasses
+
 import os
 import re
 from pathlib import Path
@@ -249,4 +251,8 @@ def resolve_spec(
                              "include_random": include_random, "base": dict(base or {}), "grid": dict(grid or {})}
     if method_options:
         flags["base"]["method_options"] = dict(method_options)
-    return merge_spec(spec, flags)
+    merged = merge_spec(spec, flags)
+    if methods:  # --methods narrows the grid: the overrides of the methods it leaves out go with them
+        merged = dataclasses.replace(merged, method_overrides={m: o for m, o in merged.method_overrides.items()
+                                                               if m in merged.methods})
+    return merged
