@@ -78,3 +78,19 @@ def test_a_maze_run_rewards_raw_observations_and_loads_back(maze, tmp_path):
     np.testing.assert_array_equal(std, std2)
     with pytest.raises(ValueError, match=r"the run's reward takes \[T, 6\]"):
         loaded.reward_function()(input_features("goal-relative", obs))
+
+
+def test_offline_rl_relabels_a_maze_dataset_with_a_goal_relative_reward(maze, tmp_path):
+    """The offline-RL reward loader takes the dataset's raw observations (6-d on Maze2D),
+    not the model's 9 inputs — the relabelling IQL trains on."""
+    from prefekf.offline_rl.learned_reward import load_reward
+    from prefekf.offline_rl.relabel import learned_rewards
+
+    res = prefekf.run(prefekf.RunConfig(dataset=maze.source, seed=0, **TINY), tmp_path / "run")
+    reward = load_reward(tmp_path / "run")
+    assert reward.obs_dim == maze.obs_dim == 6
+    obs = maze.observations[:300]
+    mean, _ = res.reward_function()(obs)
+    np.testing.assert_allclose(reward(obs)[0], mean, rtol=1e-6, atol=1e-6)
+    relabelled = learned_rewards(reward, obs, where="--dataset maze")[1]
+    assert relabelled.shape == (300,) and np.isfinite(relabelled).all()
