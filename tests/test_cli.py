@@ -165,6 +165,8 @@ def test_sweep_refusals(tmp_path):
     for args, needle in [(["--seeds", "-1"], "seed"), (["--budget", "2.5"], "budget"), (["--grid", "budget=2.5"], "budget")]:
         res = cli(["sweep", "--tasks", "synthetic", *args, "--out", tmp_path / "res", "--dry-run"])
         assert res.exit_code == 2 and needle in res.output and "Traceback" not in res.output, (args, res.output)
+    res = cli(["sweep", "--tasks", "synthetic", "--together", "--out", tmp_path / "res", "--dry-run"])  # IQL-only flag
+    assert res.exit_code == 2 and "--together" in res.output and "offline-rl" in res.output and "Traceback" not in res.output
 
 
 def test_the_core_commands_import_no_optional_package():

@@ -106,6 +106,7 @@ def sweep(
     reward_sweep: Optional[Path] = typer.Option(None, "--reward-sweep", help="offline-rl preset: RESULTS_DIR of a reward-learning sweep whose runs' rewards train IQL (plus gt and zero per task and seed)."),
     iql_steps: Optional[int] = typer.Option(None, "--iql-steps", min=1, help="offline-rl preset: IQL steps per run (default 100000; paper scale 1000000)."),
     eval_every: Optional[int] = typer.Option(None, "--eval-every", min=1, help="offline-rl preset: steps between evaluations (default 10000; paper scale 50000)."),
+    together: bool = typer.Option(False, "--together/--separate", help="offline-rl preset: train every reward and seed of a task as one vmapped program (one sweep job per task; several times the throughput on a CPU; numbers differ from separate runs by float rounding)."),
     paper_scale: Optional[bool] = typer.Option(None, "--paper-scale/--small-scale", help="Preset at the paper's scale (12 seeds, budget 60, pool 150000, test 3000) instead of the small CPU scale."),
     spec: Optional[Path] = typer.Option(None, "--spec", help="Sweep file (.toml, .yaml or .json); flags override it."),
     soar_root: Optional[Path] = typer.Option(None, help="Folder of SOAR task folders, for the soar preset (or $PREFEKF_SOAR_ROOT)."),
@@ -133,11 +134,15 @@ def sweep(
 
     quiet_third_party()
     if preset_name == "offline-rl" or reward_sweep is not None:
-        _offline_rl_sweep(reward_sweep, out_dir, preset_name, paper_scale=bool(paper_scale), steps=iql_steps, eval_every=eval_every,
+        _offline_rl_sweep(reward_sweep, out_dir, preset_name, paper_scale=bool(paper_scale), together=together, steps=iql_steps, eval_every=eval_every,
                           tasks=tasks, seeds=seeds, methods=methods, acquisitions=acquisitions, dry_run=dry_run, debug=debug,
                           run_kwargs=dict(backend=backend, address=address, num_cpus=num_cpus, cpus_per_run=cpus_per_run,
                                           max_retries=max_retries, jax_cache=jax_cache, show_progress=not quiet))
         return
+    if together:
+        from ..learning.config import ConfigError
+
+        fail(ConfigError("--together trains IQL runs as one program: it goes with --preset offline-rl --reward-sweep DIR"), debug)
     try:
         base = dict(settings)
         if "hidden" in base:
@@ -175,7 +180,7 @@ def _print_counts(name: str, result: Any) -> None:
         raise typer.Exit(code=1)
 
 
-def _offline_rl_sweep(reward_sweep: Optional[Path], out_dir: Path, preset_name: Optional[str], *, paper_scale: bool, steps, eval_every,
+def _offline_rl_sweep(reward_sweep: Optional[Path], out_dir: Path, preset_name: Optional[str], *, paper_scale: bool, together: bool, steps, eval_every,
                       tasks, seeds, methods, acquisitions, dry_run: bool, debug: bool, run_kwargs: dict) -> None:
     from ..learning.config import ConfigError
     from ..experiments import sweeps
@@ -198,7 +203,7 @@ def _offline_rl_sweep(reward_sweep: Optional[Path], out_dir: Path, preset_name: 
                 out.print(f"{state:9s} {p.run_id}", highlight=False, soft_wrap=True)
             out.print(f"{len(planned)} offline-RL runs", highlight=False)
             return
-        result = run_offline_rl_sweep(reward_sweep, out_dir, planned=planned, paper_scale=paper_scale, **run_kwargs)
+        result = run_offline_rl_sweep(reward_sweep, out_dir, planned=planned, paper_scale=paper_scale, together=together, **run_kwargs)
     except user_errors() as e:
         fail(e, debug)
         return
