@@ -106,7 +106,7 @@ def sweep(
     reward_sweep: Optional[Path] = typer.Option(None, "--reward-sweep", help="offline-rl preset: RESULTS_DIR of a reward-learning sweep whose runs' rewards train IQL (plus gt and zero per task and seed)."),
     iql_steps: Optional[int] = typer.Option(None, "--iql-steps", min=1, help="offline-rl preset: IQL steps per run (default 100000; paper scale 1000000)."),
     eval_every: Optional[int] = typer.Option(None, "--eval-every", min=1, help="offline-rl preset: steps between evaluations (default 10000; paper scale 50000)."),
-    together: bool = typer.Option(False, "--together/--separate", help="offline-rl preset: train every reward and seed of a task as one vmapped program (one sweep job per task; several times the throughput on a CPU; numbers differ from separate runs by float rounding)."),
+    together: bool = typer.Option(False, "--together/--separate", help="offline-rl preset: train every reward and seed of a task as one vmapped program (one sweep job per task, for a GPU; numbers differ from separate runs by float rounding)."),
     paper_scale: Optional[bool] = typer.Option(None, "--paper-scale/--small-scale", help="Preset at the paper's scale (12 seeds, budget 60, pool 150000, test 3000) instead of the small CPU scale."),
     spec: Optional[Path] = typer.Option(None, "--spec", help="Sweep file (.toml, .yaml or .json); flags override it."),
     soar_root: Optional[Path] = typer.Option(None, help="Folder of SOAR task folders, for the soar preset (or $PREFEKF_SOAR_ROOT)."),
