@@ -23,7 +23,8 @@ import numpy as np
 
 from .datasets.base import DatasetError, TrajectoryDataset
 
-__all__ = ["FEATURES", "MAZE_OBS_DIM", "FeatureError", "feature_dim", "feature_names", "input_features", "resolve_features"]
+__all__ = ["FEATURES", "MAZE_OBS_DIM", "FeatureError", "feature_dim", "feature_names", "input_features", "observation_dim",
+           "resolve_features"]
 
 #: The names ``task.features`` accepts (module docstring).
 FEATURES = ("auto", "observation", "goal-relative")
@@ -59,6 +60,12 @@ def resolve_features(name: str, ds: TrajectoryDataset) -> str:
 def feature_dim(name: str, obs_dim: int) -> int:
     """How many features ``name`` makes of ``obs_dim``-d observations."""
     return obs_dim + 3 if name == "goal-relative" else obs_dim
+
+
+def observation_dim(name: str, input_dim: int) -> int:
+    """The raw observation size whose ``name`` features have ``input_dim`` columns (the
+    inverse of :func:`feature_dim`: what a learned reward takes, given its model's inputs)."""
+    return input_dim - feature_dim(name, 0)
 
 
 def feature_names(name: str, obs_names: list[str]) -> list[str]:

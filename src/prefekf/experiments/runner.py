@@ -24,7 +24,7 @@ from ..data.datasets import load_dataset
 from ..learning.loop import METRIC_COLUMNS, LoopCheckpoint, LoopResult, build_method, resolve_beta, run_loop
 from ..maths.reward_model import RewardMLP
 from ..posteriors import PosteriorMethod
-from ..data.features import feature_dim
+from ..data.features import feature_dim, observation_dim
 from ..data.pairs import Normalizer
 from ..learning.image_config import image_defaults
 from ..learning.task import Task
@@ -115,7 +115,7 @@ def reward_function(model: RewardMLP, method: PosteriorMethod, state: Any, norma
     width]`` activations).
     """
     n = n or method.num_samples
-    obs_dim = model.obs_dim - feature_dim(normalizer.features, 0)  # the raw observation's size
+    obs_dim = observation_dim(normalizer.features, model.obs_dim)  # the raw observation's size
     key = jax.random.fold_in(jax.random.key(seed), 0x5E7A) if key is None else key
     thetas = method.sample(key, state, n)
 

@@ -21,7 +21,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from ..data.features import feature_dim
+from ..data.features import observation_dim
 from ..learning.config import ConfigError
 from ..experiments import load_run
 from ..experiments.fingerprint import check_fingerprint, recorded_fingerprint
@@ -113,6 +113,6 @@ def load_reward(run_dir: str | os.PathLike[str], *, num_models: int | None = Non
     fn = run.reward_function(key=key, n=num_models) if frames is None else None
     # the reward takes raw observations; the model's inputs may add derived features (a
     # maze's goal-relative columns, docs/architecture.md), computed inside the normaliser
-    obs_dim = int(run.model.obs_dim) - feature_dim(run.normalizer.features, 0)
+    obs_dim = observation_dim(run.normalizer.features, int(run.model.obs_dim))
     return LearnedReward(p, fn, obs_dim, int(num_models or run.method.num_samples), run.config.to_dict(),
                          run.config.method.name, run.summary, frames)
