@@ -168,6 +168,17 @@ def _jsonable(x: Any) -> Any:
     raise TypeError(f"{type(x).__name__} is not JSON serialisable")
 
 
+def run_scores(run: Any) -> tuple[float, float]:
+    """(final test log-lik, normalised AUC of the finite part of its test log-lik curve) of a
+    :class:`prefekf.experiments.report.RunRecord`, as the report computes them."""
+    import numpy as np
+
+    from prefekf.maths.evaluation.stats import normalized_auc
+
+    curve = run.curve("test_loglik")
+    return run.final("test_loglik"), float(normalized_auc(curve[np.isfinite(curve)][None, :])[0])
+
+
 def markdown_table(rows: Iterable[dict[str, Any]], columns: Sequence[tuple[str, str, str]], *, missing: str = "—") -> str:
     """A markdown table: one line per row, one column per ``(header, key, format)``
     (``format`` as in ``format(value, format)``; a missing or None value prints ``missing``)."""

@@ -21,21 +21,15 @@ from pathlib import Path
 
 import numpy as np
 
-from common import Results, markdown_table
+from common import Results, markdown_table, run_scores
 
 from prefekf.experiments.report import RunRecord, load_results
-from prefekf.maths.evaluation.stats import normalized_auc, one_sided_bootstrap_test
+from prefekf.maths.evaluation.stats import one_sided_bootstrap_test
 
 
 def _runs(folder: Path) -> dict[tuple[str, str, str, int], RunRecord]:
     """(task, method, acquisition, seed) → the complete run of a sweep folder."""
     return {(r.task, r.method, r.acquisition, r.seed): r for r in load_results(folder)}
-
-
-def _scores(run: RunRecord) -> tuple[float, float]:
-    """(final test log-lik, normalised AUC of the test log-lik curve)."""
-    curve = run.curve("test_loglik")
-    return run.final("test_loglik"), float(normalized_auc(curve[np.isfinite(curve)][None, :])[0])
 
 
 def main() -> None:
@@ -56,9 +50,9 @@ def main() -> None:
             v = var_runs.get((task, "ekf", acq, seed))
             if v is None or any((task, m, acq, seed) not in main_runs for m in methods):
                 continue
-            vals[(task, label, acq)].append(_scores(v))
+            vals[(task, label, acq)].append(run_scores(v))
             for m in methods:
-                vals[(task, m, acq)].append(_scores(main_runs[(task, m, acq, seed)]))
+                vals[(task, m, acq)].append(run_scores(main_runs[(task, m, acq, seed)]))
     tasks = sorted({t for t, _ in cells})
     cols = [label, *methods]
     print(f"Final test log-likelihood, mean over seeds (active / random); cells: {len(cells)} (task, seed)\n")

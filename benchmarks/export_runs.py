@@ -5,8 +5,8 @@ pools, kept small enough to commit next to the report when the run directories a
 
 Columns: task, method, acquisition, seed, the test log-likelihood after the warm-up (step
 0) and after the last label, the normalised AUC of the test log-likelihood curve
-(:func:`prefekf.maths.evaluation.stats.normalized_auc`, the report's), and the run's total
-seconds. Runs of several sweeps exported this way can be pooled again later (the report's
+(``common.run_scores``, as the report computes it), and the run's total
+seconds. Uses ``common.py`` beside it (a sibling import). Runs of several sweeps exported this way can be pooled again later (the report's
 one-sided bootstrap tests need per-run values, not per-task means).
 """
 
@@ -16,10 +16,9 @@ import argparse
 import csv
 from pathlib import Path
 
-import numpy as np
+from common import run_scores
 
 from prefekf.experiments.report import load_results
-from prefekf.maths.evaluation.stats import normalized_auc
 
 COLUMNS = ("task", "method", "acquisition", "seed", "warmup_test_loglik", "final_test_loglik", "auc", "total_s")
 
@@ -28,10 +27,10 @@ def export_rows(folder: Path) -> list[dict]:
     """The rows of :data:`COLUMNS`, sorted by task, method, acquisition and seed."""
     rows = []
     for r in load_results(folder):
-        curve = r.curve("test_loglik")
+        final, auc = run_scores(r)
         rows.append({"task": r.task, "method": r.method, "acquisition": r.acquisition, "seed": r.seed,
-                     "warmup_test_loglik": round(float(curve[0]), 6), "final_test_loglik": round(r.final("test_loglik"), 6),
-                     "auc": round(float(normalized_auc(curve[np.isfinite(curve)][None, :])[0]), 6),
+                     "warmup_test_loglik": round(float(r.curve("test_loglik")[0]), 6), "final_test_loglik": round(final, 6),
+                     "auc": round(auc, 6),
                      "total_s": round(float(r.summary.get("timing", {}).get("total_s", float("nan"))), 1)})
     return sorted(rows, key=lambda d: (d["task"], d["method"], d["acquisition"], d["seed"]))
 

@@ -66,12 +66,19 @@ def test_mazes_get_goal_relative_features_fitted_on_training_states(maze):
     np.testing.assert_array_equal(task.states[:, :6], plain.states)  # same statistics for the shared columns
 
 
-def test_a_maze_run_rewards_raw_observations_and_loads_back(maze, tmp_path):
-    res = prefekf.run(prefekf.RunConfig(dataset=maze.source, seed=0, **TINY), tmp_path / "run")
+@pytest.fixture(scope="module")
+def maze_run(maze, tmp_path_factory):
+    """(the run's result, its directory): one tiny maze run the tests below share."""
+    path = tmp_path_factory.mktemp("maze-run") / "run"
+    return prefekf.run(prefekf.RunConfig(dataset=maze.source, seed=0, **TINY), path), path
+
+
+def test_a_maze_run_rewards_raw_observations_and_loads_back(maze, maze_run):
+    res, path = maze_run
     assert res.model.obs_dim == 9 and res.summary["reward_quality"]["epic"] is not None
     obs = maze.observations[:500]
     mean, std = res.reward_function()(obs)
-    loaded = prefekf.load_run(tmp_path / "run")
+    loaded = prefekf.load_run(path)
     assert loaded.normalizer.features == "goal-relative"
     mean2, std2 = loaded.reward_function()(obs)
     np.testing.assert_array_equal(mean, mean2)
@@ -80,14 +87,14 @@ def test_a_maze_run_rewards_raw_observations_and_loads_back(maze, tmp_path):
         loaded.reward_function()(input_features("goal-relative", obs))
 
 
-def test_offline_rl_relabels_a_maze_dataset_with_a_goal_relative_reward(maze, tmp_path):
+def test_offline_rl_relabels_a_maze_dataset_with_a_goal_relative_reward(maze, maze_run):
     """The offline-RL reward loader takes the dataset's raw observations (6-d on Maze2D),
     not the model's 9 inputs — the relabelling IQL trains on."""
     from prefekf.offline_rl.learned_reward import load_reward
     from prefekf.offline_rl.relabel import learned_rewards
 
-    res = prefekf.run(prefekf.RunConfig(dataset=maze.source, seed=0, **TINY), tmp_path / "run")
-    reward = load_reward(tmp_path / "run")
+    res, path = maze_run
+    reward = load_reward(path)
     assert reward.obs_dim == maze.obs_dim == 6
     obs = maze.observations[:300]
     mean, _ = res.reward_function()(obs)

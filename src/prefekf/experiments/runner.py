@@ -24,7 +24,7 @@ from ..data.datasets import load_dataset
 from ..learning.loop import METRIC_COLUMNS, LoopCheckpoint, LoopResult, build_method, resolve_beta, run_loop
 from ..maths.reward_model import RewardMLP
 from ..posteriors import PosteriorMethod
-from ..data.features import feature_dim, observation_dim
+from ..data.features import observation_dim
 from ..data.pairs import Normalizer
 from ..learning.image_config import image_defaults
 from ..learning.task import Task
@@ -126,7 +126,7 @@ def reward_function(model: RewardMLP, method: PosteriorMethod, state: Any, norma
 
     def reward(observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         obs = np.asarray(observations, np.float32)
-        if obs.ndim != 2 or feature_dim(normalizer.features, obs.shape[1]) != model.obs_dim:
+        if obs.ndim != 2 or obs.shape[1] != obs_dim:
             raise ValueError(f"observations have shape {obs.shape}; the run's reward takes [T, {obs_dim}]")
         T, size = obs.shape[0], chunk
         mean, std = np.zeros(T, np.float32), np.zeros(T, np.float32)
