@@ -29,8 +29,12 @@ def server(tmp_path_factory, tiny_config, tiny_engine):
     s.close()
 
 
-def _poll_state(port: int, stop: threading.Event, waits: list[float]) -> None:
+def _poll_state(port: int, stop: threading.Event, ready: threading.Event, waits: list[float]) -> None:
     with httpx.Client(base_url=f"http://127.0.0.1:{port}", headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30) as c:
+        # The client's first request also opens its connection; in one loaded 2-core CI run it was
+        # the only slow one (0.76 s, the rest 2-3 ms), so timing starts on the open connection.
+        assert c.get("/api/state").status_code == 200
+        ready.set()
         while not stop.is_set():
             t0 = time.monotonic()
             assert c.get("/api/state").status_code == 200
@@ -39,10 +43,11 @@ def _poll_state(port: int, stop: threading.Event, waits: list[float]) -> None:
 
 
 def test_a_6_mb_body_is_refused_at_once_and_blocks_nothing(server):
-    stop, waits = threading.Event(), []
-    poller = threading.Thread(target=_poll_state, args=(server.port, stop, waits))
+    stop, ready, waits = threading.Event(), threading.Event(), []
+    poller = threading.Thread(target=_poll_state, args=(server.port, stop, ready, waits))
     poller.start()
     try:
+        assert ready.wait(60)
         time.sleep(0.2)
         body = b'{"query_id": "' + b"x" * 6_000_000 + b'", "answer": "left", "answer_id": "abcdefgh-1234"}'
         r = request(server.port, b"POST", b"/api/answer", AUTH + JSON, body)
