@@ -90,6 +90,40 @@ def test_weights_files_round_trip_and_refusals(tmp_path, suffix):
         read_weights(tmp_path / "nothing.npz")
 
 
+def _np_conv_nchw(x, w, b, stride):
+    """A reference convolution on NCHW maps with a PyTorch OIHW kernel, padding 0."""
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    k = w.shape[-1]
+    win = sliding_window_view(x, (k, k), axis=(2, 3))[:, :, ::stride, ::stride]  # [n, C, H', W', k, k]
+    return np.einsum("nchwij,ocij->nohw", win, w) + b[None, :, None, None]
+
+
+def test_pytorch_layout_weights_give_the_pytorch_embedding(tmp_path):
+    """A weights file in PyTorch's layouts (OIHW kernels, proj.weight's columns in the
+    (c, h, w) order of Flatten on NCHW maps) gives the embedding a NumPy NCHW forward
+    pass of the same weights computes (docs/pixels.md, "Where the encoder starts")."""
+    enc = ConvEncoder(frame_stack=2, image_size=64, channels=(4, 8, 8), embed_dim=16)  # 64 → 16 → 7 → 3 px: s = 3
+    rng = np.random.default_rng(7)
+    template = jax.eval_shape(enc.init, jax.random.key(0))
+    torch_w = {k: rng.normal(0.0, 0.3, v.shape).astype(np.float32) for k, v in template.items()}
+    np.savez(tmp_path / "torch.npz", **torch_w)
+    params = load_encoder_weights(tmp_path / "torch.npz", enc, template)
+    np.testing.assert_array_equal(enc.proj_to_torch(params["proj.weight"]), torch_w["proj.weight"])
+    stacks = np.random.default_rng(8).integers(0, 256, (3, 64, 64, 6), dtype=np.uint8)
+    got = np.asarray(enc.apply({k: jnp.asarray(v) for k, v in params.items()}, jnp.asarray(stacks)))
+    x = np.moveaxis(stacks.astype(np.float64) / 255.0 - 0.5, -1, 1)  # NCHW
+    for i, (_, _, _, stride) in enumerate(enc.layers):
+        x = np.maximum(_np_conv_nchw(x, torch_w[f"conv{i + 1}.weight"], torch_w[f"conv{i + 1}.bias"], stride), 0.0)
+    assert x.shape[1:] == (8, 3, 3)
+    h = x.reshape(3, -1) @ torch_w["proj.weight"].T + torch_w["proj.bias"]  # torch.nn.Flatten: (c, h, w)
+    h = (h - h.mean(-1, keepdims=True)) / np.sqrt(h.var(-1, keepdims=True) + 1e-5) * torch_w["norm.weight"] + torch_w["norm.bias"]
+    np.testing.assert_allclose(got, h, rtol=1e-4, atol=1e-4)
+    unconverted = np.asarray(enc.apply({**{k: jnp.asarray(v) for k, v in params.items()},
+                                        "proj.weight": jnp.asarray(torch_w["proj.weight"])}, jnp.asarray(stacks)))
+    assert not np.allclose(unconverted, h, atol=1e-2)  # the permutation matters at s > 1
+
+
 def _model(pooling):
     enc = ConvEncoder(**TINY)
     return ImageRewardModel(enc, RewardMLP(obs_dim=16, hidden=(8,)), pooling)

@@ -9,6 +9,10 @@ wrong shape is one :class:`~prefekf.common.fields.ConfigError` naming the file a
 parameter. Tolerated: torchvision's ``fc.*`` (the classifier, unused) and
 ``*.num_batches_tracked``; a first convolution for single frames (3 input channels) is
 inflated over the frame stack (:func:`~prefekf.maths.image_encoder.inflate_first_conv`).
+The conv encoder's ``proj.weight`` is read in PyTorch's column order (the ``Flatten`` of
+NCHW maps: c, h, w) and permuted to the encoder's NHWC order (h, w, c;
+:meth:`~prefekf.maths.image_encoder.ConvEncoder.proj_from_torch`), so a PyTorch model of
+the same layers computes the same embedding.
 
 safetensors (an 8-byte little-endian header length, a JSON header of ``{name: {dtype,
 shape, data_offsets}}``, then the raw little-endian bytes) is read and written here with
@@ -111,6 +115,8 @@ def load_encoder_weights(path: str | os.PathLike[str], encoder: Any, template: d
         if a.shape != tuple(ref.shape):
             raise ConfigError(f"{where}: parameter {name!r} has shape {list(a.shape)}; the {encoder.name} encoder needs "
                               f"{list(ref.shape)}")
+        if name == "proj.weight" and hasattr(encoder, "proj_from_torch"):
+            a = encoder.proj_from_torch(a)
         if not np.all(np.isfinite(a)):
             raise ConfigError(f"{where}: parameter {name!r} holds non-finite values")
         out[name] = a

@@ -2,7 +2,11 @@
 
 Parameters are flat dicts of named arrays (``{"conv1.weight": …}``) in PyTorch's layouts
 (convolutions ``[out, in, kh, kw]``, linear layers ``[out, in]``), the names a weights
-file holds (:mod:`prefekf.learning.encoder_weights`). Two encoders (:data:`ENCODERS`):
+file holds (:mod:`prefekf.learning.encoder_weights`). One exception: the conv encoder
+computes on NHWC maps, so the input columns of its ``proj.weight`` follow the flattened
+(h, w, c) order, where PyTorch's ``Flatten`` of NCHW maps gives (c, h, w); a weights file
+holds PyTorch's order and is converted on load (:meth:`ConvEncoder.proj_from_torch`), a
+run directory's ``encoder.npz`` holds the encoder's own. Two encoders (:data:`ENCODERS`):
 
 - ``conv`` (:class:`ConvEncoder`, the default): sized for a CPU. Three convolutions with
   ReLU (``channels`` = 16, 32, 32): 4×4 patches at stride 4 (84 → 21 px; computed as one
@@ -123,6 +127,20 @@ class ConvEncoder:
         """Floating-point operations of one frame stack's forward pass (2 per multiply-add)."""
         macs = sum(s * s * cout * cin * k * k for s, (cin, cout, k, _) in zip(self._spatial(), self.layers))
         return 2 * (macs + self.flat_dim * self.embed_dim)
+
+    def proj_from_torch(self, w: np.ndarray) -> np.ndarray:
+        """``proj.weight [E, C·s·s]`` of PyTorch's ``Flatten`` of NCHW maps (input columns in
+        (c, h, w) order) → this encoder's, which flattens NHWC maps ((h, w, c) order)."""
+        s, c = self._spatial()[-1], self.channels[-1]
+        w = np.asarray(w)
+        return np.ascontiguousarray(w.reshape(w.shape[0], c, s, s).transpose(0, 2, 3, 1).reshape(w.shape[0], -1))
+
+    def proj_to_torch(self, w: np.ndarray) -> np.ndarray:
+        """The inverse of :meth:`proj_from_torch`: this encoder's ``proj.weight`` in PyTorch's
+        (c, h, w) column order."""
+        s, c = self._spatial()[-1], self.channels[-1]
+        w = np.asarray(w)
+        return np.ascontiguousarray(w.reshape(w.shape[0], s, s, c).transpose(0, 3, 1, 2).reshape(w.shape[0], -1))
 
     def init(self, key: Array) -> Params:
         """He-normal convolutions and projection, zero biases, LayerNorm scale 1 and shift 0."""
