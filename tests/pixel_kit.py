@@ -95,3 +95,25 @@ def write_image_hdf5(path: Path, channels_first: bool = False, **kw) -> tuple[Pa
         f["actions"] = np.zeros((T, 2), np.float32)
         f["rewards"], f["terminals"], f["timeouts"] = rewards, np.zeros(T, bool), timeouts
     return path, rewards
+
+
+def write_fake_pixel_task(cache_dir: Path, name: str = "halfcheetah-mixed-pixels", seed: int = 0, **kw) -> Path:
+    """A tiny stand-in for a built-in pixel task, written where the cache keeps the real
+    one (never rendered): the D4RL schema with a state twin (2-D state vectors) as
+    ``observations``, the synthetic frames as ``infos/pixels`` and checksums, so
+    ``load_dataset(name)`` reads it as the cached task. No ``env_id``: no EPIC, no IQL
+    evaluation."""
+    from prefekf.data.datasets import write_d4rl_hdf5
+    from prefekf.data.datasets.mujoco_pixels import PIXELS_FIELD, pixel_cached_path
+
+    ds = image_dataset(with_state=True, **kw)
+    T = ds.num_states
+    frames = ds.frames.read(np.arange(T))
+    ends = ds.starts + ds.lengths - 1
+    timeouts = np.zeros(T, bool)
+    timeouts[ends] = True
+    nxt = np.concatenate([ds.observations[1:], ds.observations[-1:]])
+    path = pixel_cached_path(name, seed=seed, cache_dir=cache_dir)
+    md = {"name": name, "kind": "generated-pixels", "seed": int(seed), "description": "test stand-in"}
+    return write_d4rl_hdf5(path, ds.observations, np.zeros((T, 2), np.float32), ds.rewards, np.zeros(T, bool), timeouts,
+                           next_observations=nxt, metadata=md, extra_fields={PIXELS_FIELD: frames})

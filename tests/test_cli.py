@@ -158,6 +158,15 @@ def test_datasets_lists_builtin_tasks_and_their_cache_state(tmp_path, monkeypatc
     assert "n/a" not in res.output and " no " in res.output and "in memory" in res.output
 
 
+def test_datasets_lists_the_builtin_pixel_tasks(tmp_path, monkeypatch):
+    monkeypatch.setenv("PREFEKF_CACHE_DIR", str(tmp_path))
+    res = cli(["datasets"])
+    assert res.exit_code == 0, res.output
+    for name in ("halfcheetah-mixed-pixels", "walker2d-mixed-pixels"):
+        assert name in res.output, res.output
+    assert not (tmp_path / "datasets").exists() or not list((tmp_path / "datasets").glob("*pixels*"))  # listed, not rendered
+
+
 def test_sweep_refusals(tmp_path):
     (tmp_path / "file").write_text("x")
     res = cli(["sweep", "--tasks", "synthetic", "--out", tmp_path / "file"])

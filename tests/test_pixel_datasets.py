@@ -83,6 +83,7 @@ def _shard(path, **over):
     ({"observation": np.zeros((6, 8, 8), np.uint8)}, "images must be"),
     ({"observation": np.zeros((6, 4, 8, 8), np.uint8)}, "3 colour channels"),
     ({"reward": np.zeros(5, np.float32)}, "field 'reward' has shape"),
+    ({"action": np.zeros((5, 2), np.float32)}, r"field 'action' has shape \(5, 2\), expected \(6, action_dim\)"),
     ({"step_type": np.array([0, 1, 3, 1, 1, 2], np.uint8)}, "field 'step_type' has value 3"),
     ({"discount": None}, "missing field 'discount'"),
 ])
@@ -91,6 +92,7 @@ def test_vd4rl_shard_refusals_are_one_line(tmp_path, over, needle):
     with pytest.raises(DatasetError, match=needle) as e:
         load_dataset(folder)
     assert "\n" not in str(e.value) and str(folder) in str(e.value)
+    assert str(folder / "0.hdf5") in str(e.value)  # the shard itself
 
 
 def test_npz_and_image_hdf5_refusals(tmp_path):
@@ -104,6 +106,23 @@ def test_npz_and_image_hdf5_refusals(tmp_path):
         f["actions"], f["rewards"], f["terminals"] = np.zeros((4, 1)), np.zeros(4), np.zeros(4, bool)
     with pytest.raises(DatasetError, match="must be uint8"):
         load_dataset(tmp_path / "f.hdf5")
+
+
+def test_run_on_a_bad_image_file_exits_2_with_one_line(tmp_path):
+    from testkit import cli, one_line_error
+
+    with h5py.File(tmp_path / "float.hdf5", "w") as f:
+        f["observations"] = np.zeros((4, 8, 8, 3), np.float32)  # pixels must be uint8
+        f["actions"], f["rewards"], f["terminals"] = np.zeros((4, 1)), np.zeros(4), np.zeros(4, bool)
+    res = cli(["run", "--dataset", tmp_path / "float.hdf5", "--quiet", "--out", tmp_path / "r1"])
+    one_line_error(res, "must be uint8")
+    text = res.output.replace("\n", "")  # rich folds a long path over lines
+    assert "float.hdf5" in text and "observations" in text
+    folder = _shard(tmp_path / "shards", observation=np.zeros((6, 3, 8, 8), np.int16))
+    res = cli(["run", "--dataset", folder, "--quiet", "--out", tmp_path / "r2"])
+    one_line_error(res, "must be uint8")
+    assert "0.hdf5" in res.output.replace("\n", "")
+    assert not (tmp_path / "r1").exists() and not (tmp_path / "r2").exists()
 
 
 def test_image_dataset_checks_and_frame_stacks():

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from pixel_kit import image_dataset, write_image_hdf5
+from pixel_kit import image_dataset, write_image_hdf5, write_vd4rl_shards
 
 from prefekf.common.fields import ConfigError
 from prefekf.data.datasets.images import frame_stack_rows
@@ -44,6 +44,28 @@ def test_laplace_and_llmcmc_refuse_image_data_in_one_line(tmp_path, method):
         tiny = {k: v for k, v in TINY.items() if k not in ("subspace_dim", "num_samples")}
         run(RunConfig(dataset=str(path), method=method, **tiny), tmp_path / "run")
     assert "\n" not in str(e.value) and not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("method", ["laplace", "llmcmc"])
+def test_laplace_and_llmcmc_are_refused_before_image_data_are_loaded_or_rendered(tmp_path, monkeypatch, method):
+    from prefekf.data.datasets import mujoco_pixels
+    from prefekf.experiments import runner
+    from testkit import cli, one_line_error
+
+    def never(*a, **k):
+        raise AssertionError("the data were loaded or rendered before the method was refused")
+
+    monkeypatch.setattr(runner, "load_dataset", never)
+    monkeypatch.setattr(mujoco_pixels, "generate_pixel_task", never)
+    monkeypatch.setattr(mujoco_pixels, "load_pixel_task", never)
+    folder, _ = write_vd4rl_shards(tmp_path / "vd4rl", n_traj=2, length=6, size=16)
+    for dataset in ("halfcheetah-mixed-pixels", "Walker2d-Mixed-Pixels", str(folder)):
+        with pytest.raises(ConfigError, match=f"method={method}: not available on image data") as e:
+            runner.run(RunConfig(dataset=dataset, method=method), tmp_path / "run")
+        assert "\n" not in str(e.value) and not (tmp_path / "run").exists()
+    res = cli(["run", "--dataset", "halfcheetah-mixed-pixels", "--method", method, "--quiet", "--out", tmp_path / "r"])
+    one_line_error(res, f"method={method}: not available on image data")
+    assert not (tmp_path / "r").exists()
 
 
 def test_conv_model_on_state_data_and_mlp_without_state_are_refused(tmp_path):
@@ -166,3 +188,28 @@ def test_frame_rewards_relabel_a_state_twin_step_by_step(ekf_run, monkeypatch):
     np.testing.assert_allclose(mean, want, rtol=1e-5, atol=1e-6)
     with pytest.raises(Exception, match="frames for"):
         relabel.frame_rewards(reward, "twin", 0, ds.num_states + 1, where="dataset twin")
+
+
+def test_relabelling_refuses_image_data_without_a_state_twin(tmp_path):
+    from prefekf.data.datasets import DatasetError
+    from prefekf.offline_rl.relabel import resolve_dataset
+    from pixel_kit import write_npz_episodes
+
+    folder, _ = write_vd4rl_shards(tmp_path / "84px", n_traj=2, length=6, size=16)
+    npz, _ = write_npz_episodes(tmp_path / "npz", n_traj=2, length=6, size=16)
+    path, _ = write_image_hdf5(tmp_path / "img.hdf5", n_traj=2, length=6, size=16)
+    for where, kind in ((folder, "vd4rl_hdf5"), (npz, "vd4rl_npz"), (path, "image_hdf5")):
+        with pytest.raises(DatasetError) as e:
+            resolve_dataset(str(where))
+        assert str(e.value) == (f"--dataset {where}: a {kind} dataset; offline RL and relabelling need a D4RL-schema .hdf5 "
+                                "file or a built-in task name")  # quoted in docs/pixels.md
+
+
+@pytest.mark.slow
+def test_label_of_a_run_on_an_image_file_is_one_line(ekf_run, tmp_path):
+    from testkit import cli, one_line_error
+
+    _, root = ekf_run
+    res = cli(["label", root / "run", "--out", tmp_path / "out.hdf5"])
+    one_line_error(res, "offline RL and relabelling need a D4RL-schema")
+    assert "image_hdf5" in res.output and not (tmp_path / "out.hdf5").exists()

@@ -102,7 +102,7 @@ def sweep(
     methods: Optional[list[str]] = typer.Option(None, "--methods", help="Methods: ekf ensemble dropout laplace llmcmc."),
     acquisitions: Optional[list[str]] = typer.Option(None, "--acquisitions", help="Acquisitions (default infogain); random is added unless --no-random."),
     include_random: Optional[bool] = typer.Option(None, "--random/--no-random", help="Add random querying to the grid (default: yes)."),
-    preset_name: Optional[str] = typer.Option(None, "--preset", help="Start from a preset: main, acquisition, same-m, same-compute, no-warmup, scaling-m, scaling-params, subspace-ablation, calibration, soar; or offline-rl (IQL on the runs of --reward-sweep)."),
+    preset_name: Optional[str] = typer.Option(None, "--preset", help="Start from a preset: main, acquisition, same-m, same-compute, no-warmup, scaling-m, scaling-params, subspace-ablation, calibration, soar, pixels; or offline-rl (IQL on the runs of --reward-sweep)."),
     reward_sweep: Optional[Path] = typer.Option(None, "--reward-sweep", help="offline-rl preset: RESULTS_DIR of a reward-learning sweep whose runs' rewards train IQL (plus gt and zero per task and seed)."),
     iql_steps: Optional[int] = typer.Option(None, "--iql-steps", min=1, help="offline-rl preset: IQL steps per run (default 100000; paper scale 1000000)."),
     eval_every: Optional[int] = typer.Option(None, "--eval-every", min=1, help="offline-rl preset: steps between evaluations (default 10000; paper scale 50000)."),
@@ -145,8 +145,9 @@ def sweep(
         fail(ConfigError("--together trains IQL runs as one program: it goes with --preset offline-rl --reward-sweep DIR"), debug)
     try:
         base = dict(settings)
-        if "hidden" in base:
-            base["hidden"] = list(parse_hidden(base["hidden"], "--hidden"))
+        for name in ("hidden", "encoder_channels"):  # comma-separated integers, as in prefekf run
+            if name in base:
+                base[name] = list(parse_hidden(base[name], "--" + name.replace("_", "-")))
         seed_list = sweeps.parse_seeds(_split_values(seeds)) if seeds else None
         spec_obj = sweeps.resolve_spec(
             preset_name=preset_name, paper_scale=paper_scale, spec_file=spec, soar_root=soar_root, tasks=list(tasks or []) or None,
@@ -249,7 +250,8 @@ def datasets(
                           f"returns {s['return_min']:.1f} … {s['return_max']:.1f} → {path or '(in memory)'}", highlight=False)
             return
         t = Table(title=f"built-in tasks (seed {seed})")
-        for c in ("name", "description", "cached", "reference build"):
+        t.add_column("name", no_wrap=True, min_width=max(map(len, names)))  # a name is typed back whole: never cut
+        for c in ("description", "cached", "reference build"):
             t.add_column(c)
         for b in list_builtin(seed=seed):
             ref = b.get("reference")

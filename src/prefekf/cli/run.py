@@ -80,6 +80,7 @@ def run(
     from ..experiments.memory import check_memory
     from ..experiments.rundir import check_target
     from ..experiments.runner import NonFiniteMetricError, run as run_fn
+    from ..learning.image_task import check_image_method_early
 
     quiet_third_party()
     if labels is not None:
@@ -94,6 +95,7 @@ def run(
             console.print(f"{target}: the run is already complete; nothing to do", highlight=False)
             return
         check_memory(config)  # before the progress display: a network that cannot fit is one line
+        check_image_method_early(config)  # before a built-in pixel task is rendered (_render_first)
         first = _first_use_note(config.task.dataset, config.task.dataset_seed)
     except user_errors() as e:
         fail(e, debug)

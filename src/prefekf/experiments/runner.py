@@ -27,6 +27,7 @@ from ..posteriors import PosteriorMethod
 from ..data.features import observation_dim
 from ..data.pairs import Normalizer
 from ..learning.image_config import image_defaults
+from ..learning.image_task import check_image_method_early
 from ..learning.task import Task
 from .image_runs import prepare_data_task
 from .figures import plot_metrics
@@ -305,6 +306,7 @@ def _prepare(config: RunConfig, phase: Callable[[str], None], on_ready: Callable
     """Check the memory estimate, load the data, prepare the task and build the method
     (each refusal is one ConfigError / DatasetError / QueryError naming the input)."""
     check_memory(config)  # before the data: a lower bound from the settings alone
+    check_image_method_early(config)  # Laplace / LLMCMC on image data: refused before loading or rendering
     if config.runtime.compile_cache:
         enable_compile_cache()
     phase("loading dataset")

@@ -43,7 +43,8 @@ from .image_finetune import cached_finetune, embed_rows
 from .image_pretrain import initial_encoder
 from .task import Task, covered_trajectories, draw_queries
 
-__all__ = ["ImageTaskInfo", "IMAGE_METHODS", "build_image_model", "prepare_image_task", "pooled_task", "check_image_method"]
+__all__ = ["ImageTaskInfo", "IMAGE_METHODS", "build_image_model", "prepare_image_task", "pooled_task", "check_image_method",
+           "check_image_method_early"]
 
 #: Methods that run on image data.
 IMAGE_METHODS = ("ekf", "ensemble", "dropout")
@@ -65,6 +66,18 @@ def check_image_method(config: RunConfig) -> None:
     if config.method.name not in IMAGE_METHODS:
         raise ConfigError(f"method={config.method.name}: not available on image data (the paper leaves Laplace and "
                           f"last-layer MCMC out for cost); use one of {', '.join(IMAGE_METHODS)}")
+
+
+def check_image_method_early(config: RunConfig) -> None:
+    """:func:`check_image_method` before any data are loaded or rendered, where the dataset
+    is image data by its name or path alone (:func:`~prefekf.data.datasets.is_image_source`)
+    and the run would learn from its frames (not ``--model mlp``, the state twin)."""
+    from ..data.datasets import is_image_source
+
+    if config.method.name in IMAGE_METHODS or config.image.model == "mlp":
+        return
+    if is_image_source(config.task.dataset):
+        check_image_method(config)
 
 
 def build_image_model(config: RunConfig, frame_shape: tuple[int, int, int]) -> ImageRewardModel:

@@ -11,13 +11,15 @@ from .cache import cache_root
 from .d4rl_hdf5 import load_d4rl_hdf5, write_d4rl_hdf5
 from .minari_dataset import is_minari_dir, load_minari
 from .mujoco_generated import load_generated
-from .registry import BUILTIN_TASKS, DEFAULT_TASK, builtin_cached, detect_kind, generate_builtin, list_builtin, load_dataset
+from .registry import BUILTIN_TASKS, DEFAULT_TASK, IMAGE_KINDS, builtin_cached, detect_kind, generate_builtin, is_image_source, list_builtin, load_dataset
 from .soar import is_soar_dir, load_soar
 from .synthetic import make_synthetic, synthetic_reward
 
 __all__ = [
     "BUILTIN_TASKS",
     "builtin_cached",
+    "IMAGE_KINDS",
+    "is_image_source",
     "DEFAULT_TASK",
     "DatasetError",
     "TrajectoryDataset",

@@ -35,7 +35,8 @@ from .mujoco_pixels import PIXEL_TASKS, generate_pixel_task, load_pixel_task, pi
 from .vd4rl import is_npz_episode_dir, is_vd4rl_hdf5_dir, load_npz_episodes, load_vd4rl_hdf5
 from .synthetic import _synthetic_arrays, make_synthetic
 
-__all__ = ["BUILTIN_TASKS", "DEFAULT_TASK", "builtin_cached", "list_builtin", "load_dataset", "generate_builtin", "detect_kind"]
+__all__ = ["BUILTIN_TASKS", "DEFAULT_TASK", "IMAGE_KINDS", "builtin_cached", "list_builtin", "load_dataset", "generate_builtin",
+           "detect_kind", "is_image_source"]
 
 log = logging.getLogger(__name__)
 
@@ -135,6 +136,23 @@ def detect_kind(name_or_path: str | os.PathLike[str]) -> str:
         f"a SOAR task folder with success/ and failure/, a V-D4RL folder of numbered .hdf5 shards or a folder of .npz "
         f"episodes); built-in names: {', '.join(BUILTIN_TASKS)}"
     )
+
+
+#: Kinds of :func:`detect_kind` whose steps are camera frames (besides the built-in pixel tasks).
+IMAGE_KINDS = ("image_hdf5", "vd4rl_hdf5", "vd4rl_npz")
+
+
+def is_image_source(name_or_path: str | os.PathLike[str]) -> bool:
+    """Whether a dataset name or path is image data, without loading it: a built-in pixel
+    task's name (not rendered here) or a path :func:`detect_kind` finds to be image data.
+    False for anything :func:`detect_kind` refuses (loading reports that)."""
+    try:
+        kind = detect_kind(name_or_path)
+    except DatasetError:
+        return False
+    if kind == "builtin":
+        return _canonical(str(name_or_path)) in PIXEL_TASKS
+    return kind in IMAGE_KINDS
 
 
 def load_dataset(
