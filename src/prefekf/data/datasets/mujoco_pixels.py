@@ -26,8 +26,9 @@ task ``NAME`` (:data:`PIXEL_TASKS`):
    cached as ``<cache>/datasets/NAME-pixels-seed{seed}-n{num_frames}-{size}px-p{version}.hdf5``
    and reused while every checksum matches.
 
-Rendering runs on the CPU (``MUJOCO_GL=egl``, Mesa): about 28 ms a frame at 84 px, so
-about five minutes per task the first time (BENCHMARKS.md, "Pixels").
+Rendering runs on the CPU (``MUJOCO_GL=egl``, Mesa), once per task: measured 41.2 s for
+the 10,000 frames at 84 px (about 4 ms a frame) in a cold run, 63.3 s for the whole first
+load with the state task generated too (BENCHMARKS.md, "Pixels").
 """
 
 from __future__ import annotations
