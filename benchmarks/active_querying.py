@@ -70,6 +70,8 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "refit+epigq": ("epig", {**FIXED, **REFIT, "epig_estimator": "quadratic"}),
     "warmrefit": ("infogain", {**FIXED, **WARM_REFIT}),
     "warmrefit+epigq": ("epig", {**FIXED, **WARM_REFIT, "epig_estimator": "quadratic"}),
+    "shaped": ("infogain", {**FIXED, "method.options.prior_shape": "iterates"}),
+    "curvature": ("infogain", {**FIXED, "method.options.prior_curvature": True}),
 }
 
 

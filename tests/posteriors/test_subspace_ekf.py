@@ -185,6 +185,36 @@ def test_centred_svd_subspace_is_the_iterates_principal_components():
     np.testing.assert_allclose(np.asarray(ekf.init(jax.random.key(9), warm, 0).basis), np.asarray(direct), atol=1e-6)
 
 
+def test_iterates_shaped_prior_is_the_iterates_variance_along_each_direction():
+    """``prior_shape="iterates"``: the belief after the warm-up is N(0, W·diag(f)) with
+    f_j = d·s_j / Σ s, s_j the variance of the kept SGD iterates along basis column j,
+    checked against a float64 NumPy computation from the same iterates and basis; the
+    trace stays d·W; the default is the paper's W·I."""
+    model = RewardMLP(obs_dim=3, hidden=(8,))
+    warm = _pairs(jax.random.key(0), 8)
+    cfg = SGDConfig(num_steps=60, burnin=10, thin=2, learning_rate=3e-2)
+    d, w = 12, 0.07
+    shaped = make_ekf(model, EKFConfig(subspace_dim=d, sgd=cfg, prior_shape="iterates"))
+    k_net, k_sub = jax.random.split(jax.random.key(9))
+    it = np.asarray(sgd_iterates(jax.random.split(k_sub)[0], model, model.init(k_net), warm, cfg), np.float64)
+    s0 = shaped.init(jax.random.key(9), warm, 0)
+    a = np.asarray(s0.basis, np.float64)
+    coords = it[10::2] @ a
+    spread = ((coords - coords.mean(0)) ** 2).mean(0)
+    ref = np.maximum(d * spread / spread.sum(), 1e-4) * w
+    np.testing.assert_allclose(np.asarray(s0.cov, np.float64), np.diag(ref), rtol=2e-3, atol=1e-9)
+    assert abs(np.trace(np.asarray(s0.cov, np.float64)) - d * w) < 1e-3 * d * w
+    assert ref.max() / ref.min() > 10  # the shape is far from isotropic here
+    plain = make_ekf(model, EKFConfig(subspace_dim=d, sgd=cfg)).init(jax.random.key(9), warm, 0)
+    np.testing.assert_allclose(np.asarray(plain.cov), w * np.eye(d), rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(plain.basis), np.asarray(s0.basis))  # only the prior changes
+    # a random basis is shaped by the same rule (its SGD ran for θ*)
+    rnd = make_ekf(model, EKFConfig(subspace_dim=d, subspace="random", sgd=cfg, prior_shape="iterates"))
+    assert abs(np.trace(np.asarray(rnd.init(jax.random.key(9), warm, 0).cov)) - d * w) < 1e-3 * d * w
+    with pytest.raises(ValueError, match="prior_shape"):
+        EKFConfig(prior_shape="wide")
+
+
 def test_subspace_rank_by_energy():
     """r = smallest count of leading squared singular values reaching the energy fraction
     (hand values), and the basis keeps exactly r non-zero columns."""

@@ -39,7 +39,7 @@ from jax import Array
 from ..common.fields import ConfigError, check, setting
 from ..maths.reward_model import LabelledPairs, RewardMLP, bt_loss
 
-__all__ = ["SGDConfig", "Subspace", "sgd_iterates", "energy_rank", "svd_subspace", "random_subspace", "SUBSPACES", "build_subspace"]
+__all__ = ["SGDConfig", "Subspace", "iterate_spread", "sgd_iterates", "energy_rank", "svd_subspace", "random_subspace", "SUBSPACES", "build_subspace"]
 
 
 @dataclass(frozen=True)
@@ -62,10 +62,21 @@ class SGDConfig:
 
 
 class Subspace(NamedTuple):
-    """θ(z) = basis @ z + offset.  basis: ``[P, d]``; offset: ``[P]``."""
+    """θ(z) = basis @ z + offset.  basis: ``[P, d]``; offset: ``[P]``; spread: ``[d]``, the
+    variance of the kept SGD iterates along each basis column (:func:`iterate_spread`), or
+    None where no SGD ran (a random basis around a model fitted before the method)."""
 
     basis: Array
     offset: Array
+    spread: Array | None = None
+
+
+def iterate_spread(kept: Array, basis: Array) -> Array:
+    """Var_t(⟨θ_t, a_j⟩) for kept iterates ``[T, P]`` and basis columns a_j ``[P, d]`` → ``[d]``:
+    how far the SGD trajectory moved along each direction (SWAG's diagonal, Maddox et al.
+    2019, in the subspace's coordinates). A zeroed column (``energy``) gets 0."""
+    coords = kept @ basis  # [T, d]
+    return jnp.var(coords, axis=0)
 
 
 def sgd_iterates(key: Array, model: RewardMLP, theta0: Array, data: LabelledPairs, cfg: SGDConfig, beta: float = 1.0) -> Array:
@@ -111,6 +122,7 @@ def svd_subspace(key: Array, model: RewardMLP, theta0: Array, warmup: LabelledPa
     if center:
         kept = kept - jnp.mean(kept, axis=0)
     _, sv, vt = jnp.linalg.svd(kept, full_matrices=False)  # vt: [min(200, P), P]
+    raw = iterates[cfg.burnin :: cfg.thin]
     n_dir = min(dim, vt.shape[0])
     basis = vt[:n_dir].T
     if dim > n_dir:
@@ -118,7 +130,7 @@ def svd_subspace(key: Array, model: RewardMLP, theta0: Array, warmup: LabelledPa
     if energy is not None:
         rank = jnp.minimum(energy_rank(sv, energy), dim)
         basis = basis * (jnp.arange(dim) < rank).astype(basis.dtype)
-    return Subspace(basis=basis, offset=iterates[-1])
+    return Subspace(basis=basis, offset=iterates[-1], spread=iterate_spread(raw, basis))
 
 
 def random_subspace(key: Array, model: RewardMLP, theta0: Array, warmup: LabelledPairs, dim: int, cfg: SGDConfig = SGDConfig(),
@@ -130,8 +142,10 @@ def random_subspace(key: Array, model: RewardMLP, theta0: Array, warmup: Labelle
     a = jax.random.normal(k_proj, (theta0.shape[0], dim), dtype=theta0.dtype)
     a = a / jnp.linalg.norm(a, axis=0, keepdims=True)
     fitted = warmup.y.shape[0] == 0 or model.fitted is not None
-    offset = theta0 if fitted else sgd_iterates(k_sgd, model, theta0, warmup, cfg, beta)[-1]
-    return Subspace(basis=a, offset=offset)
+    if fitted:
+        return Subspace(basis=a, offset=theta0)
+    iterates = sgd_iterates(k_sgd, model, theta0, warmup, cfg, beta)
+    return Subspace(basis=a, offset=iterates[-1], spread=iterate_spread(iterates[cfg.burnin :: cfg.thin], a))
 
 
 SUBSPACES: dict[str, Callable[..., Subspace]] = {"svd": svd_subspace, "random": random_subspace}

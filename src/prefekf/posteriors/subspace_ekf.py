@@ -34,6 +34,12 @@ Options beyond the paper (off by default; measurements in BENCHMARKS.md):
   Laplace approximation at θ* of the labels θ* was fitted to, N(0, (W⁻¹ + Σ_i g_i g_iᵀ /
   V_i)⁻¹) with g_i the gradient of pair i's probability in the subspace, instead of
   N(0, W·I), which keeps no trace of what those labels pinned down.
+- ``prior_shape="iterates"``: the belief after the warm-up (and after every re-fit) is
+  N(0, W·diag(f)) with f_j ∝ the variance of the SGD iterates along basis direction j
+  (mean 1, so the trace is the paper's d·W; SWAG's diagonal, Maddox et al. 2019): the
+  subspace's trailing directions, which the trajectory barely explored, no longer carry as
+  much prior uncertainty as its leading ones, so acquisition does not rank pairs by how
+  much they depend on them.
 - ``obs_noise="vb"``: the scalar measurement variance is learnt online from the
   innovations by variational Bayes, with an inverse-gamma belief IG(a, b) over it whose
   prior mean is obs_var/2 with ``obs_noise_count`` pseudo-observations (Särkkä &
@@ -78,11 +84,15 @@ from .subspace import SUBSPACES, SGDConfig, build_subspace
 
 __all__ = ["EKFConfig", "EKFState", "EKFVBState", "EKFRefitState", "EKFInfo", "EKFNoiseInfo", "EKFVBInfo", "refit_sgd_config",
            "make_ekf", "predict", "iterated_update", "moment_variance", "moment_update", "vb_noise_update", "warmup_log_evidence",
-           "OBS_NOISE_MODES", "PRIOR_VAR_MODES", "EVIDENCE_GRID"]
+           "OBS_NOISE_MODES", "PRIOR_VAR_MODES", "PRIOR_SHAPES", "EVIDENCE_GRID"]
 
 OBS_NOISE_MODES = ("fixed", "vb", "moment")
 REFIT_STARTS = ("init", "mean")
 PRIOR_VAR_MODES = ("fixed", "evidence")
+PRIOR_SHAPES = ("isotropic", "iterates")
+#: ``prior_shape="iterates"``: a direction's prior variance is at least this fraction of W,
+#: so the prior stays positive definite where the iterates did not move (zeroed columns).
+PRIOR_SHAPE_FLOOR = 1e-4
 #: ``prior_var_mode="evidence"``: W candidates, geomspace(lo, hi, n).
 EVIDENCE_GRID = (1e-3, 10.0, 41)
 
@@ -117,6 +127,8 @@ class EKFConfig:
                                "as the warm-up keeps).")
     refit_start: str = setting("init", choices=REFIT_STARTS, help="refit_every > 0: where each re-fit's SGD starts: init (the "
                                "network's initialisation, as the warm-up) or mean (the posterior mean A μ + θ*, warm-started).")
+    prior_shape: str = setting("isotropic", choices=PRIOR_SHAPES, help="isotropic (N(0, W·I), the paper's) or iterates: "
+                               "W_j proportional to the SGD iterates' variance along direction j, with trace d·W.")
     prior_curvature: bool = setting(False, help="Start from the Laplace covariance of the labels θ* was fitted to "
                                     "(warm-up, and every re-fit) instead of the prior W·I.")
     sgd: SGDConfig = setting(factory=SGDConfig, help="SGD of the subspace warm-up.")
@@ -239,10 +251,24 @@ class _Parts:
                              center=config.subspace_center, energy=config.subspace_energy)
         d = config.subspace_dim
         basis = sub.basis.astype(theta0.dtype)
-        cov = self.prior_var(basis, sub.offset, pairs) * jnp.eye(d, dtype=theta0.dtype)
+        cov = self.prior_var(basis, sub.offset, pairs) * jnp.diag(self.prior_shape(sub, d, theta0.dtype))
         if config.prior_curvature:
             cov = self.fitted_curvature(cov, basis, sub.offset, pairs)
         return EKFState(mean=jnp.zeros((d,), theta0.dtype), cov=cov, basis=basis, offset=sub.offset)
+
+    def prior_shape(self, sub, d: int, dtype) -> Array:
+        """Per-direction factors ``[d]`` on W, mean 1: ones (``isotropic``), or with
+        ``prior_shape="iterates"``
+
+            f_j = max(d · s_j / Σ_k s_k, floor),   s_j = Var_t(⟨θ_t, a_j⟩)  (``Subspace.spread``),
+
+        so the prior's trace stays d·W and its uncertainty sits in the directions the
+        warm-up's SGD trajectory explored, not evenly on directions it barely moved along.
+        Without a spread (no SGD ran), isotropic."""
+        if self.config.prior_shape == "isotropic" or sub.spread is None:
+            return jnp.ones((d,), dtype)
+        s = sub.spread.astype(dtype)
+        return jnp.maximum(d * s / jnp.maximum(jnp.sum(s), jnp.finfo(dtype).tiny), PRIOR_SHAPE_FLOOR)
 
     def fitted_curvature(self, prior_cov: Array, basis: Array, offset: Array, pairs: LabelledPairs) -> Array:
         """``prior_curvature``: the Laplace covariance at θ* of the labels it was fitted to,
