@@ -175,3 +175,27 @@ def test_per_task_tables_show_the_settings_that_vary(tmp_path):
     text = (tmp_path / "report.md").read_text()
     assert "| task | pool_size | PreferenceEKF | PreferenceEKF · subspace_dim=50 | Dropout |" in text
     assert "| synthetic | 500 | -0.300 | -0.250 | -0.400 |" in text and "| synthetic | 1000 | -0.200 | – | -0.300 |" in text
+
+
+def test_a_folder_filled_by_several_sweep_invocations_says_so(tmp_path):
+    """The configuration table is the last invocation's plan; with earlier invocations in
+    sweep.json's history the report says the folder holds the runs of all of them and lists
+    each invocation (a folder filled with ``--methods ekf`` then ``--methods ensemble``)."""
+    fake_run(tmp_path / "a0", seed=0)
+    fake_run(tmp_path / "d0", seed=0, method="dropout")
+    first = {"name": "demo", "grid": "1 task(s) x 1 seed(s) x methods ekf", "started": "2026-12-25T02:14:14+0000",
+             "finished": "2026-12-25T02:19:15+0000", "status": "finished",
+             "counts": {"planned": 1, "done": 1, "skipped": 0, "failed": 0, "resumed": 0}}
+    last = {**first, "grid": "1 task(s) x 1 seed(s) x methods dropout", "started": "2026-12-25T05:12:19+0000",
+            "finished": "2026-12-25T06:05:13+0000", "spec": {"tasks": ["synthetic"], "seeds": [0], "methods": ["dropout"]},
+            "history": [first]}
+    (tmp_path / "sweep.json").write_text(json.dumps(last))
+    make_report(tmp_path, n_resamples=200)
+    text = (tmp_path / "report.md").read_text()
+    assert "filled by 2 invocations" in text
+    assert "| 1 | 1 task(s) x 1 seed(s) x methods ekf | 2026-12-25T02:14:14+0000" in text
+    assert "| 2 | 1 task(s) x 1 seed(s) x methods dropout | 2026-12-25T05:12:19+0000" in text
+    # without a history: no such note
+    (tmp_path / "sweep.json").write_text(json.dumps({k: v for k, v in last.items() if k != "history"}))
+    make_report(tmp_path, n_resamples=200)
+    assert "invocations" not in (tmp_path / "report.md").read_text()

@@ -148,7 +148,17 @@ def header(r: Report) -> str:
             ("machine (driver)", f"{m.get('hostname')} · {m.get('processor')} · {m.get('cpu_count')} CPUs · Python {m.get('python')} · "
                                  f"prefekf {m.get('prefekf')}"),
         ]
+        history = [h for h in sweep.get("history") or [] if isinstance(h, dict)]
+        if history:
+            lines.append("Of the last sweep invocation; this folder was filled by "
+                         f"{len(history) + 1} invocations, listed below, and the report covers the runs of all of them.")
+            lines.append("")
         lines.append(md_table(["", ""], rows))
+        if history:
+            lines += ["", md_table(["invocation", "grid", "started", "finished", "planned · done · skipped · failed"],
+                                   [[str(i + 1), str(h.get("grid", "?")), str(h.get("started", "?")), str(h.get("finished") or "not finished"),
+                                     " · ".join(str((h.get("counts") or {}).get(k, "?")) for k in ("planned", "done", "skipped", "failed"))]
+                                    for i, h in enumerate([*history, sweep])])]
     else:
         lines.append("No `sweep.json` here: the runs below were collected from the folder as they are.")
     env = r.runs[0].summary.get("environment", {})
