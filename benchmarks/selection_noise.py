@@ -9,6 +9,12 @@ reference (BENCHMARKS.md, "Active querying: diagnosis").
 The reference InfoGain is H(p̄) − mean H(p_m) over all reference draws (accumulated in
 chunks of the run's M, float64); ranks are fractions of the pool (0 = the reference's top
 pair). Prints a markdown table.
+
+It also asks whether the posterior's uncertainty points at its mistakes: on the run's
+held-out test pairs, the Spearman correlation between the reference InfoGain of a pair
+and the model's loss on it (−log p̄(y) of its test label under the mean of the draws). A
+posterior whose uncertainty tracks its errors has a clearly positive correlation; the
+methods can be compared run for run (any method's run directory loads).
 """
 
 from __future__ import annotations
@@ -33,22 +39,38 @@ def _entropy_bits(p: np.ndarray) -> np.ndarray:
     return -(p * np.log2(p) + (1 - p) * np.log2(1 - p))
 
 
+def _reference(probs_of, method, state, chunks: int, rows: int) -> tuple[np.ndarray, np.ndarray]:
+    """(InfoGain in bits [rows], mean probability [rows]) over ``chunks`` × M draws."""
+    m = method.num_samples
+    mean_p, mean_h = np.zeros(rows), np.zeros(rows)
+    for c in range(chunks):
+        p = np.asarray(probs_of(method.sample(jax.random.key(1_000_000 + c), state, m)), np.float64)  # [rows, M]
+        mean_p += p.mean(axis=1) / chunks
+        mean_h += _entropy_bits(p).mean(axis=1) / chunks
+    return _entropy_bits(mean_p) - mean_h, mean_p
+
+
+def _spearman(a: np.ndarray, b: np.ndarray) -> float:
+    ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
 def selection_noise(run_dir: Path, reference_draws: int, repeats: int) -> dict:
-    """Reference ranks and InfoGain of ``repeats`` M-draw arg-max picks at the run's final belief."""
+    """Reference ranks and InfoGain of ``repeats`` M-draw arg-max picks at the run's final
+    belief, and the test pairs' InfoGain–loss rank correlation."""
     loaded = load_run(run_dir)
     config, method, state = loaded.config, loaded.method, loaded.state
     task = prepare_task(config)
-    probs_of = jax.jit(make_pair_prob_fn(loaded.model, build_pair_index(task.states, task.pool, task.dataset.starts),
-                                         beta=resolve_beta(config, task.max_len)))
+    beta = resolve_beta(config, task.max_len)
+    probs_of = jax.jit(make_pair_prob_fn(loaded.model, build_pair_index(task.states, task.pool, task.dataset.starts), beta=beta))
+    test_probs_of = jax.jit(make_pair_prob_fn(loaded.model, build_pair_index(task.states, task.test, task.dataset.starts), beta=beta))
     m = method.num_samples
     chunks = max(1, reference_draws // m)
-    mean_p = np.zeros(task.pool.size)
-    mean_h = np.zeros(task.pool.size)
-    for c in range(chunks):
-        p = np.asarray(probs_of(method.sample(jax.random.key(1_000_000 + c), state, m)), np.float64)  # [P, M]
-        mean_p += p.mean(axis=1) / chunks
-        mean_h += _entropy_bits(p).mean(axis=1) / chunks
-    reference = _entropy_bits(mean_p) - mean_h
+    reference, _ = _reference(probs_of, method, state, chunks, task.pool.size)
+    test_ig, test_p = _reference(test_probs_of, method, state, chunks, task.test.size)
+    y = np.asarray(task.test_y, np.float64)
+    p_y = np.clip(np.where(y >= 0.5, test_p, 1 - test_p), 1e-12, 1)  # labels are 0 / 1
+    test_loss = -np.log(p_y)
     order = np.argsort(-reference)
     rank = np.empty_like(order)
     rank[order] = np.arange(order.size)
@@ -59,7 +81,9 @@ def selection_noise(run_dir: Path, reference_draws: int, repeats: int) -> dict:
         scores = np.asarray(infogain(key, probs_of(method.sample(key, state, m))))
         picks.append(int(np.argmax(scores)))
     picks = np.asarray(picks)
-    return {"run": run_dir.name, "task": Path(config.task.dataset).name, "m": m, "reference_draws": chunks * m,
+    return {"run": run_dir.name, "task": Path(config.task.dataset).name, "method": config.method.name, "m": m,
+            "reference_draws": chunks * m, "test_loss": float(test_loss.mean()),
+            "test_ig_loss_spearman": _spearman(test_ig, test_loss),
             "pool": int(reference.size), "pick_rank_median": float(np.median(rank[picks]) / reference.size),
             "pick_rank_max": float(rank[picks].max() / reference.size),
             "pick_reference_ig": float(np.median(reference[picks])), "top_reference_ig": float(reference.max()),
@@ -73,12 +97,14 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=20)
     args = ap.parse_args()
     rows = [selection_noise(d, args.reference_draws, args.repeats) for d in args.run_dirs]
-    print(markdown_table(rows, [("run", "run", "s"), ("task", "task", "s"), ("M", "m", "d"),
+    print(markdown_table(rows, [("run", "run", "s"), ("task", "task", "s"), ("method", "method", "s"), ("M", "m", "d"),
                                 ("reference draws", "reference_draws", "d"),
                                 ("pick's reference rank (median, fraction of pool)", "pick_rank_median", ".5f"),
                                 ("worst pick's rank", "pick_rank_max", ".5f"),
                                 ("pick's reference InfoGain (bits)", "pick_reference_ig", ".3f"),
-                                ("pool's top", "top_reference_ig", ".3f"), ("pool's median", "median_reference_ig", ".3f")]))
+                                ("pool's top", "top_reference_ig", ".3f"), ("pool's median", "median_reference_ig", ".3f"),
+                                ("test loss", "test_loss", ".3f"),
+                                ("test pairs: Spearman(InfoGain, loss)", "test_ig_loss_spearman", "+.3f")]))
 
 
 if __name__ == "__main__":
