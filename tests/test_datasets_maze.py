@@ -202,6 +202,37 @@ def test_ties_are_coin_flips_and_straddling_segments_stay(tmp_path: Path):
     assert ra[i] == goal_rewards(ds.observations[rows], "sparse").sum() > 0  # the arrival counts
 
 
+def test_oracle_ties_equal_answers_one_half_on_ties_for_the_learner_only(tmp_path: Path):
+    """``--oracle-ties equal``: the warm-up and pool labels of tie pairs are ½ (a person's
+    "equal"), every other label is the same draw as with the default coin, and the test
+    labels are unchanged (coin flips on ties), so test metrics compare across the two; a
+    config without the setting names the same run as before it existed."""
+    import prefekf
+    from prefekf.data.oracles import segment_true_returns
+    from prefekf.learning.config import config_from_dict
+
+    ds = load_dataset("maze2d-umaze", num_states=3000, cache_dir=tmp_path)
+    coin_cfg = prefekf.RunConfig(dataset="maze2d-umaze", pool_size=2000, test_size=500)
+    equal_cfg = coin_cfg.replace(oracle_ties="equal")
+    coin, equal = prefekf.prepare_task(coin_cfg, ds), prefekf.prepare_task(equal_cfg, ds)
+    ra, rb = segment_true_returns(ds, coin.pool)
+    tie = ra == rb
+    assert 0.1 < tie.mean() < 0.9
+    np.testing.assert_array_equal(equal.pool_y[tie], 0.5)
+    np.testing.assert_array_equal(equal.pool_y[~tie], coin.pool_y[~tie])
+    wa, wb = segment_true_returns(ds, coin.warmup)
+    np.testing.assert_array_equal(equal.warmup_y, np.where(wa == wb, 0.5, coin.warmup_y))
+    np.testing.assert_array_equal(equal.test_y, coin.test_y)
+    assert set(np.unique(equal.test_y)) <= {0.0, 1.0}
+    # the setting is new: a record without it is the coin, and the coin is left out of a run's name
+    assert "oracle_ties" not in coin_cfg.identity()["task"] and equal_cfg.identity()["task"]["oracle_ties"] == "equal"
+    tree = coin_cfg.to_dict()
+    del tree["task"]["oracle_ties"]
+    assert config_from_dict(tree).task.oracle_ties == "coin"
+    with pytest.raises(Exception, match="oracle_ties"):
+        prefekf.RunConfig(oracle_ties="maybe")
+
+
 def test_the_reference_build_is_recorded_for_every_maze_task():
     from prefekf.data.datasets.maze_generated import MAZE_TASKS
     from prefekf.data.datasets.reference_builds import reference_checksums

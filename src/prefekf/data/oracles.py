@@ -27,7 +27,7 @@ import numpy as np
 from .datasets.base import TrajectoryDataset
 from .pairs import QuerySet
 
-__all__ = ["ORACLE_NORMS", "BTOracle", "segment_true_returns", "fit_bt_oracle", "bt_labels", "flip_rate", "BTAnnotator",
+__all__ = ["ORACLE_NORMS", "ORACLE_TIES", "TEST_STREAM", "BTOracle", "segment_true_returns", "fit_bt_oracle", "bt_labels", "flip_rate", "BTAnnotator",
            "SuccessAnnotator", "make_annotator"]
 
 
@@ -40,6 +40,14 @@ def segment_true_returns(dataset: TrajectoryDataset, qs: QuerySet) -> tuple[np.n
 
 
 ORACLE_NORMS = ("zscore", "minmax")
+#: How the BT annotator answers a tie (equal true returns): ``coin`` — the BT model's own
+#: answer, y ~ Bernoulli(½); ``equal`` — y = ½, the "equal" answer a person can give in
+#: ``prefekf annotate`` (stored as y = ½ there too). On sparse rewards most segments return
+#: 0 (23–58 % of the Maze2D pairs are ties), and a coin flip there is a label no reward model
+#: can predict, while y = ½ says what the person saw.
+ORACLE_TIES = ("coin", "equal")
+#: The label stream of the test pairs (1: pool and warm-up).
+TEST_STREAM = 2
 
 
 @dataclass(frozen=True)
@@ -96,10 +104,19 @@ class BTAnnotator(NamedTuple):
     dataset: TrajectoryDataset
     oracle: BTOracle
     seed: int
+    ties: str = "coin"
 
     def labels(self, qs: QuerySet, stream: int) -> np.ndarray:
+        """Labels of ``qs`` (float32 ``[n]``): 0 / 1 drawn as in :func:`bt_labels`, and with
+        ``ties="equal"`` ½ where the two true returns are equal — for the learner's labels
+        only: the test stream (:data:`TEST_STREAM`) keeps the coin flips, so the test
+        metrics (log-likelihood, accuracy) mean the same under either setting, and the
+        other labels are the same draws either way."""
         ra, rb = segment_true_returns(self.dataset, qs)
-        return bt_labels(self.seed * 2 + stream, self.oracle.probs(ra, rb))
+        y = bt_labels(self.seed * 2 + stream, self.oracle.probs(ra, rb))
+        if self.ties == "equal" and stream != TEST_STREAM:
+            y = np.where(ra == rb, np.float32(0.5), y)
+        return y
 
     def flip_rate(self, qs: QuerySet, y: np.ndarray) -> float:
         return flip_rate(y, *segment_true_returns(self.dataset, qs))
@@ -120,10 +137,13 @@ class SuccessAnnotator(NamedTuple):
 
 
 def make_annotator(dataset: TrajectoryDataset, train_pairs: QuerySet, *, beta: float = 7.0, norm: str = "zscore",
-                   seed: int = 0) -> BTAnnotator | SuccessAnnotator:
+                   seed: int = 0, ties: str = "coin") -> BTAnnotator | SuccessAnnotator:
     """The synthetic annotator of ``dataset``: success/failure when it has success flags,
-    else BT on its rewards with the return normalisation fitted on ``train_pairs`` only."""
+    else BT on its rewards with the return normalisation fitted on ``train_pairs`` only,
+    answering ties as ``ties`` says (:data:`ORACLE_TIES`)."""
+    if ties not in ORACLE_TIES:
+        raise ValueError(f"oracle ties must be one of {ORACLE_TIES}, got {ties!r}")
     if dataset.success is not None:
         return SuccessAnnotator(dataset.success)
     oracle = fit_bt_oracle(*segment_true_returns(dataset, train_pairs), beta=beta, norm=norm)
-    return BTAnnotator(dataset, oracle, seed)
+    return BTAnnotator(dataset, oracle, seed, ties)

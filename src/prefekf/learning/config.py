@@ -99,6 +99,12 @@ def _oracle_norms():
     return ORACLE_NORMS
 
 
+def _oracle_ties():
+    from ..data.oracles import ORACLE_TIES
+
+    return ORACLE_TIES
+
+
 @dataclass(frozen=True)
 class TaskConfig:
     """The data and the queries (paper §5.1: segment pairs of length 50, a 150K-pair pool,
@@ -120,6 +126,9 @@ class TaskConfig:
                                  "or auto (goal-relative on Maze2D, else observation).")
     oracle_beta: float = setting(7.0, gt=0.0, help="Synthetic annotator temperature β.")
     oracle_norm: str = setting("zscore", choices=_oracle_norms, help="Return normalisation before the annotator: zscore or minmax.")
+    oracle_ties: str = setting("coin", choices=_oracle_ties, help="The synthetic annotator's answer to a pair whose segments have "
+                               "the same true return: coin (a fair coin flip, the BT model's p = ½) or equal (y = ½, as a "
+                               "person answering 'equal' in prefekf annotate).")
 
     def __post_init__(self) -> None:
         check(self, "task")
@@ -391,6 +400,7 @@ ADDED_SETTINGS: dict[tuple[str, ...], Any] = {
     ("acquisition", "epig_estimator"): "exact",
     ("method", "option_defaults"): "paper",  # a record without it ran with the paper's options
     ("task", "features"): "observation",     # a record without it fed the observation itself
+    ("task", "oracle_ties"): "coin",         # a record without it flipped a coin on ties
 }
 
 

@@ -27,7 +27,7 @@ from .config import RunConfig
 from ..data.datasets import TrajectoryDataset, load_dataset
 from ..maths.reward_model import LabelledPairs
 from ..data.features import resolve_features
-from ..data.oracles import make_annotator
+from ..data.oracles import TEST_STREAM, make_annotator
 from ..data.pairs import (
     DEFAULT_POOL_SIZE,
     DEFAULT_TEST_SIZE,
@@ -222,8 +222,8 @@ def draw_queries(config: RunConfig, ds: TrajectoryDataset) -> DrawnQueries:
     seen: set = set()
     both = mode.draw(train_traj, pool_size + tc.warmup, rng, field="pool_size", exclude=seen)
     test = mode.draw(test_traj, test_size, rng, field="test_size", exclude=None if by_traj else seen)
-    annotator = make_annotator(ds, both, beta=tc.oracle_beta, norm=tc.oracle_norm, seed=config.seed)
-    both_y, test_y = annotator.labels(both, 1), annotator.labels(test, 2)
+    annotator = make_annotator(ds, both, beta=tc.oracle_beta, norm=tc.oracle_norm, seed=config.seed, ties=tc.oracle_ties)
+    both_y, test_y = annotator.labels(both, 1), annotator.labels(test, TEST_STREAM)
     if config.budget > both.size - tc.warmup:
         raise QueryError(f"budget={config.budget} exceeds the pool of {both.size - tc.warmup} queries; lower budget or raise pool_size")
     return DrawnQueries(mode, both, both_y, test, test_y, annotator.flip_rate(test, test_y), train_traj, test_traj)
