@@ -26,9 +26,10 @@ are generated from these names (``--pool-size``). :data:`FLAT_NAMES` lists them.
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import json
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 from ..common.fields import ConfigError, build, check, setting, to_dict
 from .image_config import ImageConfig
@@ -39,70 +40,28 @@ __all__ = [
 ]
 
 
-def _methods():
-    from ..posteriors import METHODS
+def _lazy_choices(module: str, name: str, *, sort: bool = False) -> Callable[[], Any]:
+    """The valid values ``module.name`` (a registry; a dict gives its keys), imported when a
+    setting is first checked: the registries live in modules that import this one."""
 
-    return sorted(METHODS)
+    def choices() -> Any:
+        value = getattr(importlib.import_module(module, __package__), name)
+        return sorted(value) if sort else (list(value) if isinstance(value, dict) else value)
 
-
-def _option_defaults():
-    from ..posteriors import OPTION_DEFAULTS
-
-    return list(OPTION_DEFAULTS)
-
-
-def _epig_estimators():
-    from ..maths.scoring.acquisition import EPIG_ESTIMATORS
-
-    return EPIG_ESTIMATORS
+    return choices
 
 
-def _acquisitions():
-    from ..maths.scoring.acquisition import ACQUISITIONS
-
-    return sorted(ACQUISITIONS)
-
-
-def _selections():
-    from ..maths.scoring.acquisition import SELECTIONS
-
-    return SELECTIONS
-
-
-def _activations():
-    from ..maths.reward_model import ACTIVATIONS
-
-    return sorted(ACTIVATIONS)
-
-
-def _splits():
-    from ..data.pairs import TEST_SPLITS
-
-    return TEST_SPLITS
-
-
-def _normalizations():
-    from ..data.pairs import NORMALIZATIONS
-
-    return NORMALIZATIONS
-
-
-def _features():
-    from ..data.features import FEATURES
-
-    return FEATURES
-
-
-def _oracle_norms():
-    from ..data.oracles import ORACLE_NORMS
-
-    return ORACLE_NORMS
-
-
-def _oracle_ties():
-    from ..data.oracles import ORACLE_TIES
-
-    return ORACLE_TIES
+_methods = _lazy_choices("..posteriors", "METHODS", sort=True)
+_option_defaults = _lazy_choices("..posteriors", "OPTION_DEFAULTS")
+_epig_estimators = _lazy_choices("..maths.scoring.acquisition", "EPIG_ESTIMATORS")
+_acquisitions = _lazy_choices("..maths.scoring.acquisition", "ACQUISITIONS", sort=True)
+_selections = _lazy_choices("..maths.scoring.acquisition", "SELECTIONS")
+_activations = _lazy_choices("..maths.reward_model", "ACTIVATIONS", sort=True)
+_splits = _lazy_choices("..data.pairs", "TEST_SPLITS")
+_normalizations = _lazy_choices("..data.pairs", "NORMALIZATIONS")
+_features = _lazy_choices("..data.features", "FEATURES")
+_oracle_norms = _lazy_choices("..data.oracles", "ORACLE_NORMS")
+_oracle_ties = _lazy_choices("..data.oracles", "ORACLE_TIES")
 
 
 @dataclass(frozen=True)
