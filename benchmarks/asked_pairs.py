@@ -24,7 +24,8 @@ import numpy as np
 
 from common import markdown_table
 
-from prefekf.data.oracles import fit_bt_oracle, segment_true_returns
+from prefekf.data.oracles import make_annotator, segment_true_returns
+from prefekf.data.pairs import QuerySet
 from prefekf.experiments.report import load_results
 from prefekf.learning.task import prepare_task
 
@@ -32,8 +33,10 @@ from prefekf.learning.task import prepare_task
 def pool_ambiguity(config) -> tuple[np.ndarray, np.ndarray]:
     """(tie mask [P], abs(p_oracle − ½) [P]) over a run's pool, with the run's oracle settings."""
     task = prepare_task(config)
+    # the run's annotator: its return normalisation is fitted on the warm-up and pool pairs
+    oracle = make_annotator(task.dataset, QuerySet.concatenate([task.warmup, task.pool]), beta=config.task.oracle_beta,
+                            norm=config.task.oracle_norm).oracle
     ra, rb = segment_true_returns(task.dataset, task.pool)
-    oracle = fit_bt_oracle(ra, rb, beta=config.task.oracle_beta, norm=config.task.oracle_norm)
     return ra == rb, np.abs(oracle.probs(ra, rb) - 0.5)
 
 

@@ -29,6 +29,7 @@ from common import markdown_table
 
 from prefekf.data.pair_scoring import build_pair_index, make_pair_prob_fn
 from prefekf.experiments.runner import load_run
+from prefekf.maths.evaluation.reward_metrics import spearman
 from prefekf.learning.loop import resolve_beta
 from prefekf.learning.task import prepare_task
 from prefekf.maths.scoring.acquisition import ACQUISITIONS
@@ -48,11 +49,6 @@ def _reference(probs_of, method, state, chunks: int, rows: int) -> tuple[np.ndar
         mean_p += p.mean(axis=1) / chunks
         mean_h += _entropy_bits(p).mean(axis=1) / chunks
     return _entropy_bits(mean_p) - mean_h, mean_p
-
-
-def _spearman(a: np.ndarray, b: np.ndarray) -> float:
-    ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
-    return float(np.corrcoef(ra, rb)[0, 1])
 
 
 def selection_noise(run_dir: Path, reference_draws: int, repeats: int) -> dict:
@@ -83,7 +79,7 @@ def selection_noise(run_dir: Path, reference_draws: int, repeats: int) -> dict:
     picks = np.asarray(picks)
     return {"run": run_dir.name, "task": Path(config.task.dataset).name, "method": config.method.name, "m": m,
             "reference_draws": chunks * m, "test_loss": float(test_loss.mean()),
-            "test_ig_loss_spearman": _spearman(test_ig, test_loss),
+            "test_ig_loss_spearman": spearman(test_ig, test_loss),
             "pool": int(reference.size), "pick_rank_median": float(np.median(rank[picks]) / reference.size),
             "pick_rank_max": float(rank[picks].max() / reference.size),
             "pick_reference_ig": float(np.median(reference[picks])), "top_reference_ig": float(reference.max()),

@@ -122,7 +122,6 @@ def svd_subspace(key: Array, model: RewardMLP, theta0: Array, warmup: LabelledPa
     if center:
         kept = kept - jnp.mean(kept, axis=0)
     _, sv, vt = jnp.linalg.svd(kept, full_matrices=False)  # vt: [min(200, P), P]
-    raw = iterates[cfg.burnin :: cfg.thin]
     n_dir = min(dim, vt.shape[0])
     basis = vt[:n_dir].T
     if dim > n_dir:
@@ -130,7 +129,7 @@ def svd_subspace(key: Array, model: RewardMLP, theta0: Array, warmup: LabelledPa
     if energy is not None:
         rank = jnp.minimum(energy_rank(sv, energy), dim)
         basis = basis * (jnp.arange(dim) < rank).astype(basis.dtype)
-    return Subspace(basis=basis, offset=iterates[-1], spread=iterate_spread(raw, basis))
+    return Subspace(basis=basis, offset=iterates[-1], spread=iterate_spread(kept, basis))  # a variance: centring changes nothing
 
 
 def random_subspace(key: Array, model: RewardMLP, theta0: Array, warmup: LabelledPairs, dim: int, cfg: SGDConfig = SGDConfig(),
