@@ -149,3 +149,20 @@ def test_pixel_task_windows_and_subset_keep_the_state_task_steps():
     sub = _subset(arrays, windows)
     np.testing.assert_array_equal(sub["rewards"], sub["infos/source_rows"])
     assert sub["timeouts"].sum() == len(windows) and not sub["terminals"].any()
+
+
+def test_mujoco_gets_the_offscreen_backend_before_any_generator_imports_it():
+    """A cold pixel run generates its state task (importing MuJoCo) before it renders, and
+    MuJoCo fixes its GL backend at import: the datasets package must set an unset
+    MUJOCO_GL first, and leave a user's own choice alone."""
+    import os
+    import subprocess
+    import sys
+
+    probe = ("import os, sys; import prefekf.data.datasets; "
+             "assert 'mujoco' not in sys.modules; print(os.environ.get('MUJOCO_GL'))")
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "egl"
+    out = subprocess.run([sys.executable, "-c", probe], env={**env, "MUJOCO_GL": "osmesa"}, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "osmesa"

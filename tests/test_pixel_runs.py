@@ -148,6 +148,26 @@ def test_the_filter_touches_the_head_only(ekf_run):
 
 
 @pytest.mark.slow
+def test_head_fit_warmup_keeps_the_fine_tuned_backbone_and_fits_its_own_head(ekf_run):
+    """``--head-fit warmup``: the same fine-tuned backbone (the fine-tuning cache is shared,
+    the embeddings are equal), but θ* comes from the filter's own warm-up SGD on the
+    embedded warm-up pairs instead of the fine-tuned head."""
+    import json
+
+    from prefekf.experiments.runner import run
+
+    res, root = ekf_run
+    own = run(RunConfig(dataset=str(root / "img.hdf5"), head_fit="warmup", **TINY), root / "run-warmup")
+    assert own.task.image.theta_star is None and own.model.fitted is None
+    assert own.task.image.record["finetune_cached"] is True  # the first run's fine-tuning, reused
+    np.testing.assert_array_equal(own.task.states, res.task.states)
+    assert not np.allclose(np.asarray(own.state.offset), res.task.image.theta_star)
+    assert np.all(np.isfinite([r["test_loglik"] for r in own.rows]))
+    cfg = json.loads((root / "run-warmup" / "config.json").read_text())
+    assert cfg["image"]["head_fit"] == "warmup" and cfg["resolved"]["image"]["head_fit"] == "warmup"
+
+
+@pytest.mark.slow
 def test_load_run_and_load_reward_take_frames(ekf_run):
     from prefekf.experiments.runner import load_run
     from prefekf.offline_rl.learned_reward import load_reward

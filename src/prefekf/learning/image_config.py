@@ -73,6 +73,9 @@ class ImageConfig:
     finetune_lr: float = setting(3e-4, gt=0.0, help="Fine-tuning learning rate (the paper: 1e-4 with sgd).")
     finetune_optimizer: str = setting("adam", choices=("adam", "sgd"), help="Fine-tuning optimiser: adam or sgd (the paper's, "
                                       "momentum 0.9).")
+    head_fit: str = setting("finetuned", choices=("finetuned", "warmup"), help="PreferenceEKF's θ*: finetuned (the head "
+                            "of the fine-tuning, the paper's) or warmup (the filter's own warm-up SGD on the embedded warm-up "
+                            "pairs from a fresh head, as on state data and as the baselines train theirs).")
     image_defaults: bool = setting(True, help="Image data: settings left at their state default take the image default "
                                    "(warm-up 150, segments of 10, head 256,256, random subspace d = 500).")
     embed_chunk: int = setting(256, ge=1, help="Frame stacks per batch when embedding (memory only).")

@@ -131,7 +131,9 @@ def prepare_image_task(config: RunConfig, ds: ImageDataset, *, progress: Progres
         t0 = time.perf_counter()
         params, ft_record = cached_finetune(config.seed, model, enc_params, record, ds, warm, q.both_y[: tc.warmup], q.mode.max_len,
                                             im, beta, progress)
-        enc_params, theta_star = params["encoder"], np.asarray(params["head"], np.float32)
+        enc_params = params["encoder"]
+        if im.head_fit == "finetuned":
+            theta_star = np.asarray(params["head"], np.float32)
         record = {**record, **ft_record}
         timing["finetune_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -143,7 +145,7 @@ def prepare_image_task(config: RunConfig, ds: ImageDataset, *, progress: Progres
     E = model.encoder.embed_dim
     record = {**record, "encoder": im.encoder, "embed_dim": E, "frame_stack": im.frame_stack, "pooling": im.pooling,
               "frame_shape": list(ds.frame_shape), "segment_frames": q.mode.max_len, "encoder_flops": int(model.encoder.flops()), "frames_embedded": int(rows.size),
-              "head_params": model.head.num_params, "finetune_beta": beta, "timing": timing}
+              "head_params": model.head.num_params, "finetune_beta": beta, "head_fit": im.head_fit, "timing": timing}
     info = ImageTaskInfo(model, {k: np.asarray(v) for k, v in enc_params.items()}, theta_star, record)
     task = Task(dataset=ds, mode=q.mode.name, max_len=q.mode.max_len, normalizer=Normalizer(np.zeros(E, np.float32),
                 np.ones(E, np.float32)), states=states, pool=pool, pool_y=q.both_y[tc.warmup:], warmup=warm,

@@ -4,7 +4,16 @@ Every reader returns a :class:`TrajectoryDataset`; :func:`load_dataset` picks th
 from a built-in name or from the path's contents. Importing this package needs only
 NumPy: h5py, gymnasium/MuJoCo and the optional minari are imported when a reader or the
 generator runs.
+
+MuJoCo chooses its OpenGL backend once, when it is first imported, and any generator here
+may import it first (a pixel task generates its state task before it renders). prefekf
+renders only offscreen, so an unset ``MUJOCO_GL`` becomes ``egl`` here, before any of them
+runs; without it a cold pixel run on a machine with no display failed in the renderer.
 """
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 from .base import DatasetError, TrajectoryDataset
 from .cache import cache_root

@@ -107,7 +107,6 @@ class _Camera:
     """The recipe's offscreen renderer (recipe step 2)."""
 
     def __init__(self, recipe: PixelRecipe, nq: int, nv: int):
-        os.environ.setdefault("MUJOCO_GL", "egl")
         import gymnasium as gym
         import mujoco
 
