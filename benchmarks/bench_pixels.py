@@ -51,6 +51,9 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "state-ekf-active": {"method": "ekf", "acquisition": "infogain", "model": "mlp"},
     "ekf-active-random-encoder": {"method": "ekf", "acquisition": "infogain", "pretrain_steps": 0},
     "ekf-active-mean-pooling": {"method": "ekf", "acquisition": "infogain", "pooling": "mean"},
+    # θ* from the filter's own warm-up SGD on the embedded warm-up pairs (--head-fit warmup)
+    "ekf-active-head-warmup": {"method": "ekf", "acquisition": "infogain", "head_fit": "warmup"},
+    "ekf-random-head-warmup": {"method": "ekf", "acquisition": "random", "head_fit": "warmup"},
     # the paper's backbone: hours a run on 2 CPU cores, minutes on a GPU (not in the default set)
     "ekf-active-resnet18": {"method": "ekf", "acquisition": "infogain", "encoder": "resnet18"},
     "ekf-random-resnet18": {"method": "ekf", "acquisition": "random", "encoder": "resnet18"},
@@ -106,17 +109,19 @@ def _resnet_cost(args: dict[str, Any]) -> dict[str, Any]:
             "default_run_estimate_s": 300 * step_s + 10_000 * embed_s}
 
 
-def _quality_rows(res: Results, tasks: list[str], seeds: list[int], budget: int, variants: list[str]) -> None:
+def _quality_rows(res: Results, tasks: list[str], seeds: list[int], budget: int, variants: list[str], dataset_seed: int = 0) -> None:
     rows = res.data.setdefault("quality", {})
     for seed in seeds:  # one whole seed first, so a cut-short benchmark still compares every variant
         for task in tasks:
+            label = task if dataset_seed == 0 else f"{task}@{dataset_seed}"  # @1: the tuning data
             for name in variants:
                 variant = VARIANTS[name]
-                key = f"{task}/{name}/seed{seed}"
+                key = f"{label}/{name}/seed{seed}"
                 if key in rows:
                     continue
-                settings = {"dataset": task, "budget": budget, "seed": seed, "compile_cache": True, **variant}
-                rows[key] = {"task": task, "variant": name, "seed": seed, **run_child(__file__, "run", {"settings": settings})}
+                settings = {"dataset": task, "dataset_seed": dataset_seed, "budget": budget, "seed": seed, "compile_cache": True,
+                            **variant}
+                rows[key] = {"task": label, "variant": name, "seed": seed, **run_child(__file__, "run", {"settings": settings})}
                 res.save()
                 print(key, {k: rows[key][k] for k in ("test_loglik", "total_s")}, flush=True)
 
@@ -161,6 +166,7 @@ def main() -> None:
     ap.add_argument("--tasks", nargs="+", default=list(TASKS))
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--budget", type=int, default=60)
+    ap.add_argument("--dataset-seed", type=int, default=0, help="The built-in tasks' dataset seed (1: the tuning data).")
     ap.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=DEFAULT_VARIANTS,
                     help="The quality part's variants (default: all but the *-resnet18 ones).")
     ap.add_argument("--results", type=Path, help="Continue this results file.")
@@ -177,7 +183,7 @@ def main() -> None:
         if part == "time":
             _time_rows(res, a.tasks[0])
         elif part == "quality":
-            _quality_rows(res, a.tasks, a.seeds, a.budget, a.variants)
+            _quality_rows(res, a.tasks, a.seeds, a.budget, a.variants, a.dataset_seed)
         elif "resnet18" not in res.data:
             res.data["resnet18"] = run_child(__file__, "resnet18", {})
         res.save()
