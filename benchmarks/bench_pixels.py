@@ -54,6 +54,9 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # θ* from the filter's own warm-up SGD on the embedded warm-up pairs (--head-fit warmup)
     "ekf-active-head-warmup": {"method": "ekf", "acquisition": "infogain", "head_fit": "warmup"},
     "ekf-random-head-warmup": {"method": "ekf", "acquisition": "random", "head_fit": "warmup"},
+    # ... in the state tasks' subspace: the SVD of its SGD iterates, d = 200
+    "ekf-active-head-warmup-svd": {"method": "ekf", "acquisition": "infogain", "head_fit": "warmup",
+                                   "method_options": {"subspace": "svd", "subspace_dim": 200}},
     # the paper's backbone: hours a run on 2 CPU cores, minutes on a GPU (not in the default set)
     "ekf-active-resnet18": {"method": "ekf", "acquisition": "infogain", "encoder": "resnet18"},
     "ekf-random-resnet18": {"method": "ekf", "acquisition": "random", "encoder": "resnet18"},
