@@ -66,6 +66,17 @@ def test_laplace_and_llmcmc_are_refused_before_image_data_are_loaded_or_rendered
     res = cli(["run", "--dataset", "halfcheetah-mixed-pixels", "--method", method, "--quiet", "--out", tmp_path / "r"])
     one_line_error(res, f"method={method}: not available on image data")
     assert not (tmp_path / "r").exists()
+    # the sweep plans (and refuses) before it prepares any dataset; the app before its socket and store
+    from prefekf.experiments.sweeps import execute
+
+    monkeypatch.setattr(execute, "_prepare_dataset", never)
+    res = cli(["sweep", "--tasks", "walker2d-mixed-pixels", "--methods", f"ekf,{method}", "--seeds", "0", "--quiet",
+               "--out", tmp_path / "sw"])
+    one_line_error(res, f"method={method}: not available on image data")
+    assert not (tmp_path / "sw").exists()
+    res = cli(["annotate", "--dataset", str(folder), "--method", method, "--store", tmp_path / "labels.sqlite", "--port", "0"])
+    one_line_error(res, f"method={method}: not available on image data")
+    assert not (tmp_path / "labels.sqlite").exists()
 
 
 def test_conv_model_on_state_data_and_mlp_without_state_are_refused(tmp_path):

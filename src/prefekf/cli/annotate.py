@@ -58,6 +58,7 @@ def annotate(
         from ..app.records import check_annotator, dataset_fingerprint, image_annotation_config
         from ..app.server import LOCAL_HOSTS, access_token
         from ..learning.config import RunConfig
+        from ..learning.image_task import check_image_method_early
         from ..data.datasets import load_dataset
 
         check_annotator(annotator)
@@ -65,6 +66,7 @@ def annotate(
         if "hidden" in settings:
             settings = {**settings, "hidden": parse_hidden(settings["hidden"], "--hidden")}
         config = RunConfig(**settings, **({"method_options": opts} if opts else {}))
+        check_image_method_early(config)  # before the socket, the store and the dataset
         local = host in LOCAL_HOSTS
         token, warning = access_token(host, token)
         sock = bind_socket(host, port)  # before the dataset and the store: a bind failure touches nothing

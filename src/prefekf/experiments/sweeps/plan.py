@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from ...learning.config import ConfigError, RunConfig, resolve_flat
+from ...learning.image_task import check_image_method_early
 from ...posteriors import METHODS
 from ..rundir import json_safe
 from .presets import canonical_task, task_label
@@ -136,6 +137,7 @@ def _planned(spec: SweepSpec, dataset: str, seed: int, method: str, acq: str, ax
     if isinstance(settings.get("hidden"), int):
         settings["hidden"] = (settings["hidden"],)
     config = RunConfig(dataset=dataset, seed=seed, method=method, acquisition=acq, method_options=opts, **settings)
+    check_image_method_early(config)  # Laplace / LLMCMC on image data: refused before any dataset is prepared
     digest = hashlib.sha1(json.dumps(json_safe(config.identity()), sort_keys=True).encode()).hexdigest()[:8]
     label = task_label(dataset)
     parts = [method, acq] + [f"{_AXIS_SHORT.get(a.split('.')[-1], a.split('.')[-1])}-{fmt_value(v)}" for a, v in applied.items()]
