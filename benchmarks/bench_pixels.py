@@ -12,8 +12,10 @@ rewritten after every run, so a killed benchmark keeps what it measured):
 - ``quality``: B = 60, seeds ``--seeds``, on each task of ``--tasks``: active and random
   PreferenceEKF, active ensemble and dropout on frames, the state EKF on the same steps
   (``--model mlp``, the state twin), and active EKF with a randomly initialised encoder
-  (``--pretrain-steps 0``) against the self-supervised one, and the paper's mean-pooled
-  embeddings (``--pooling mean``) against per-frame rewards. Final test log-likelihood,
+  (``--pretrain-steps 0``) against the self-supervised one, the paper's mean-pooled
+  embeddings (``--pooling mean``) against per-frame rewards, and the paper's θ* (the
+  fine-tuned head, ``--head-fit finetuned``) against the default (the filter's own warm-up
+  fit on the embeddings). ``--dataset-seed 1`` runs them on the tuning data. Final test log-likelihood,
   accuracy, reward quality and time per run. The ``*-resnet18`` variants (``--encoder
   resnet18``: EKF active and random, ensemble, dropout) are for a GPU and run only when
   named: ``--part quality --variants ekf-active-resnet18 ekf-random-resnet18
@@ -51,12 +53,11 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "state-ekf-active": {"method": "ekf", "acquisition": "infogain", "model": "mlp"},
     "ekf-active-random-encoder": {"method": "ekf", "acquisition": "infogain", "pretrain_steps": 0},
     "ekf-active-mean-pooling": {"method": "ekf", "acquisition": "infogain", "pooling": "mean"},
-    # θ* from the filter's own warm-up SGD on the embedded warm-up pairs (--head-fit warmup)
-    "ekf-active-head-warmup": {"method": "ekf", "acquisition": "infogain", "head_fit": "warmup"},
-    "ekf-random-head-warmup": {"method": "ekf", "acquisition": "random", "head_fit": "warmup"},
-    # ... in the state tasks' subspace: the SVD of its SGD iterates, d = 200
-    "ekf-active-head-warmup-svd": {"method": "ekf", "acquisition": "infogain", "head_fit": "warmup",
-                                   "method_options": {"subspace": "svd", "subspace_dim": 200}},
+    # the paper's θ*: the fine-tuned head (--head-fit finetuned; the default fits its own on the embeddings)
+    "ekf-active-finetuned-head": {"method": "ekf", "acquisition": "infogain", "head_fit": "finetuned"},
+    "ekf-random-finetuned-head": {"method": "ekf", "acquisition": "random", "head_fit": "finetuned"},
+    # the default θ* in the state tasks' subspace: the SVD of its SGD iterates, d = 200
+    "ekf-active-svd": {"method": "ekf", "acquisition": "infogain", "method_options": {"subspace": "svd", "subspace_dim": 200}},
     # the paper's backbone: hours a run on 2 CPU cores, minutes on a GPU (not in the default set)
     "ekf-active-resnet18": {"method": "ekf", "acquisition": "infogain", "encoder": "resnet18"},
     "ekf-random-resnet18": {"method": "ekf", "acquisition": "random", "encoder": "resnet18"},

@@ -40,11 +40,12 @@ from .rundir import RunDirError, load_arrays
 __all__ = ["prepare_data_task", "encoder_arrays", "read_encoder", "FrameReward", "image_reward_quality"]
 
 
-def prepare_data_task(config: RunConfig, ds: Any, progress: Callable[[str, int, int], None] | None = None
-                      ) -> tuple[RunConfig, Task, dict[str, Any] | None]:
-    """``(effective config, task, resolved.image or None)`` (module docstring)."""
+def prepare_data_task(config: RunConfig, ds: Any, progress: Callable[[str, int, int], None] | None = None, *,
+                      recorded: dict[str, Any] | None = None) -> tuple[RunConfig, Task, dict[str, Any] | None]:
+    """``(effective config, task, resolved.image or None)`` (module docstring); ``recorded``:
+    a resumed run's recorded image defaults (:func:`~prefekf.learning.image_config.image_defaults`)."""
     image = is_image_dataset(ds)
-    effective, applied = image_defaults(config, image)
+    effective, applied = image_defaults(config, image, recorded)
     if not image:
         uses_frames(config, False)  # --model conv on state data is refused
         return config, prepare_task(config, ds), None

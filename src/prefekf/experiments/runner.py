@@ -243,9 +243,8 @@ def run(
     """
     t0 = time.perf_counter()
     phase = on_phase or (lambda _: None)
-    if out_dir is not None:
-        _check_out(config, out_dir, overwrite=overwrite, resume=resume)
-    prepared = _prepare(config, phase, on_ready, t0)
+    recorded_defaults = _check_out(config, out_dir, overwrite=overwrite, resume=resume) if out_dir is not None else None
+    prepared = _prepare(config, phase, on_ready, t0, recorded_defaults)
     writer = RunWriter.open(out_dir, overwrite=overwrite, resume=resume, budget=config.budget) if out_dir is not None else None
     with RunWriter.guarding(writer):
         if writer is not None and writer.status == "complete":
@@ -255,16 +254,30 @@ def run(
         return _run(prepared, writer, t0, phase, on_step)
 
 
-def _check_out(config: RunConfig, out_dir: str | os.PathLike, *, overwrite: bool, resume: bool) -> None:
-    """What :meth:`RunWriter.open` will check, plus a resumed run's recorded config; reads only."""
+def _check_out(config: RunConfig, out_dir: str | os.PathLike, *, overwrite: bool, resume: bool) -> dict[str, Any] | None:
+    """What :meth:`RunWriter.open` will check, plus a resumed run's recorded config; reads only.
+    Returns a resumed image run's recorded ``resolved.image.defaults_applied`` (None
+    otherwise): it resumes with the image defaults it was started with."""
     status = check_target(out_dir, overwrite=overwrite, resume=resume)
     p = Path(out_dir).expanduser().absolute()
     if resume and status == "complete":
         raise RunDirError(f"{p}: the run is already complete; nothing to do")
     if resume and (p / "config.json").is_file():
-        recorded = config_from_dict(read_run(p, require_complete=False).config, where=str(p / "config.json"))
+        files = read_run(p, require_complete=False)
+        recorded = config_from_dict(files.config, where=str(p / "config.json"))
         if recorded != config:
             raise ConfigError(f"{p}: the run was started with another config; resume it with its own (prefekf run --resume DIR)")
+        return recorded_image_defaults(files.config)
+    return None
+
+
+def recorded_image_defaults(record: dict[str, Any]) -> dict[str, Any] | None:
+    """``resolved.image.defaults_applied`` of a ``config.json`` record, or None where it
+    records none (a state run, or one killed before its data were prepared)."""
+    resolved = record.get("resolved") if isinstance(record.get("resolved"), dict) else {}
+    image = resolved.get("image") if isinstance(resolved.get("image"), dict) else {}
+    applied = image.get("defaults_applied")
+    return applied if isinstance(applied, dict) else None
 
 
 def enable_compile_cache(folder: str | os.PathLike | None = None) -> Path | None:
@@ -302,7 +315,8 @@ class _Prepared:
     image: dict[str, Any] | None = None     # image data: resolved.image
 
 
-def _prepare(config: RunConfig, phase: Callable[[str], None], on_ready: Callable[[Task], None] | None, t0: float) -> _Prepared:
+def _prepare(config: RunConfig, phase: Callable[[str], None], on_ready: Callable[[Task], None] | None, t0: float,
+             recorded_defaults: dict[str, Any] | None = None) -> _Prepared:
     """Check the memory estimate, load the data, prepare the task and build the method
     (each refusal is one ConfigError / DatasetError / QueryError naming the input)."""
     check_memory(config)  # before the data: a lower bound from the settings alone
@@ -314,7 +328,8 @@ def _prepare(config: RunConfig, phase: Callable[[str], None], on_ready: Callable
     t_data = time.perf_counter() - t0
     phase("preparing queries")
     given = config
-    config, task, image = prepare_data_task(config, ds, progress=lambda what, done, total: phase(f"{what} {done}/{total}"))
+    config, task, image = prepare_data_task(config, ds, progress=lambda what, done, total: phase(f"{what} {done}/{total}"),
+                                            recorded=recorded_defaults)
     t_task = time.perf_counter() - t0 - t_data
     if on_ready is not None:
         on_ready(task)
@@ -409,8 +424,8 @@ def load_run(run_dir: str | os.PathLike) -> LoadedRun:
     config = config_from_dict(files.config, where=str(p / "config.json"))
     resolved = files.config.get("resolved") if isinstance(files.config.get("resolved"), dict) else {}
     image = resolved.get("image") if isinstance(resolved.get("image"), dict) else None
-    if image is not None:  # the effective config the run used (learning.image_config)
-        config = image_defaults(config, True)[0]
+    if image is not None:  # the effective config the run used (learning.image_config): its recorded defaults
+        config = image_defaults(config, True, recorded_image_defaults(files.config))[0]
     model, method, state, normalizer = read_posterior(p / "posterior.npz", config, files.config,
                                                       files.marker.get("format_version", 1))
     frame_reward = None

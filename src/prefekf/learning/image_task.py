@@ -8,7 +8,9 @@ from pixel data").
    (:func:`~prefekf.learning.task.draw_queries`: same seed, same pairs, same labels);
 2. starts the encoder (:func:`~prefekf.learning.image_pretrain.initial_encoder`) and, with
    ``finetune_steps`` > 0, fine-tunes the whole model on the warm-up pairs
-   (:func:`~prefekf.learning.image_finetune.cached_finetune`): θ* is the fine-tuned head;
+   (:func:`~prefekf.learning.image_finetune.cached_finetune`); with ``head_fit``
+   finetuned (the paper's) θ* is the fine-tuned head, with warmup (the image default)
+   there is no θ* yet: the EKF fits its own on the embeddings (its state-data warm-up);
 3. freezes the backbone and embeds, once, every frame a pool, warm-up or test pair
    touches: ``Task.states`` is then ``[T, E]`` embeddings (zeros on rows no pair touches)
    with an identity normalisation, and from here on the run is the state tasks' code path
@@ -19,7 +21,7 @@ from pixel data").
    applied once per segment (segment length 1 in the loop; β = 1 by default).
 
 PreferenceEKF then runs in a subspace of the head's parameters around θ*
-(:class:`~prefekf.maths.reward_model.FittedMLP`); the ensemble's members and dropout's
+(:class:`~prefekf.maths.reward_model.FittedMLP` for the fine-tuned head); the ensemble's members and dropout's
 network are fresh heads (independent LeCun-normal initialisations) trained on the
 embedded warm-up as on state data, and every member shares the one frozen backbone.
 Laplace and last-layer MCMC are refused on image data (the paper leaves them out for cost).
@@ -53,7 +55,7 @@ Progress = Callable[[str, int, int], None]
 
 class ImageTaskInfo(NamedTuple):
     """What an image task adds to :class:`Task`: the image model, the frozen encoder's
-    parameters, θ* (the fine-tuned head; None without fine-tuning) and the record written
+    parameters, θ* (the fine-tuned head; None without fine-tuning or with ``head_fit`` warmup) and the record written
     under ``resolved.image``."""
 
     model: ImageRewardModel
@@ -132,7 +134,7 @@ def prepare_image_task(config: RunConfig, ds: ImageDataset, *, progress: Progres
         params, ft_record = cached_finetune(config.seed, model, enc_params, record, ds, warm, q.both_y[: tc.warmup], q.mode.max_len,
                                             im, beta, progress)
         enc_params = params["encoder"]
-        if im.head_fit == "finetuned":
+        if im.head_fit != "warmup":  # finetuned, or auto where the image defaults did not set it
             theta_star = np.asarray(params["head"], np.float32)
         record = {**record, **ft_record}
         timing["finetune_s"] = time.perf_counter() - t0
@@ -145,7 +147,8 @@ def prepare_image_task(config: RunConfig, ds: ImageDataset, *, progress: Progres
     E = model.encoder.embed_dim
     record = {**record, "encoder": im.encoder, "embed_dim": E, "frame_stack": im.frame_stack, "pooling": im.pooling,
               "frame_shape": list(ds.frame_shape), "segment_frames": q.mode.max_len, "encoder_flops": int(model.encoder.flops()), "frames_embedded": int(rows.size),
-              "head_params": model.head.num_params, "finetune_beta": beta, "head_fit": im.head_fit, "timing": timing}
+              "head_params": model.head.num_params, "finetune_beta": beta,
+              "head_fit": "finetuned" if theta_star is not None else "warmup", "timing": timing}
     info = ImageTaskInfo(model, {k: np.asarray(v) for k, v in enc_params.items()}, theta_star, record)
     task = Task(dataset=ds, mode=q.mode.name, max_len=q.mode.max_len, normalizer=Normalizer(np.zeros(E, np.float32),
                 np.ones(E, np.float32)), states=states, pool=pool, pool_y=q.both_y[tc.warmup:], warmup=warm,

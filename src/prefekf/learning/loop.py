@@ -60,7 +60,7 @@ def resolve_beta(config: RunConfig, max_len: int) -> float:
 def build_method(config: RunConfig, obs_dim: int, max_len: int, *, fitted: Any = None) -> tuple[RewardMLP, PosteriorMethod]:
     """The reward model and posterior method a config describes (``max_len``: the padded
     segment length, which sets the default BT temperature; ``fitted``: θ* fitted before the
-    method, on image data the fine-tuned head, :class:`~prefekf.maths.reward_model.FittedMLP`)."""
+    method, on image data with ``--head-fit finetuned`` the fine-tuned head, :class:`~prefekf.maths.reward_model.FittedMLP`)."""
     kw = dict(obs_dim=obs_dim, hidden=config.model.hidden, activation=config.model.activation)
     model = RewardMLP(**kw) if fitted is None else FittedMLP(**kw, fitted=fitted)
     mc = config.method

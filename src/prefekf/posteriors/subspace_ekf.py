@@ -294,7 +294,7 @@ class _Parts:
     def warm_start(self, key: Array, warmup: LabelledPairs) -> tuple[EKFState, Array]:
         """The belief after the warm-up and the initial network θ₀ it was fitted from."""
         k_net, k_sub = jax.random.split(key)
-        fitted = self.model.fitted  # image runs: θ* is the fine-tuned head (FittedMLP)
+        fitted = self.model.fitted  # image runs with --head-fit finetuned: θ* is the fine-tuned head (FittedMLP)
         theta0 = self.model.init(k_net) if fitted is None else jnp.asarray(fitted, jnp.float32)
         return self.fitted_belief(k_sub, theta0, warmup, self.config.sgd), theta0
 
