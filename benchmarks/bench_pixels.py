@@ -56,6 +56,11 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # the paper's θ*: the fine-tuned head (--head-fit finetuned; the default fits its own on the embeddings)
     "ekf-active-finetuned-head": {"method": "ekf", "acquisition": "infogain", "head_fit": "finetuned"},
     "ekf-random-finetuned-head": {"method": "ekf", "acquisition": "random", "head_fit": "finetuned"},
+    # the default θ* fitted as the baselines fit their heads: Adam, lr 1e-4, minibatches of 8
+    "ekf-active-adam-head": {"method": "ekf", "acquisition": "infogain",
+                             "method_options": {"sgd": {"optimizer": "adam", "learning_rate": 1e-4, "batch_size": 8}}},
+    "ekf-random-adam-head": {"method": "ekf", "acquisition": "random",
+                             "method_options": {"sgd": {"optimizer": "adam", "learning_rate": 1e-4, "batch_size": 8}}},
     # the default θ* in the state tasks' subspace: the SVD of its SGD iterates, d = 200
     "ekf-active-svd": {"method": "ekf", "acquisition": "infogain", "method_options": {"subspace": "svd", "subspace_dim": 200}},
     # the paper's backbone: hours a run on 2 CPU cores, minutes on a GPU (not in the default set)

@@ -52,6 +52,8 @@ class SGDConfig:
     momentum: float = setting(0.9, ge=0.0, lt=1.0, help="SGD momentum.")
     batch_size: int = setting(1, ge=1, help="SGD minibatch size.")
     num_steps: int = setting(420, ge=1, help="SGD steps on the warm-up pairs.")
+    optimizer: str = setting("sgd", choices=("sgd", "adam"), help="sgd (with momentum, the paper's) or adam (momentum "
+                             "unused; as the baselines train their networks).")
     burnin: int = setting(20, ge=0, help="Iterates dropped before the SVD.")
     thin: int = setting(2, ge=1, help="Keep every thin-th iterate.")
 
@@ -82,7 +84,7 @@ def iterate_spread(kept: Array, basis: Array) -> Array:
 def sgd_iterates(key: Array, model: RewardMLP, theta0: Array, data: LabelledPairs, cfg: SGDConfig, beta: float = 1.0) -> Array:
     """All SGD iterates ``[num_steps, P]`` on ``data`` (rows with w > 0), minibatches drawn
     with replacement (batch size may exceed the number of pairs)."""
-    opt = optax.sgd(cfg.learning_rate, momentum=cfg.momentum)
+    opt = optax.adam(cfg.learning_rate) if cfg.optimizer == "adam" else optax.sgd(cfg.learning_rate, momentum=cfg.momentum)
     probs = data.w / jnp.sum(data.w)
 
     def step(carry, k):
