@@ -617,3 +617,29 @@ def test_a_warm_started_refit_runs_sgd_from_the_posterior_mean():
     np.testing.assert_allclose(np.asarray(s1.offset), np.asarray(ref.offset), rtol=1e-5, atol=1e-6)
     from_init = svd_subspace(jax.random.key(10), model, s0.theta0, held, 5, refit_sgd_config(sgd, 30), 1.0)
     assert np.max(np.abs(np.asarray(from_init.offset) - np.asarray(ref.offset))) > 1e-3  # the start matters
+
+
+def test_adam_warmup_iterates_follow_the_textbook_adam_update():
+    """``sgd.optimizer="adam"``: each iterate is Kingma & Ba's update (β₁ 0.9, β₂ 0.999,
+    ε 1e-8, bias-corrected) of the minibatch gradient, written out in float64 NumPy here
+    with the same minibatch draws (one key per step, drawn with replacement)."""
+    from prefekf.maths.reward_model import bt_loss
+
+    model = RewardMLP(obs_dim=3, hidden=(8,))
+    warm = _pairs(jax.random.key(0), 6)
+    theta0 = model.init(jax.random.key(1))
+    cfg = SGDConfig(optimizer="adam", learning_rate=1e-2, batch_size=4, num_steps=12, burnin=0, thin=1)
+    key = jax.random.key(2)
+    it = np.asarray(sgd_iterates(key, model, theta0, warm, cfg, beta=0.5), np.float64)
+    theta, m, v = np.asarray(theta0, np.float64), 0.0, 0.0
+    probs = warm.w / jnp.sum(warm.w)
+    for t, k in enumerate(jax.random.split(key, cfg.num_steps), start=1):
+        idx = jax.random.choice(k, warm.y.shape[0], (cfg.batch_size,), p=probs)
+        batch = jax.tree.map(lambda a: a[idx], warm)
+        g = np.asarray(jax.grad(bt_loss, argnums=1)(model, jnp.asarray(theta, jnp.float32), batch, 0.5), np.float64)
+        m = 0.9 * m + 0.1 * g
+        v = 0.999 * v + 0.001 * g**2
+        theta = theta - 1e-2 * (m / (1 - 0.9**t)) / (np.sqrt(v / (1 - 0.999**t)) + 1e-8)
+        np.testing.assert_allclose(it[t - 1], theta, rtol=1e-4, atol=1e-5)
+    sgd = np.asarray(sgd_iterates(key, model, theta0, warm, SGDConfig(learning_rate=1e-2, batch_size=4, num_steps=12, burnin=0)))
+    assert not np.allclose(sgd[-1], it[-1])  # the option changes the optimiser
