@@ -56,6 +56,9 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # the paper's θ*: the fine-tuned head (--head-fit finetuned; the default fits its own on the embeddings)
     "ekf-active-finetuned-head": {"method": "ekf", "acquisition": "infogain", "head_fit": "finetuned"},
     "ekf-random-finetuned-head": {"method": "ekf", "acquisition": "random", "head_fit": "finetuned"},
+    # the fine-tuned head with its own scale as one subspace direction (a learnable temperature)
+    "ekf-active-finetuned-head-scale": {"method": "ekf", "acquisition": "infogain", "head_fit": "finetuned",
+                                        "method_options": {"scale_direction": True}},
     # the default θ* fitted as the baselines fit their heads: Adam, lr 1e-4, minibatches of 8
     "ekf-active-adam-head": {"method": "ekf", "acquisition": "infogain",
                              "method_options": {"sgd": {"optimizer": "adam", "learning_rate": 1e-4, "batch_size": 8}}},

@@ -643,3 +643,20 @@ def test_adam_warmup_iterates_follow_the_textbook_adam_update():
         np.testing.assert_allclose(it[t - 1], theta, rtol=1e-4, atol=1e-5)
     sgd = np.asarray(sgd_iterates(key, model, theta0, warm, SGDConfig(learning_rate=1e-2, batch_size=4, num_steps=12, burnin=0)))
     assert not np.allclose(sgd[-1], it[-1])  # the option changes the optimiser
+
+
+@pytest.mark.parametrize("subspace", ["random", "svd"])
+def test_scale_direction_is_theta_star_itself(subspace):
+    """``scale_direction``: the subspace's last column is θ* (the offset), so moving c along
+    it gives exactly (1 + c)·θ*; the other columns are the construction's own."""
+    model = RewardMLP(obs_dim=3, hidden=(8, 8))
+    warm = _pairs(jax.random.key(0), 8)
+    cfg = dict(subspace=subspace, subspace_dim=12, sgd=SGDConfig(num_steps=40, burnin=0))
+    plain = make_ekf(model, EKFConfig(**cfg)).init(jax.random.key(1), warm, 10)
+    scaled = make_ekf(model, EKFConfig(scale_direction=True, **cfg)).init(jax.random.key(1), warm, 10)
+    np.testing.assert_array_equal(np.asarray(scaled.offset), np.asarray(plain.offset))
+    np.testing.assert_array_equal(np.asarray(scaled.basis[:, :-1]), np.asarray(plain.basis[:, :-1]))
+    z = np.zeros(12, np.float32)
+    z[-1] = -0.3
+    theta = np.asarray(scaled.basis, np.float64) @ z + np.asarray(scaled.offset, np.float64)
+    np.testing.assert_allclose(theta, 0.7 * np.asarray(plain.offset, np.float64), rtol=1e-6, atol=1e-7)

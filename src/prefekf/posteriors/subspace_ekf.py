@@ -129,6 +129,8 @@ class EKFConfig:
                                "network's initialisation, as the warm-up) or mean (the posterior mean A μ + θ*, warm-started).")
     prior_shape: str = setting("isotropic", choices=PRIOR_SHAPES, help="isotropic (N(0, W·I), the paper's) or iterates: "
                                "W_j proportional to the SGD iterates' variance along direction j, with trace d·W.")
+    scale_direction: bool = setting(False, help="Make the subspace's last direction θ* itself (not unit-norm): its coordinate "
+                                    "c rescales the whole network to (1 + c)·θ*, a learnable output temperature.")
     prior_curvature: bool = setting(False, help="Start from the Laplace covariance of the labels θ* was fitted to "
                                     "(warm-up, and every re-fit) instead of the prior W·I.")
     sgd: SGDConfig = setting(factory=SGDConfig, help="SGD of the subspace warm-up.")
@@ -251,6 +253,8 @@ class _Parts:
                              center=config.subspace_center, energy=config.subspace_energy)
         d = config.subspace_dim
         basis = sub.basis.astype(theta0.dtype)
+        if config.scale_direction:  # θ(c·e_d) = (1 + c)·θ*: the filter can learn how sharp θ* is
+            basis = basis.at[:, -1].set(sub.offset.astype(theta0.dtype))
         cov = self.prior_var(basis, sub.offset, pairs) * jnp.diag(self.prior_shape(sub, d, theta0.dtype))
         if config.prior_curvature:
             cov = self.fitted_curvature(cov, basis, sub.offset, pairs)
