@@ -13,9 +13,10 @@ rewritten after every run, so a killed benchmark keeps what it measured):
   PreferenceEKF, active ensemble and dropout on frames, the state EKF on the same steps
   (``--model mlp``, the state twin), and active EKF with a randomly initialised encoder
   (``--pretrain-steps 0``) against the self-supervised one, the paper's mean-pooled
-  embeddings (``--pooling mean``) against per-frame rewards, and the paper's θ* (the
-  fine-tuned head, ``--head-fit finetuned``) against the default (the filter's own warm-up
-  fit on the embeddings). ``--dataset-seed 1`` runs them on the tuning data. Final test log-likelihood,
+  embeddings (``--pooling mean``) against per-frame rewards, and θ* from the filter's own
+  warm-up on the embeddings (``--head-fit warmup``, with SGD, Adam or the SVD subspace, the
+  ``*-head-warmup*`` variants) or with a learnable scale (``-o scale_direction=true``)
+  against the paper's fine-tuned head. ``--dataset-seed 1`` runs them on the tuning data. Final test log-likelihood,
   accuracy, reward quality and time per run. The ``*-resnet18`` variants (``--encoder
   resnet18``: EKF active and random, ensemble, dropout) are for a GPU and run only when
   named: ``--part quality --variants ekf-active-resnet18 ekf-random-resnet18
@@ -53,26 +54,26 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "state-ekf-active": {"method": "ekf", "acquisition": "infogain", "model": "mlp"},
     "ekf-active-random-encoder": {"method": "ekf", "acquisition": "infogain", "pretrain_steps": 0},
     "ekf-active-mean-pooling": {"method": "ekf", "acquisition": "infogain", "pooling": "mean"},
-    # the paper's θ*: the fine-tuned head (--head-fit finetuned; the default fits its own on the embeddings)
-    "ekf-active-finetuned-head": {"method": "ekf", "acquisition": "infogain", "head_fit": "finetuned"},
-    "ekf-random-finetuned-head": {"method": "ekf", "acquisition": "random", "head_fit": "finetuned"},
+    # θ* from the filter's own warm-up SGD on the embedded warm-up pairs (--head-fit warmup) ...
+    "ekf-active-head-warmup": {"method": "ekf", "acquisition": "infogain", "head_fit": "warmup"},
+    "ekf-random-head-warmup": {"method": "ekf", "acquisition": "random", "head_fit": "warmup"},
+    # ... with Adam, lr 1e-4, minibatches of 8 (how the baselines train their heads)
+    "ekf-active-head-warmup-adam": {"method": "ekf", "acquisition": "infogain", "head_fit": "warmup",
+                                    "method_options": {"sgd": {"optimizer": "adam", "learning_rate": 1e-4, "batch_size": 8}}},
+    # ... in the state tasks' subspace: the SVD of its SGD iterates, d = 200
+    "ekf-active-head-warmup-svd": {"method": "ekf", "acquisition": "infogain", "head_fit": "warmup",
+                                   "method_options": {"subspace": "svd", "subspace_dim": 200}},
     # the fine-tuned head with its own scale as one subspace direction (a learnable temperature)
-    "ekf-active-finetuned-head-scale": {"method": "ekf", "acquisition": "infogain", "head_fit": "finetuned",
-                                        "method_options": {"scale_direction": True}},
-    # the default θ* fitted as the baselines fit their heads: Adam, lr 1e-4, minibatches of 8
-    "ekf-active-adam-head": {"method": "ekf", "acquisition": "infogain",
-                             "method_options": {"sgd": {"optimizer": "adam", "learning_rate": 1e-4, "batch_size": 8}}},
-    "ekf-random-adam-head": {"method": "ekf", "acquisition": "random",
-                             "method_options": {"sgd": {"optimizer": "adam", "learning_rate": 1e-4, "batch_size": 8}}},
-    # the default θ* in the state tasks' subspace: the SVD of its SGD iterates, d = 200
-    "ekf-active-svd": {"method": "ekf", "acquisition": "infogain", "method_options": {"subspace": "svd", "subspace_dim": 200}},
+    "ekf-active-scale": {"method": "ekf", "acquisition": "infogain", "method_options": {"scale_direction": True}},
     # the paper's backbone: hours a run on 2 CPU cores, minutes on a GPU (not in the default set)
     "ekf-active-resnet18": {"method": "ekf", "acquisition": "infogain", "encoder": "resnet18"},
     "ekf-random-resnet18": {"method": "ekf", "acquisition": "random", "encoder": "resnet18"},
     "ensemble-active-resnet18": {"method": "ensemble", "acquisition": "infogain", "encoder": "resnet18"},
     "dropout-active-resnet18": {"method": "dropout", "acquisition": "infogain", "encoder": "resnet18"},
 }
-DEFAULT_VARIANTS = [name for name in VARIANTS if not name.endswith("-resnet18")]
+#: the quality table's rows; the θ* variants and ResNet18 run when named
+DEFAULT_VARIANTS = ["ekf-active", "ekf-random", "ensemble-active", "dropout-active", "state-ekf-active",
+                    "ekf-active-random-encoder", "ekf-active-mean-pooling"]
 
 
 def _one_run(args: dict[str, Any]) -> dict[str, Any]:
@@ -180,7 +181,7 @@ def main() -> None:
     ap.add_argument("--budget", type=int, default=60)
     ap.add_argument("--dataset-seed", type=int, default=0, help="The built-in tasks' dataset seed (1: the tuning data).")
     ap.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=DEFAULT_VARIANTS,
-                    help="The quality part's variants (default: all but the *-resnet18 ones).")
+                    help="The quality part's variants (default: the quality table's; the θ* and *-resnet18 variants when named).")
     ap.add_argument("--results", type=Path, help="Continue this results file.")
     ap.add_argument("--summary", type=Path, help="Print the quality table of a results file and exit.")
     a = ap.parse_args()

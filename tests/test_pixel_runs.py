@@ -27,18 +27,13 @@ def test_image_defaults_apply_to_settings_left_at_their_state_default():
     eff, applied = image_defaults(cfg, True)
     assert (eff.task.warmup, eff.task.segment_length, eff.model.hidden) == (150, 10, (256, 256))
     assert eff.method.options == {"subspace": "random", "subspace_dim": 500}
-    assert applied == {"warmup": 150, "segment_length": 10, "hidden": [256, 256], "subspace": "random", "subspace_dim": 500,
-                       "head_fit": "warmup"}
-    assert eff.image.head_fit == "warmup"
+    assert applied == {"warmup": 150, "segment_length": 10, "hidden": [256, 256], "subspace": "random", "subspace_dim": 500}
     assert image_defaults(cfg, False) == (cfg, {})
-    # θ*'s fit: the EKF's only, with a fine-tuned head to choose from, and a given value is kept
-    assert "head_fit" not in image_defaults(RunConfig(dataset="x", method="ensemble"), True)[1]
-    assert "head_fit" not in image_defaults(RunConfig(dataset="x", finetune_steps=0), True)[1]
-    assert image_defaults(RunConfig(dataset="x", head_fit="finetuned"), True)[0].image.head_fit == "finetuned"
-    # a run directory's recorded defaults, exactly: one made before head_fit existed keeps the fine-tuned head
-    old = {"warmup": 150, "segment_length": 10, "hidden": [256, 256], "subspace": "random", "subspace_dim": 500}
+    # a run directory's recorded defaults, exactly: one made before a default existed keeps its old value
+    old = {"warmup": 150, "hidden": [256, 256], "subspace": "random"}
     eff_old, applied_old = image_defaults(cfg, True, old)
-    assert applied_old == old and eff_old.image.head_fit == "auto" and eff_old.model.hidden == (256, 256)
+    assert applied_old == old and eff_old.model.hidden == (256, 256)
+    assert (eff_old.task.segment_length, eff_old.method.options) == (50, {"subspace": "random"})
     kept, _ = image_defaults(RunConfig(dataset="x", warmup=20, subspace_dim=64, model="mlp"), True)
     assert (kept.task.warmup, kept.task.segment_length, kept.model.hidden, kept.method.options) == (20, 10, (64, 64), {"subspace_dim": 64})
     assert image_defaults(RunConfig(dataset="x", image_defaults=False), True)[1] == {}
@@ -165,37 +160,37 @@ def test_the_filter_touches_the_head_only(ekf_run):
     assert all(np.array_equal(before[k], info.encoder_params[k]) for k in before)
     with np.load(root / "run" / "encoder.npz") as f:
         assert all(np.array_equal(f[f"encoder/{k}"], before[k]) for k in before)
-    assert res.task.image.theta_star is None and res.model.fitted is None  # --head-fit warmup, the image default
+    np.testing.assert_array_equal(res.task.image.theta_star, np.asarray(res.model.fitted))
 
 
 @pytest.mark.slow
-def test_head_fit_finetuned_is_the_fine_tuned_head_on_the_same_backbone(ekf_run):
-    """``--head-fit finetuned`` (the paper's θ*): the same fine-tuned backbone (the
-    fine-tuning cache is shared, the embeddings are equal) and θ* the fine-tuned head; the
-    default run's θ* came from the filter's own warm-up SGD instead."""
+def test_head_fit_warmup_keeps_the_fine_tuned_backbone_and_fits_its_own_head(ekf_run):
+    """``--head-fit warmup``: the same fine-tuned backbone (the fine-tuning cache is shared,
+    the embeddings are equal), but θ* comes from the filter's own warm-up SGD on the
+    embedded warm-up pairs instead of the fine-tuned head (the default)."""
     import json
 
     from prefekf.experiments.runner import run
 
     res, root = ekf_run
-    paper = run(RunConfig(dataset=str(root / "img.hdf5"), head_fit="finetuned", **TINY), root / "run-finetuned")
-    assert paper.task.image.record["finetune_cached"] is True  # the first run's fine-tuning, reused
-    np.testing.assert_array_equal(paper.task.states, res.task.states)
-    np.testing.assert_array_equal(np.asarray(paper.model.fitted), paper.task.image.theta_star)
-    np.testing.assert_array_equal(np.asarray(paper.state.offset), paper.task.image.theta_star)
-    assert not np.allclose(np.asarray(res.state.offset), paper.task.image.theta_star)
-    cfg = json.loads((root / "run-finetuned" / "config.json").read_text())
-    assert cfg["image"]["head_fit"] == "finetuned" and cfg["resolved"]["image"]["head_fit"] == "finetuned"
-    default = json.loads((root / "run" / "config.json").read_text())
-    assert default.get("image", {}).get("head_fit", "auto") == "auto"  # the command's setting; resolved: what it became
-    assert default["resolved"]["image"]["head_fit"] == "warmup" and default["resolved"]["image"]["defaults_applied"]["head_fit"] == "warmup"
+    own = run(RunConfig(dataset=str(root / "img.hdf5"), head_fit="warmup", **TINY), root / "run-warmup")
+    assert own.task.image.theta_star is None and own.model.fitted is None
+    assert own.task.image.record["finetune_cached"] is True  # the first run's fine-tuning, reused
+    np.testing.assert_array_equal(own.task.states, res.task.states)
+    np.testing.assert_array_equal(np.asarray(res.state.offset), res.task.image.theta_star)
+    assert not np.allclose(np.asarray(own.state.offset), res.task.image.theta_star)
+    assert np.all(np.isfinite([r["test_loglik"] for r in own.rows]))
+    cfg = json.loads((root / "run-warmup" / "config.json").read_text())
+    assert cfg["image"]["head_fit"] == "warmup" and cfg["resolved"]["image"]["head_fit"] == "warmup"
+    assert json.loads((root / "run" / "config.json").read_text())["resolved"]["image"]["head_fit"] == "finetuned"
 
 
 @pytest.mark.slow
-def test_a_run_recorded_before_head_fit_resumes_and_loads_with_the_fine_tuned_head(ekf_run, tmp_path):
-    """A pixel run made before ``head_fit`` existed records no such default: cut short and
-    resumed it goes on with θ* = the fine-tuned head (its rows equal an uninterrupted
-    ``--head-fit finetuned`` run's), and load_run gives it the same posterior file and config."""
+def test_a_run_resumes_and_loads_with_the_image_defaults_it_recorded(ekf_run, tmp_path):
+    """A pixel run resumes and loads with the image defaults its config.json recorded, not
+    with today's: one recorded without the ``subspace`` default (as if made before it
+    existed) goes on in the state default's SVD subspace — its rows equal an uninterrupted
+    run given ``subspace=svd`` — and load_run gives it that config."""
     import json
 
     from prefekf.experiments.runner import load_run, run
@@ -203,7 +198,9 @@ def test_a_run_recorded_before_head_fit_resumes_and_loads_with_the_fine_tuned_he
 
     res, root = ekf_run
     cfg = RunConfig(dataset=str(root / "img.hdf5"), **TINY)
-    full = run(cfg.replace(head_fit="finetuned"), tmp_path / "full")
+    assert res.config.method.options["subspace"] == "random"  # today's image default
+    svd = cfg.replace(**{"method.options.subspace": "svd"})
+    full = run(svd, tmp_path / "full")
 
     class Stop(Exception):
         pass
@@ -213,22 +210,19 @@ def test_a_run_recorded_before_head_fit_resumes_and_loads_with_the_fine_tuned_he
             raise Stop
 
     with pytest.raises(Stop):
-        run(cfg.replace(head_fit="finetuned"), tmp_path / "cut", on_step=stop_after_one)
+        run(svd, tmp_path / "cut", on_step=stop_after_one)
     record_path = tmp_path / "cut" / "config.json"
     record = json.loads(record_path.read_text())
-    # as the version before head_fit wrote it: no such setting, no such default, the fine-tuned head
-    record["image"].pop("head_fit")
-    record["resolved"]["image"]["defaults_applied"].pop("head_fit", None)
-    record["resolved"]["image"].pop("head_fit")
+    record["method"]["options"].pop("subspace")  # the command did not name it; no default was applied then
+    assert "subspace" not in record["resolved"]["image"]["defaults_applied"]
     record_path.write_text(json.dumps(record))
     assert run_status(tmp_path / "cut") == "failed"
     resumed = run(cfg, tmp_path / "cut", resume=True)
     keep = lambda rows: [(r["step"], r["query_index"], r["test_loglik"]) for r in rows]  # noqa: E731
     assert keep(resumed.rows) == keep(full.rows)
-    assert resumed.task.image.theta_star is not None
-    loaded = load_run(tmp_path / "cut")
-    assert loaded.config.image.head_fit == "auto" and loaded.config.method.options["subspace"] == "random"
-    assert load_run(root / "run").config.image.head_fit == "warmup"
+    assert resumed.config.method.options.get("subspace", "svd") == "svd"
+    assert load_run(tmp_path / "cut").config.method.options.get("subspace", "svd") == "svd"
+    assert load_run(root / "run").config.method.options["subspace"] == "random"
 
 
 @pytest.mark.slow

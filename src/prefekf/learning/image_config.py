@@ -10,15 +10,10 @@ defaults writes no ``image`` table (``config.json`` of a state run is as it was)
 warm-up pairs, segments of 10 steps, a 2×256 head and a random subspace of d = 500 over the
 head; a setting left at its state-task default takes that value there: ``warmup`` 8 → 150,
 ``segment_length`` 50 → 10, and, with the conv model, ``hidden`` 64,64 → 256,256 and the
-EKF's ``subspace`` / ``subspace_dim`` (when not given as options) → random / 500. One
-image default is not the paper's: the EKF's θ* (``head_fit`` auto → warmup, with
-fine-tuning) is fitted by the filter's own warm-up SGD on the embedded warm-up pairs, not
-taken from the fine-tuning (the paper's, ``--head-fit finetuned``): the fine-tuned head
-predicts the test pairs worse than heads trained on the frozen embeddings, and the filter
-moves it too little to recover (BENCHMARKS.md, "Pixels"). Any other value is kept;
-``--no-image-defaults`` keeps the state defaults too (and the fine-tuned head). The values
-a run used are recorded under ``resolved.image.defaults_applied`` in ``config.json``, and
-a run directory resumes and loads with the defaults it recorded: one made before an image
+EKF's ``subspace`` / ``subspace_dim`` (when not given as options) → random / 500. Any
+other value is kept; ``--no-image-defaults`` keeps the state defaults too. The values a
+run used are recorded under ``resolved.image.defaults_applied`` in ``config.json``, and a
+run directory resumes and loads with the defaults it recorded, so a run made before an image
 default existed keeps the behaviour it was made with.
 ``--model mlp`` on a built-in pixel task learns from the state vectors of the same steps
 (the state twin) with the same pairs and labels (the task defaults apply; the model
@@ -39,7 +34,7 @@ REWARD_MODELS = ("auto", "conv", "mlp")
 #: to the conv model only.
 IMAGE_DEFAULTS: dict[str, tuple[Any, Any]] = {
     "warmup": (8, 150), "segment_length": (50, 10), "hidden": ((64, 64), (256, 256)),
-    "subspace": ("svd", "random"), "subspace_dim": (200, 500), "head_fit": ("auto", "warmup"),
+    "subspace": ("svd", "random"), "subspace_dim": (200, 500),
 }
 _EKF_OPTIONS = ("subspace", "subspace_dim")
 _TASK_SETTINGS = ("warmup", "segment_length")
@@ -81,10 +76,10 @@ class ImageConfig:
     finetune_lr: float = setting(3e-4, gt=0.0, help="Fine-tuning learning rate (the paper: 1e-4 with sgd).")
     finetune_optimizer: str = setting("adam", choices=("adam", "sgd"), help="Fine-tuning optimiser: adam or sgd (the paper's, "
                                       "momentum 0.9).")
-    head_fit: str = setting("auto", choices=("auto", "warmup", "finetuned"), help="PreferenceEKF's θ* on image data: warmup "
-                            "(the filter's own warm-up SGD on the embedded warm-up pairs, from a fresh head, as on state data), "
-                            "finetuned (the head of the fine-tuning: the paper's) or auto (warmup where the image defaults "
-                            "apply, else finetuned).")
+    head_fit: str = setting("finetuned", choices=("finetuned", "warmup"), help="PreferenceEKF's θ* on image data: "
+                            "finetuned (the head of the fine-tuning: the paper's) or warmup (the filter's own warm-up SGD on "
+                            "the embedded warm-up pairs from a fresh head, as on state data; measured worse on the reported "
+                            "pixel tasks, BENCHMARKS.md).")
     image_defaults: bool = setting(True, help="Image data: settings left at their state default take the image default "
                                    "(warm-up 150, segments of 10, head 256,256, random subspace d = 500).")
     embed_chunk: int = setting(256, ge=1, help="Frame stacks per batch when embedding (memory only).")
@@ -123,8 +118,6 @@ def image_defaults(config: Any, is_image: bool, recorded: dict[str, Any] | None 
             if config.method.name != "ekf" or name in config.method.options:
                 continue
             changes[f"method.options.{name}"] = image_default
-        elif name == "head_fit" and (config.method.name != "ekf" or config.image.finetune_steps == 0):
-            continue  # only the EKF takes θ*, and without fine-tuning there is no fine-tuned head
         elif config.get(name) == state_default:
             changes[name] = image_default
     if not changes:

@@ -9,8 +9,8 @@ from pixel data").
 2. starts the encoder (:func:`~prefekf.learning.image_pretrain.initial_encoder`) and, with
    ``finetune_steps`` > 0, fine-tunes the whole model on the warm-up pairs
    (:func:`~prefekf.learning.image_finetune.cached_finetune`); with ``head_fit``
-   finetuned (the paper's) θ* is the fine-tuned head, with warmup (the image default)
-   there is no θ* yet: the EKF fits its own on the embeddings (its state-data warm-up);
+   finetuned (the default, the paper's) θ* is the fine-tuned head, with warmup there is
+   no θ* yet: the EKF fits its own on the embeddings (its state-data warm-up);
 3. freezes the backbone and embeds, once, every frame a pool, warm-up or test pair
    touches: ``Task.states`` is then ``[T, E]`` embeddings (zeros on rows no pair touches)
    with an identity normalisation, and from here on the run is the state tasks' code path
@@ -134,7 +134,7 @@ def prepare_image_task(config: RunConfig, ds: ImageDataset, *, progress: Progres
         params, ft_record = cached_finetune(config.seed, model, enc_params, record, ds, warm, q.both_y[: tc.warmup], q.mode.max_len,
                                             im, beta, progress)
         enc_params = params["encoder"]
-        if im.head_fit != "warmup":  # finetuned, or auto where the image defaults did not set it
+        if im.head_fit == "finetuned":
             theta_star = np.asarray(params["head"], np.float32)
         record = {**record, **ft_record}
         timing["finetune_s"] = time.perf_counter() - t0
