@@ -63,6 +63,8 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # ... in the state tasks' subspace: the SVD of its SGD iterates, d = 200
     "ekf-active-head-warmup-svd": {"method": "ekf", "acquisition": "infogain", "head_fit": "warmup",
                                    "method_options": {"subspace": "svd", "subspace_dim": 200}},
+    # a prior five times wider (W = 0.35): a softer predictive around a single overconfident head
+    "ekf-active-prior-wide": {"method": "ekf", "acquisition": "infogain", "method_options": {"prior_var": 0.35}},
     # the fine-tuned head with its own scale as one subspace direction (a learnable temperature)
     "ekf-active-scale": {"method": "ekf", "acquisition": "infogain", "method_options": {"scale_direction": True}},
     # the paper's backbone: hours a run on 2 CPU cores, minutes on a GPU (not in the default set)
