@@ -65,6 +65,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
                                    "method_options": {"subspace": "svd", "subspace_dim": 200}},
     # a prior five times wider (W = 0.35): a softer predictive around a single overconfident head
     "ekf-active-prior-wide": {"method": "ekf", "acquisition": "infogain", "method_options": {"prior_var": 0.35}},
+    "ekf-random-prior-wide": {"method": "ekf", "acquisition": "random", "method_options": {"prior_var": 0.35}},
     # the fine-tuned head with its own scale as one subspace direction (a learnable temperature)
     "ekf-active-scale": {"method": "ekf", "acquisition": "infogain", "method_options": {"scale_direction": True}},
     # the paper's backbone: hours a run on 2 CPU cores, minutes on a GPU (not in the default set)
