@@ -40,6 +40,12 @@ Options beyond the paper (off by default; measurements in BENCHMARKS.md):
   subspace's trailing directions, which the trajectory barely explored, no longer carry as
   much prior uncertainty as its leading ones, so acquisition does not rank pairs by how
   much they depend on them.
+- ``scale_direction=True``: the subspace's last column is θ* itself (not unit-norm), so
+  its coordinate c gives (1 + c)·θ*, an output scale the filter can learn; meant for an
+  overconfident θ* (the fine-tuned head on image data), unstable there (BENCHMARKS.md,
+  "Pixels").
+- ``sgd.optimizer="adam"``: the warm-up fit with Adam instead of SGD with momentum (as the
+  baselines train their networks).
 - ``obs_noise="vb"``: the scalar measurement variance is learnt online from the
   innovations by variational Bayes, with an inverse-gamma belief IG(a, b) over it whose
   prior mean is obs_var/2 with ``obs_noise_count`` pseudo-observations (Särkkä &
