@@ -72,10 +72,12 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "warmrefit+epigq": ("epig", {**FIXED, **WARM_REFIT, "epig_estimator": "quadratic"}),
     "shaped": ("infogain", {**FIXED, "method.options.prior_shape": "iterates"}),
     "curvature": ("infogain", {**FIXED, "method.options.prior_curvature": True}),
+    "power": ("infogain", {**FIXED, "selection": "power"}),
+    "power2": ("infogain", {**FIXED, "selection": "power", "selection_power": 2.0}),
 }
 
 
-_ACTIVE_ONLY = ("selection", "epig_targets", "epig_estimator")  # settings a random-query run ignores
+_ACTIVE_ONLY = ("selection", "selection_power", "epig_targets", "epig_estimator")  # settings a random-query run ignores
 
 
 def _random_settings(variant: str) -> dict[str, Any]:
@@ -99,6 +101,7 @@ def config_of(variant: str, task: str, acq: str, seed: int):
     acquisition = active if acq == "active" else "random"
     if acquisition == "random":
         flat.pop("selection", None)
+        flat.pop("selection_power", None)
     return prefekf.RunConfig(dataset=dataset, dataset_seed=dataset_seed, method="ekf", acquisition=acquisition, budget=60,
                              pool_size=20_000, test_size=1_000, warmup=8, test_split="pairs", seed=seed, **flat)
 
