@@ -15,7 +15,7 @@ rewritten after every run, so a killed benchmark keeps what it measured):
   (``--pretrain-steps 0``) against the self-supervised one, the paper's mean-pooled
   embeddings (``--pooling mean``) against per-frame rewards, and θ* from the filter's own
   warm-up on the embeddings (``--head-fit warmup``, with SGD, Adam or the SVD subspace, the
-  ``*-head-warmup*`` variants) or with a learnable scale (``-o scale_direction=true``)
+  ``*-head-warmup*`` variants) or with a learnable scale (``-o scale_direction=true``, of the whole θ* or, with ``-o scale_layers=last``, of its output layer)
   against the paper's fine-tuned head. ``--dataset-seed 1`` runs them on the tuning data. Final test log-likelihood,
   accuracy, reward quality and time per run. The ``*-resnet18`` variants (``--encoder
   resnet18``: EKF active and random, ensemble, dropout) are for a GPU and run only when
@@ -68,6 +68,11 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "ekf-random-prior-wide": {"method": "ekf", "acquisition": "random", "method_options": {"prior_var": 0.35}},
     # the fine-tuned head with its own scale as one subspace direction (a learnable temperature)
     "ekf-active-scale": {"method": "ekf", "acquisition": "infogain", "method_options": {"scale_direction": True}},
+    # ... the output layer's scale only: exactly a temperature on the logits, linear in its coordinate
+    "ekf-active-scale-last": {"method": "ekf", "acquisition": "infogain",
+                              "method_options": {"scale_direction": True, "scale_layers": "last"}},
+    "ekf-random-scale-last": {"method": "ekf", "acquisition": "random",
+                              "method_options": {"scale_direction": True, "scale_layers": "last"}},
     # the paper's backbone: hours a run on 2 CPU cores, minutes on a GPU (not in the default set)
     "ekf-active-resnet18": {"method": "ekf", "acquisition": "infogain", "encoder": "resnet18"},
     "ekf-random-resnet18": {"method": "ekf", "acquisition": "random", "encoder": "resnet18"},

@@ -660,3 +660,42 @@ def test_scale_direction_is_theta_star_itself(subspace):
     z[-1] = -0.3
     theta = np.asarray(scaled.basis, np.float64) @ z + np.asarray(scaled.offset, np.float64)
     np.testing.assert_allclose(theta, 0.7 * np.asarray(plain.offset, np.float64), rtol=1e-6, atol=1e-7)
+
+
+def _numpy_reward(model: RewardMLP, theta: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """An independent float64 forward pass of the ReLU MLP (layout: weights [in, out], bias)."""
+    h = x
+    for i, (w, b, fan_in, fan_out) in enumerate(model.layer_slices):
+        h = h @ theta[w:b].reshape(fan_in, fan_out) + theta[b : b + fan_out]
+        if i < len(model.layer_slices) - 1:
+            h = np.maximum(h, 0.0)
+    return h[..., 0]
+
+
+def test_scale_direction_last_layer_is_an_exact_output_scale():
+    """``scale_layers="last"``: the last column is θ*'s output layer (zeros elsewhere), so
+    θ* + c·column gives the reward (1 + c)·r_θ*(s) exactly — checked with a float64 NumPy
+    forward pass — while ``"all"`` (θ* itself) does not for a 3-layer network."""
+    model = RewardMLP(obs_dim=3, hidden=(8, 8))
+    warm = _pairs(jax.random.key(0), 8)
+    cfg = dict(subspace="random", subspace_dim=12, sgd=SGDConfig(num_steps=40, burnin=0))
+    last = make_ekf(model, EKFConfig(scale_direction=True, scale_layers="last", **cfg)).init(jax.random.key(1), warm, 10)
+    whole = make_ekf(model, EKFConfig(scale_direction=True, **cfg)).init(jax.random.key(1), warm, 10)
+    offset = np.asarray(last.offset, np.float64)
+    start, stop = model.last_layer_slice
+    col = np.asarray(last.basis[:, -1], np.float64)
+    np.testing.assert_array_equal(col[:start], 0.0)
+    np.testing.assert_array_equal(col[start:stop], offset[start:stop])
+    np.testing.assert_array_equal(np.asarray(last.basis[:, :-1]), np.asarray(whole.basis[:, :-1]))
+    x = np.asarray(jax.random.normal(jax.random.key(2), (50, 3)), np.float64)
+    r_star = _numpy_reward(model, offset, x)
+    assert np.std(r_star) > 1e-3  # a non-trivial θ*
+    for c in (-0.6, 0.25, 1.5):
+        z = np.zeros(12)
+        z[-1] = c
+        np.testing.assert_allclose(_numpy_reward(model, np.asarray(last.basis, np.float64) @ z + offset, x),
+                                   (1.0 + c) * r_star, rtol=1e-9, atol=1e-12)
+    z = np.zeros(12)
+    z[-1] = 0.5
+    whole_r = _numpy_reward(model, np.asarray(whole.basis, np.float64) @ z + offset, x)
+    assert not np.allclose(whole_r, 1.5 * r_star, rtol=1e-3)  # rescaling every layer is not an output scale

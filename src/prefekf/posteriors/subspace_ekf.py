@@ -43,7 +43,8 @@ Options beyond the paper (off by default; measurements in BENCHMARKS.md):
 - ``scale_direction=True``: the subspace's last column is θ* itself (not unit-norm), so
   its coordinate c gives (1 + c)·θ*, an output scale the filter can learn; meant for an
   overconfident θ* (the fine-tuned head on image data), unstable there (BENCHMARKS.md,
-  "Pixels").
+  "Pixels"). With ``scale_layers="last"`` the column is θ*'s output layer alone, so c
+  scales the reward exactly, r = (1 + c)·r* (a temperature on the logits, linear in c).
 - ``sgd.optimizer="adam"``: the warm-up fit with Adam instead of SGD with momentum (as the
   baselines train their networks).
 - ``obs_noise="vb"``: the scalar measurement variance is learnt online from the
@@ -94,6 +95,7 @@ __all__ = ["EKFConfig", "EKFState", "EKFVBState", "EKFRefitState", "EKFInfo", "E
 
 OBS_NOISE_MODES = ("fixed", "vb", "moment")
 REFIT_STARTS = ("init", "mean")
+SCALE_LAYERS = ("all", "last")
 PRIOR_VAR_MODES = ("fixed", "evidence")
 PRIOR_SHAPES = ("isotropic", "iterates")
 #: ``prior_shape="iterates"``: a direction's prior variance is at least this fraction of W,
@@ -137,6 +139,8 @@ class EKFConfig:
                                "W_j proportional to the SGD iterates' variance along direction j, with trace d·W.")
     scale_direction: bool = setting(False, help="Make the subspace's last direction θ* itself (not unit-norm): its coordinate "
                                     "c rescales the whole network to (1 + c)·θ*, a learnable output temperature.")
+    scale_layers: str = setting("all", choices=SCALE_LAYERS, help="scale_direction: all (θ* itself) or last (θ*'s output "
+                                "layer only, zero elsewhere: exactly the output scale, r = (1 + c)·r*).")
     prior_curvature: bool = setting(False, help="Start from the Laplace covariance of the labels θ* was fitted to "
                                     "(warm-up, and every re-fit) instead of the prior W·I.")
     sgd: SGDConfig = setting(factory=SGDConfig, help="SGD of the subspace warm-up.")
@@ -260,11 +264,22 @@ class _Parts:
         d = config.subspace_dim
         basis = sub.basis.astype(theta0.dtype)
         if config.scale_direction:  # θ(c·e_d) = (1 + c)·θ*: the filter can learn how sharp θ* is
-            basis = basis.at[:, -1].set(sub.offset.astype(theta0.dtype))
+            basis = basis.at[:, -1].set(self.scale_column(sub.offset.astype(theta0.dtype)))
         cov = self.prior_var(basis, sub.offset, pairs) * jnp.diag(self.prior_shape(sub, d, theta0.dtype))
         if config.prior_curvature:
             cov = self.fitted_curvature(cov, basis, sub.offset, pairs)
         return EKFState(mean=jnp.zeros((d,), theta0.dtype), cov=cov, basis=basis, offset=sub.offset)
+
+    def scale_column(self, offset: Array) -> Array:
+        """``scale_direction``'s column ``[P]``: θ* (``scale_layers="all"``), or θ*'s output
+        layer with zeros elsewhere (``"last"``). The latter leaves the features unchanged, so
+        θ* + c·column has reward exactly (1 + c)·r_θ*(s) and logits (1 + c)·l: the
+        measurement is linear in c up to the sigmoid, where rescaling every layer of a
+        multi-layer network is a polynomial of degree depth + 1 in c."""
+        if self.config.scale_layers == "all":
+            return offset
+        start, stop = self.model.last_layer_slice
+        return jnp.zeros_like(offset).at[start:stop].set(offset[start:stop])
 
     def prior_shape(self, sub, d: int, dtype) -> Array:
         """Per-direction factors ``[d]`` on W, mean 1: ones (``isotropic``), or with
