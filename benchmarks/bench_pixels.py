@@ -15,8 +15,9 @@ rewritten after every run, so a killed benchmark keeps what it measured):
   (``--pretrain-steps 0``) against the self-supervised one, the paper's mean-pooled
   embeddings (``--pooling mean``) against per-frame rewards, and θ* from the filter's own
   warm-up on the embeddings (``--head-fit warmup``, with SGD, Adam or the SVD subspace, the
-  ``*-head-warmup*`` variants) or with a learnable scale (``-o scale_direction=true``, of the whole θ* or, with ``-o scale_layers=last``, of its output layer)
-  against the paper's fine-tuned head. ``--dataset-seed 1`` runs them on the tuning data. Final test log-likelihood,
+  ``*-head-warmup*`` variants) or with a learnable scale (``-o scale_direction=true``: of
+  the whole θ*, or with ``-o scale_layers=last`` of its output layer, the ``*-scale*``
+  variants) against the paper's fine-tuned head. ``--dataset-seed 1`` runs them on the tuning data. Final test log-likelihood,
   accuracy, reward quality and time per run. The ``*-resnet18`` variants (``--encoder
   resnet18``: EKF active and random, ensemble, dropout) are for a GPU and run only when
   named: ``--part quality --variants ekf-active-resnet18 ekf-random-resnet18
