@@ -74,6 +74,7 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "curvature": ("infogain", {**FIXED, "method.options.prior_curvature": True}),
     "power": ("infogain", {**FIXED, "selection": "power"}),
     "power2": ("infogain", {**FIXED, "selection": "power", "selection_power": 2.0}),
+    "power4": ("infogain", {**FIXED, "selection": "power", "selection_power": 4.0}),
 }
 
 
@@ -102,6 +103,9 @@ def config_of(variant: str, task: str, acq: str, seed: int):
     if acquisition == "random":
         flat.pop("selection", None)
         flat.pop("selection_power", None)
+    else:  # spelled out: the library's default selection is PreferenceEKF's power rule now
+        flat.setdefault("selection", "argmax")
+        flat.setdefault("selection_power", 1.0)
     return prefekf.RunConfig(dataset=dataset, dataset_seed=dataset_seed, method="ekf", acquisition=acquisition, budget=60,
                              pool_size=20_000, test_size=1_000, warmup=8, test_split="pairs", seed=seed, **flat)
 

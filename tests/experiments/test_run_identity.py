@@ -15,7 +15,7 @@ import pytest
 
 from prefekf.app.binding import check_store_meta, claim_store
 from prefekf.app.store import AnswerStore, StoreError
-from prefekf.experiments.sweeps.execute import _with_recorded_option_defaults
+from prefekf.experiments.sweeps.execute import _with_recorded_defaults
 from prefekf.experiments.sweeps.plan import plan
 from prefekf.experiments.sweeps.spec import SweepSpec
 from prefekf.learning.config import ADDED_SETTINGS, RunConfig, config_from_dict
@@ -29,12 +29,16 @@ def test_a_published_sweep_folder_resumes_with_its_recorded_run_ids(record, tmp_
     (tmp_path / "sweep.json").write_text(json.dumps(recorded))
     spec = dict(recorded["spec"])
     spec["tasks"] = [t for t in spec["tasks"] if not t.startswith("/")]  # SOAR paths of that machine
-    resumed = _with_recorded_option_defaults(SweepSpec(**spec), tmp_path)
+    resumed = _with_recorded_defaults(SweepSpec(**spec), tmp_path)
     assert resumed.base["option_defaults"] == "paper"
     planned = {p.run_id for p in plan(resumed)}
     assert planned and planned <= {r["run_id"] for r in recorded["runs"]}
-    assert {p.run_id for p in plan(SweepSpec(**spec))} == planned  # the default is still the paper's
-    refit = SweepSpec(**{**spec, "base": {**spec["base"], "option_defaults": "refit"}})
+    assert {p.config.acquisition.selection for p in plan(resumed)} == {"argmax"}  # as those runs were made
+    today = {p.run_id for p in plan(SweepSpec(**spec))}  # a new folder: PreferenceEKF's power selection
+    assert {i for i in today if "/ekf_" not in i} == {i for i in planned if "/ekf_" not in i}  # the baselines: the same runs
+    assert not {i for i in today if "/ekf_infogain" in i} & planned  # the EKF's active runs: other runs, other ids
+    refit = SweepSpec(**{**spec, "base": {**spec["base"], "option_defaults": "refit", "selection": "argmax",
+                                          "selection_power": 1.0}})
     fresh = {p.run_id for p in plan(refit) if "/ekf_" in p.run_id}
     assert fresh and not fresh & planned  # the re-fitting filter: other runs, other ids
     assert {p.run_id for p in plan(refit) if "/ekf_" not in p.run_id} <= planned  # the baselines: the same runs
@@ -42,10 +46,40 @@ def test_a_published_sweep_folder_resumes_with_its_recorded_run_ids(record, tmp_
 
 def test_a_sweep_folder_made_with_the_refit_defaults_resumes_with_them(tmp_path):
     (tmp_path / "sweep.json").write_text(json.dumps({"name": "x", "option_defaults": "refit"}))
-    resumed = _with_recorded_option_defaults(SweepSpec(tasks=("synthetic",)), tmp_path)
+    resumed = _with_recorded_defaults(SweepSpec(tasks=("synthetic",)), tmp_path)
     assert resumed.base["option_defaults"] == "refit"
     chosen = SweepSpec(tasks=("synthetic",), base={"option_defaults": "paper"})
-    assert _with_recorded_option_defaults(chosen, tmp_path) is chosen  # a spec that chooses keeps its choice
+    assert _with_recorded_defaults(chosen, tmp_path).base == chosen.base  # a spec that chooses keeps its choice
+
+
+def test_a_sweep_folder_resumes_with_the_selection_rules_it_recorded(tmp_path):
+    spec = SweepSpec(tasks=("synthetic",), methods=("ekf", "dropout"))
+    (tmp_path / "sweep.json").write_text(json.dumps({"name": "x"}))  # made before the methods had their own
+    old = _with_recorded_defaults(spec, tmp_path)
+    assert {(p.config.acquisition.selection, p.config.acquisition.selection_power) for p in plan(old)} == {("argmax", 1.0)}
+    (tmp_path / "sweep.json").write_text(json.dumps({"name": "x", "selection_defaults": {"ekf": ["power", 2.0]}}))
+    made_today = {(p.config.method.name, p.config.acquisition.selection, p.config.acquisition.selection_power)
+                  for p in plan(_with_recorded_defaults(spec, tmp_path))}
+    assert made_today == {("ekf", "power", 2.0), ("dropout", "argmax", 1.0)}
+    assert {p.run_id for p in plan(_with_recorded_defaults(spec, tmp_path))} == {p.run_id for p in plan(spec)}
+    chosen = SweepSpec(tasks=("synthetic",), base={"selection": "argmax"})
+    resumed = _with_recorded_defaults(chosen, tmp_path)
+    assert {p.config.acquisition.selection for p in plan(resumed)} == {"argmax"}  # a spec that chooses keeps its choice
+
+
+def test_each_method_has_its_own_selection_and_an_old_record_keeps_argmax():
+    ekf, dropout = RunConfig(), RunConfig(method="dropout")
+    assert (ekf.acquisition.selection, ekf.acquisition.selection_power) == ("power", 2.0)
+    assert (dropout.acquisition.selection, dropout.acquisition.selection_power) == ("argmax", 1.0)
+    assert ekf.replace(method="dropout") == dropout and dropout.replace(method="ekf") == ekf  # the new method's own
+    chosen = RunConfig(selection="argmax")
+    assert chosen.replace(method="dropout").acquisition.selection == "argmax"  # a given rule is kept
+    assert RunConfig(method="dropout", selection="power").acquisition.selection_power == 1.0
+    old = ekf.to_dict()
+    del old["acquisition"]["selection"], old["acquisition"]["selection_power"]  # a record from before --selection
+    assert config_from_dict(old) == RunConfig(selection="argmax", selection_power=1.0)
+    assert config_from_dict(ekf.to_dict()) == ekf  # a record made today keeps its rule
+    assert ekf.identity()["acquisition"]["selection"] == "power"  # and it names the run
 
 
 def test_a_recorded_config_without_option_defaults_runs_the_papers_filter():
@@ -123,6 +157,22 @@ def test_an_old_store_continues_with_the_papers_options_unless_they_are_chosen(t
     claim, config = claim_store(path2, expected_of, RunConfig(), adopt_option_defaults=True)
     claim.release()
     assert config == refit  # a store made with the re-fit goes on with it
+
+
+def test_an_old_store_continues_with_argmax_unless_the_rule_is_chosen(tmp_path):
+    path = tmp_path / "labels.sqlite"
+    legacy = RunConfig(selection="argmax", selection_power=1.0)
+    record = legacy.to_dict()
+    record.pop("runtime", None)
+    del record["acquisition"]["selection"], record["acquisition"]["selection_power"]  # made before --selection
+    meta, _ = _meta(record)
+    AnswerStore.claim(path).open(meta).close()
+    expected_of = lambda c: _meta({})[1]  # noqa: E731
+    claim, config = claim_store(path, expected_of, RunConfig(), adopt_selection=True)
+    claim.release()
+    assert config == legacy  # the EKF's new default does not change a store's queries
+    with pytest.raises(StoreError, match="selection"):
+        claim_store(path, expected_of, RunConfig(), adopt_selection=False)  # chosen explicitly: refused
 
 
 def test_the_input_features_rename_only_the_builtin_maze_runs():

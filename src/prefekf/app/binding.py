@@ -38,19 +38,26 @@ def check_store_meta(path: Path, meta: dict[str, str], expected: dict[str, str],
 
 
 def claim_store(path: str | os.PathLike, expected_of: Callable[[RunConfig], dict[str, str]], config: RunConfig, *,
-                adopt_option_defaults: bool = False) -> tuple[StoreClaim, RunConfig]:
+                adopt_option_defaults: bool = False, adopt_selection: bool = False) -> tuple[StoreClaim, RunConfig]:
     """The store's writer lock and the session's config, an existing store checked against
     ``expected_of(config)`` (see :meth:`AnswerStore.claim`: a refusal changes no file);
     :meth:`StoreClaim.open` it once the session is ready to write. With
     ``adopt_option_defaults`` an existing store's ``option_defaults`` replaces the config's
-    (a store made before the setting existed: ``paper``), so it continues as it was made."""
+    (a store made before the setting existed: ``paper``), and with ``adopt_selection`` its
+    selection rule and exponent (a store made before the methods had their own: ``argmax``,
+    1), so it continues as it was made."""
     claim = AnswerStore.claim(path)
     try:
         if claim.meta is not None:
-            recorded = with_added_legacy(json.loads(claim.meta["config"])).get("method", {})
-            stored = recorded.get("option_defaults") if isinstance(recorded, dict) else None
+            recorded = with_added_legacy(json.loads(claim.meta["config"]))
+            method, acq = (recorded.get(k) if isinstance(recorded.get(k), dict) else {} for k in ("method", "acquisition"))
+            stored = method.get("option_defaults")
             if adopt_option_defaults and stored is not None and stored != config.method.option_defaults:
                 config = config.replace(option_defaults=stored)
+            for name in ("selection", "selection_power"):
+                stored = acq.get(name)
+                if adopt_selection and stored is not None and stored != getattr(config.acquisition, name):
+                    config = config.replace(**{name: stored})
             check_store_meta(claim.path, claim.meta, expected_of(config), config)
     except BaseException:
         claim.release()

@@ -70,13 +70,14 @@ class AnnotationSession:
     ``engine`` reuses the compiled steps of another session with the same config;
     ``on_media(segments, rank)`` hears the segments about to be shown (rank 0: the query
     shown now; 1 + k: the query after the k-th likeliest answer), to render them early;
-    ``adopt_option_defaults``: an existing store goes on with its own option defaults
-    (:func:`~prefekf.app.binding.claim_store`), for a caller that did not choose them."""
+    ``adopt_option_defaults`` / ``adopt_selection``: an existing store goes on with its own
+    option defaults / selection rule (:func:`~prefekf.app.binding.claim_store`), for a
+    caller that did not choose them."""
 
     def __init__(self, config: RunConfig, store: str | os.PathLike | None = None, *, annotator: str = "default",
                  shared_posterior: bool = False, speculate: bool = True, dataset: TrajectoryDataset | None = None,
                  on_media: Callable[[list, int], None] | None = None, engine: Engine | None = None,
-                 adopt_option_defaults: bool = True):
+                 adopt_option_defaults: bool = True, adopt_selection: bool = True):
         self.config, self.default_annotator = config, check_annotator(annotator)
         self.shared, self.speculate, self._on_media = bool(shared_posterior), bool(speculate), on_media
         if engine is not None and dataset is not None and engine.task.dataset is not dataset:
@@ -84,7 +85,7 @@ class AnnotationSession:
         dataset = engine.task.dataset if engine is not None else dataset
         ds = dataset if dataset is not None else load_dataset(config.task.dataset, seed=config.task.dataset_seed, require_rewards=False)
         self.dataset, self.fingerprint = ds, dataset_fingerprint(ds)
-        claim = self._claim_store(store, adopt_option_defaults)  # checked, nothing changed yet: a refusal leaves the files as they were
+        claim = self._claim_store(store, adopt_option_defaults, adopt_selection)  # checked, nothing changed yet: a refusal leaves the files as they were
         config = self.config  # with an existing store's option defaults (see claim_store)
         try:
             if engine is not None and engine.config != config:
@@ -112,11 +113,12 @@ class AnnotationSession:
     def _meta(self, config: RunConfig | None = None) -> dict[str, str]:
         return store_meta(config or self.config, self.dataset, self.fingerprint, self.shared)
 
-    def _claim_store(self, path: str | os.PathLike | None, adopt_option_defaults: bool) -> StoreClaim:
+    def _claim_store(self, path: str | os.PathLike | None, adopt_option_defaults: bool, adopt_selection: bool) -> StoreClaim:
         if path is None:
             self._tmp = tempfile.TemporaryDirectory(prefix="prefekf-annotate-")
             path = Path(self._tmp.name) / "answers.db"
-        claim, self.config = claim_store(path, self._meta, self.config, adopt_option_defaults=adopt_option_defaults)
+        claim, self.config = claim_store(path, self._meta, self.config, adopt_option_defaults=adopt_option_defaults,
+                                         adopt_selection=adopt_selection)
         return claim
 
     def _rebuild(self, key: str, upto: int | None = None) -> _Posterior:

@@ -80,7 +80,8 @@ def annotate(
         console.print("preparing queries and compiling the step functions…", highlight=False)
         session = AnnotationSession(config, store, annotator=annotator, shared_posterior=shared_posterior, speculate=speculate,
                                     dataset=ds, on_media=media.prerender,
-                                    adopt_option_defaults="option_defaults" not in settings)
+                                    adopt_option_defaults="option_defaults" not in settings,
+                                    adopt_selection=not {"selection", "selection_power"} & set(settings))
     except BaseException as e:
         if sock is not None:
             sock.close()

@@ -143,8 +143,10 @@ class AcquisitionConfig:
     """How the next query is chosen (paper §4: arg-max InfoGain over the pool)."""
 
     name: str = setting("infogain", choices=_acquisitions, help="Acquisition score: infogain, disagreement, entropy, epig or random.")
-    selection: str = setting("argmax", choices=_selections, help="Pick the next query: argmax (the paper) or power (a draw ∝ score^power).")
-    selection_power: float = setting(1.0, gt=0.0, help="Exponent of --selection power.")
+    selection: str | None = setting(None, choices=_selections, help="Pick the next query: argmax (the paper) or power (a draw "
+                                    "∝ score^power); default: the method's (power for PreferenceEKF, argmax for the baselines).")
+    selection_power: float | None = setting(None, gt=0.0, help="Exponent of --selection power; default: the method's (2 for "
+                                            "PreferenceEKF, 1 for the baselines).")
     scoring: str = setting("amortised", choices=("exact", "amortised"),
                            help="Pool scoring: exact (fresh posterior draws every label) or amortised (draws kept, "
                                 "one group redrawn per label, importance-weighted; PreferenceEKF only).")
@@ -270,6 +272,12 @@ class RunConfig:
             object.__setattr__(self, name, build(cls, tree.get(name, {}), where=name))
         object.__setattr__(self, "budget", tree["budget"])
         object.__setattr__(self, "seed", tree["seed"])
+        rule, power = default_selection(self.method.name)
+        acq = self.acquisition  # the method's own selection defaults, recorded concretely
+        if acq.selection is None or acq.selection_power is None:
+            object.__setattr__(self, "acquisition", dataclasses.replace(
+                acq, selection=rule if acq.selection is None else acq.selection,
+                selection_power=power if acq.selection_power is None else acq.selection_power))
         check(self)
         if self.budget < 0 or self.seed < 0:
             field = "budget" if self.budget < 0 else "seed"
@@ -302,6 +310,11 @@ class RunConfig:
         """A copy with settings changed; keys are flat names or dotted paths
         (``replace(budget=10, **{"method.options.n_linearize": 3})``)."""
         tree = self.to_dict()
+        paths = {resolve_flat(k) if k not in SECTIONS else (k,) for k in changes}
+        if {("method",), ("method", "name")} & paths and ("acquisition",) not in paths:
+            for name, old in zip(("selection", "selection_power"), default_selection(self.method.name)):
+                if ("acquisition", name) not in paths and tree["acquisition"][name] == old:
+                    tree["acquisition"][name] = None  # another method: its own default
         leaves = []
         for key, value in changes.items():
             if key in SECTIONS and not isinstance(value, Mapping) and dataclasses.is_dataclass(value):
@@ -363,6 +376,27 @@ ADDED_SETTINGS: dict[tuple[str, ...], Any] = {
 }
 
 
+#: Settings whose default changed after records existed → the value a record without the
+#: key ran with (filled in by :func:`with_added_legacy`; unlike :data:`ADDED_SETTINGS` the
+#: value stays in a run's identity, where records always held it).
+CHANGED_DEFAULTS: dict[tuple[str, ...], Any] = {
+    ("acquisition", "selection"): "argmax",  # the only rule before --selection existed
+    ("acquisition", "selection_power"): 1.0,
+}
+
+#: Each method's selection rule and exponent where ``acquisition.selection`` /
+#: ``selection_power`` are not given: PreferenceEKF draws its query with probability ∝
+#: score² (power selection, PowerBALD's rule with exponent 2), which made its InfoGain
+#: queries beat random pairs where arg-max did not; the baselines keep the paper's arg-max
+#: (BENCHMARKS.md, "Active querying: diagnosis").
+DEFAULT_SELECTION: dict[str, tuple[str, float]] = {"ekf": ("power", 2.0)}
+
+
+def default_selection(method: str) -> tuple[str, float]:
+    """(rule, exponent) of :data:`DEFAULT_SELECTION` for ``method`` (``argmax``, 1 if unnamed)."""
+    return DEFAULT_SELECTION.get(method, ("argmax", 1.0))
+
+
 def without_added_defaults(tree: dict[str, Any]) -> dict[str, Any]:
     """``tree`` (a :meth:`RunConfig.to_dict` form, changed in place and returned) without
     the :data:`ADDED_SETTINGS` that hold their legacy value: one spelling for a record
@@ -405,7 +439,7 @@ def with_added_legacy(d: Mapping[str, Any]) -> dict[str, Any]:
     hold set to its legacy value: a record made before a setting existed runs as it ran."""
     d = json.loads(json.dumps(dict(d)))
     flat_of = {path: flat for flat, path in FLAT_NAMES.items()}
-    for path, legacy in ADDED_SETTINGS.items():
+    for path, legacy in {**ADDED_SETTINGS, **CHANGED_DEFAULTS}.items():
         section, name = path
         flat = flat_of.get(path, name)
         if isinstance(d.get(section), dict):

@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from ...common.extras import require
-from ...learning.config import ConfigError, RunConfig
+from ...learning.config import ConfigError, RunConfig, default_selection
 from ..runner import environment
 from ..rundir import RunDirError, is_complete, is_run_dir, read_json, write_json
 from .plan import RESULTS_SUBDIR, PlannedRun, plan
@@ -207,26 +207,39 @@ def run_sweep(
 ) -> SweepResult:
     """Run every incomplete run of ``spec`` into ``out`` (RESULTS_DIR) and return the counts
     (keyword arguments: :func:`run_jobs`)."""
-    spec = _with_recorded_option_defaults(spec, Path(out))
+    spec = _with_recorded_defaults(spec, Path(out))
     planned = plan(spec)
     record = {"name": spec.name, "grid": spec_summary(spec), "spec": spec.to_dict(),
-              "option_defaults": spec.base.get("option_defaults", RunConfig().method.option_defaults)}
+              "option_defaults": spec.base.get("option_defaults", RunConfig().method.option_defaults),
+              "selection_defaults": {m: list(default_selection(m)) for m in spec.methods}}
     return run_jobs(planned, out, record, execute=_execute, **kwargs)
 
 
-def _with_recorded_option_defaults(spec: SweepSpec, out: Path) -> SweepSpec:
-    """An existing sweep folder resumes with the option defaults its sweep.json records (a
-    folder made before that setting existed: ``paper``), unless the spec chooses them."""
-    if "option_defaults" in spec.base or "option_defaults" in spec.grid or any(
-            "option_defaults" in o for o in spec.method_overrides.values()):
-        return spec
+def _chosen(spec: SweepSpec, name: str) -> bool:
+    return name in spec.base or name in spec.grid or any(name in o for o in spec.method_overrides.values())
+
+
+def _with_recorded_defaults(spec: SweepSpec, out: Path) -> SweepSpec:
+    """An existing sweep folder resumes with the defaults its sweep.json records, unless
+    the spec chooses them: the option defaults (a folder made before that setting existed:
+    ``paper``) and each method's selection rule and exponent (a folder made before the
+    methods had their own: ``argmax``, 1)."""
     try:
         record = json.loads((out / "sweep.json").read_text())
     except (OSError, ValueError):
         return spec  # a new folder (an unreadable record is refused later, as before)
     if not isinstance(record, dict):
         return spec
-    return dataclasses.replace(spec, base={**spec.base, "option_defaults": record.get("option_defaults", "paper")})
+    if not _chosen(spec, "option_defaults"):
+        spec = dataclasses.replace(spec, base={**spec.base, "option_defaults": record.get("option_defaults", "paper")})
+    recorded = record.get("selection_defaults")
+    recorded = recorded if isinstance(recorded, dict) else {}
+    overrides = {}
+    for m in spec.methods:
+        rule, power = recorded.get(m) if isinstance(recorded.get(m), list) and len(recorded[m]) == 2 else ("argmax", 1.0)
+        chosen = {name: value for name, value in (("selection", rule), ("selection_power", power)) if not _chosen(spec, name)}
+        overrides[m] = {**spec.method_overrides.get(m, {}), **chosen}
+    return dataclasses.replace(spec, method_overrides={**spec.method_overrides, **overrides})
 
 
 def run_jobs(
