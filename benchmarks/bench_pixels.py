@@ -47,28 +47,34 @@ from typing import Any
 from common import Results, child_main, gemm_gflops, markdown_table, run_child
 
 TASKS = ("halfcheetah-mixed-pixels", "walker2d-mixed-pixels")
+#: the paper's rule, PreferenceEKF's default until 2026-12-25: the rows recorded before keep it
+ARGMAX = {"selection": "argmax", "selection_power": 1.0}
 VARIANTS: dict[str, dict[str, Any]] = {
-    "ekf-active": {"method": "ekf", "acquisition": "infogain"},
+    # PreferenceEKF's default since 2026-12-25: InfoGain queries drawn ∝ score² (--selection power)
+    "ekf-active-power": {"method": "ekf", "acquisition": "infogain", "selection": "power", "selection_power": 2.0},
+    "state-ekf-active-power": {"method": "ekf", "acquisition": "infogain", "model": "mlp", "selection": "power",
+                               "selection_power": 2.0},
+    "ekf-active": {"method": "ekf", "acquisition": "infogain", **ARGMAX},
     "ekf-random": {"method": "ekf", "acquisition": "random"},
     "ensemble-active": {"method": "ensemble", "acquisition": "infogain"},
     "dropout-active": {"method": "dropout", "acquisition": "infogain"},
-    "state-ekf-active": {"method": "ekf", "acquisition": "infogain", "model": "mlp"},
-    "ekf-active-random-encoder": {"method": "ekf", "acquisition": "infogain", "pretrain_steps": 0},
-    "ekf-active-mean-pooling": {"method": "ekf", "acquisition": "infogain", "pooling": "mean"},
+    "state-ekf-active": {"method": "ekf", "acquisition": "infogain", **ARGMAX, "model": "mlp"},
+    "ekf-active-random-encoder": {"method": "ekf", "acquisition": "infogain", **ARGMAX, "pretrain_steps": 0},
+    "ekf-active-mean-pooling": {"method": "ekf", "acquisition": "infogain", **ARGMAX, "pooling": "mean"},
     # θ* from the filter's own warm-up SGD on the embedded warm-up pairs (--head-fit warmup) ...
-    "ekf-active-head-warmup": {"method": "ekf", "acquisition": "infogain", "head_fit": "warmup"},
+    "ekf-active-head-warmup": {"method": "ekf", "acquisition": "infogain", **ARGMAX, "head_fit": "warmup"},
     "ekf-random-head-warmup": {"method": "ekf", "acquisition": "random", "head_fit": "warmup"},
     # ... with Adam, lr 1e-4, minibatches of 8 (how the baselines train their heads)
-    "ekf-active-head-warmup-adam": {"method": "ekf", "acquisition": "infogain", "head_fit": "warmup",
+    "ekf-active-head-warmup-adam": {"method": "ekf", "acquisition": "infogain", **ARGMAX, "head_fit": "warmup",
                                     "method_options": {"sgd": {"optimizer": "adam", "learning_rate": 1e-4, "batch_size": 8}}},
     # ... in the state tasks' subspace: the SVD of its SGD iterates, d = 200
-    "ekf-active-head-warmup-svd": {"method": "ekf", "acquisition": "infogain", "head_fit": "warmup",
+    "ekf-active-head-warmup-svd": {"method": "ekf", "acquisition": "infogain", **ARGMAX, "head_fit": "warmup",
                                    "method_options": {"subspace": "svd", "subspace_dim": 200}},
     # a prior five times wider (W = 0.35): a softer predictive around a single overconfident head
-    "ekf-active-prior-wide": {"method": "ekf", "acquisition": "infogain", "method_options": {"prior_var": 0.35}},
+    "ekf-active-prior-wide": {"method": "ekf", "acquisition": "infogain", **ARGMAX, "method_options": {"prior_var": 0.35}},
     "ekf-random-prior-wide": {"method": "ekf", "acquisition": "random", "method_options": {"prior_var": 0.35}},
     # the fine-tuned head with its own scale as one subspace direction (a learnable temperature)
-    "ekf-active-scale": {"method": "ekf", "acquisition": "infogain", "method_options": {"scale_direction": True}},
+    "ekf-active-scale": {"method": "ekf", "acquisition": "infogain", **ARGMAX, "method_options": {"scale_direction": True}},
     # ... the output layer's scale only: exactly a temperature on the logits, linear in its coordinate
     "ekf-active-scale-last": {"method": "ekf", "acquisition": "infogain",
                               "method_options": {"scale_direction": True, "scale_layers": "last"}},
@@ -81,8 +87,8 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "dropout-active-resnet18": {"method": "dropout", "acquisition": "infogain", "encoder": "resnet18"},
 }
 #: the quality table's rows; the θ* variants and ResNet18 run when named
-DEFAULT_VARIANTS = ["ekf-active", "ekf-random", "ensemble-active", "dropout-active", "state-ekf-active",
-                    "ekf-active-random-encoder", "ekf-active-mean-pooling"]
+DEFAULT_VARIANTS = ["ekf-active-power", "ekf-active", "ekf-random", "ensemble-active", "dropout-active", "state-ekf-active",
+                    "state-ekf-active-power", "ekf-active-random-encoder", "ekf-active-mean-pooling"]
 
 
 def _one_run(args: dict[str, Any]) -> dict[str, Any]:

@@ -13,7 +13,11 @@ from the pool. A selection rule then picks the next query among those not yet as
   labels (SOAR's success/failure from 7-d proprioception), many of those pairs are ones
   even a model fit to all training pairs gets wrong, and the posterior fits them
   (BENCHMARKS.md, "SOAR: active querying and the test split"). Sampling ∝ score keeps the preference for informative
-  pairs but spreads the queries over the pool; γ → ∞ recovers arg-max.
+  pairs but spreads the queries over the pool; γ → ∞ recovers arg-max. PreferenceEKF's
+  default (γ = 2): on its posterior, arg-max InfoGain picks the pairs with the most
+  disagreement along subspace directions that do not carry the test pairs' errors, and
+  taught it less than random pairs; the draw ∝ InfoGain² beat random pairs
+  (BENCHMARKS.md, "Active querying: diagnosis"). The baselines keep arg-max.
 """
 
 from __future__ import annotations
