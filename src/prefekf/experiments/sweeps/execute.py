@@ -172,6 +172,7 @@ class _Tracker:
             "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z") if finished else None,
             "status": "finished" if finished else "interrupted or running",
             "counts": c,
+            **{k: v for k, v in self.spec.items() if k not in ("name", "grid", "spec")},  # the defaults it was made with
             **self.extra,
             "runs": [{"run_id": p.run_id, "settings": p.settings, "status": self.status.get(p.run_id, "pending")}
                      for p in self.planned],
