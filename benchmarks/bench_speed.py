@@ -13,8 +13,9 @@ Parts (each measured run in its own process, so compile caches and memory do not
   log-likelihood and normalised AUC paired by seed, total time, scoring passes.
 - ``quality``: the queries amortised scoring asks, ranked among the pool by InfoGain
   under fresh draws (exact scoring's ranking) at every step.
-- ``ratios``: PreferenceEKF (the defaults, and ``--option-defaults refit``, which re-fits
-  its subspace every 10 labels) vs DeepEnsemble vs Dropout, back to back.
+- ``ratios``: PreferenceEKF (the defaults; ``--option-defaults refit``, which re-fits
+  its subspace every 10 labels; ``--selection argmax``, the paper's rule) vs DeepEnsemble
+  vs Dropout, back to back.
 - ``soar``: the authors' SOAR configuration (eggplant, held-out trajectories, test 1,020
   pairs, every remaining pair in the pool, B = 60).
 - ``kernel``: 2048³ GEMM rates (float32, bfloat16 → float32) and the scoring pass's share
@@ -173,6 +174,7 @@ def part_ratios(quick: bool, scoring: dict) -> dict:
     base = dict(budget=10, pool_size=5000, test_size=500) if quick else {}
     out = {m: _spawn("run", {"config": {**base, **scoring, "method": m}}) for m in ("ekf", "ensemble", "dropout")}
     out["ekf (refit)"] = _spawn("run", {"config": {**base, **scoring, "method": "ekf", "option_defaults": "refit"}})
+    out["ekf (argmax)"] = _spawn("run", {"config": {**base, **scoring, "method": "ekf", "selection": "argmax"}})  # the paper's rule
     return out
 
 
