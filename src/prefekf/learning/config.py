@@ -140,7 +140,8 @@ class MethodConfig:
 
 @dataclass(frozen=True)
 class AcquisitionConfig:
-    """How the next query is chosen (paper §4: arg-max InfoGain over the pool)."""
+    """How the next query is chosen (paper §4: arg-max InfoGain over the pool; PreferenceEKF
+    draws it ∝ InfoGain² by default, :data:`DEFAULT_SELECTION`)."""
 
     name: str = setting("infogain", choices=_acquisitions, help="Acquisition score: infogain, disagreement, entropy, epig or random.")
     selection: str | None = setting(None, choices=_selections, help="Pick the next query: argmax (the paper) or power (a draw "
@@ -376,19 +377,16 @@ ADDED_SETTINGS: dict[tuple[str, ...], Any] = {
 }
 
 
-#: Settings whose default changed after records existed → the value a record without the
-#: key ran with (filled in by :func:`with_added_legacy`; unlike :data:`ADDED_SETTINGS` the
-#: value stays in a run's identity, where records always held it).
+#: Settings whose default changed → the value a record without the key ran with (filled in
+#: by :func:`with_added_legacy`; unlike :data:`ADDED_SETTINGS` they stay in the identity).
 CHANGED_DEFAULTS: dict[tuple[str, ...], Any] = {
     ("acquisition", "selection"): "argmax",  # the only rule before --selection existed
     ("acquisition", "selection_power"): 1.0,
 }
 
-#: Each method's selection rule and exponent where ``acquisition.selection`` /
-#: ``selection_power`` are not given: PreferenceEKF draws its query with probability ∝
-#: score² (power selection, PowerBALD's rule with exponent 2), which made its InfoGain
-#: queries beat random pairs where arg-max did not; the baselines keep the paper's arg-max
-#: (BENCHMARKS.md, "Active querying: diagnosis").
+#: Each method's selection rule and exponent where not given: PreferenceEKF draws its query
+#: ∝ score² (power selection), with which its InfoGain queries beat random pairs where
+#: arg-max did not; the baselines keep the paper's arg-max (BENCHMARKS.md, "Active querying").
 DEFAULT_SELECTION: dict[str, tuple[str, float]] = {"ekf": ("power", 2.0)}
 
 
