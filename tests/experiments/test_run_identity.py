@@ -62,6 +62,9 @@ def test_a_sweep_folder_resumes_with_the_selection_rules_it_recorded(tmp_path):
                   for p in plan(_with_recorded_defaults(spec, tmp_path))}
     assert made_today == {("ekf", "power", 2.0), ("dropout", "argmax", 1.0)}
     assert {p.run_id for p in plan(_with_recorded_defaults(spec, tmp_path))} == {p.run_id for p in plan(spec)}
+    (tmp_path / "sweep.json").write_text(json.dumps({"name": "x", "selection_defaults": {"dropout": ["argmax", 1.0]}}))
+    extended = {(p.config.method.name, p.config.acquisition.selection) for p in plan(_with_recorded_defaults(spec, tmp_path))}
+    assert extended == {("ekf", "power"), ("dropout", "argmax")}  # a method added to a folder since: today's default
     chosen = SweepSpec(tasks=("synthetic",), base={"selection": "argmax"})
     resumed = _with_recorded_defaults(chosen, tmp_path)
     assert {p.config.acquisition.selection for p in plan(resumed)} == {"argmax"}  # a spec that chooses keeps its choice

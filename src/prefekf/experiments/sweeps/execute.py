@@ -233,11 +233,11 @@ def _with_recorded_defaults(spec: SweepSpec, out: Path) -> SweepSpec:
         return spec
     if not _chosen(spec, "option_defaults"):
         spec = dataclasses.replace(spec, base={**spec.base, "option_defaults": record.get("option_defaults", "paper")})
-    recorded = record.get("selection_defaults")
-    recorded = recorded if isinstance(recorded, dict) else {}
+    recorded = record.get("selection_defaults")  # absent: a folder made before the methods had their own
     overrides = {}
     for m in spec.methods:
-        rule, power = recorded.get(m) if isinstance(recorded.get(m), list) and len(recorded[m]) == 2 else ("argmax", 1.0)
+        got = recorded.get(m) if isinstance(recorded, dict) else ["argmax", 1.0]
+        rule, power = got if isinstance(got, list) and len(got) == 2 else default_selection(m)  # a method added since
         chosen = {name: value for name, value in (("selection", rule), ("selection_power", power)) if not _chosen(spec, name)}
         overrides[m] = {**spec.method_overrides.get(m, {}), **chosen}
     return dataclasses.replace(spec, method_overrides={**spec.method_overrides, **overrides})
