@@ -75,6 +75,10 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "power": ("infogain", {**FIXED, "selection": "power"}),
     "power2": ("infogain", {**FIXED, "selection": "power", "selection_power": 2.0}),
     "power4": ("infogain", {**FIXED, "selection": "power", "selection_power": 4.0}),
+    #: the default selection with the cheap warm re-fit, and with the Laplace prior
+    "power2+warmrefit": ("infogain", {**FIXED, "selection": "power", "selection_power": 2.0, **WARM_REFIT}),
+    "power2+curvature": ("infogain", {**FIXED, "selection": "power", "selection_power": 2.0,
+                                      "method.options.prior_curvature": True}),
     #: θ*'s output layer as the subspace's last direction: a temperature the filter learns
     "power2+scale": ("infogain", {**FIXED, "selection": "power", "selection_power": 2.0,
                                   "method.options.scale_direction": True, "method.options.scale_layers": "last"}),

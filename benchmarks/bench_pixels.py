@@ -80,15 +80,28 @@ VARIANTS: dict[str, dict[str, Any]] = {
                               "method_options": {"scale_direction": True, "scale_layers": "last"}},
     "ekf-random-scale-last": {"method": "ekf", "acquisition": "random",
                               "method_options": {"scale_direction": True, "scale_layers": "last"}},
+    # the annotation app's setting: no fine-tuning (the pretrained backbone frozen, θ* from the filter's warm-up)
+    "ekf-active-frozen": {"method": "ekf", "acquisition": "infogain", "finetune_steps": 0,
+                          "method_options": {"scale_direction": False}},
+    "ekf-active-frozen-scale-last": {"method": "ekf", "acquisition": "infogain", "finetune_steps": 0,
+                                     "method_options": {"scale_direction": True, "scale_layers": "last"}},
     # the paper's backbone: hours a run on 2 CPU cores, minutes on a GPU (not in the default set)
     "ekf-active-resnet18": {"method": "ekf", "acquisition": "infogain", "encoder": "resnet18"},
     "ekf-random-resnet18": {"method": "ekf", "acquisition": "random", "encoder": "resnet18"},
     "ensemble-active-resnet18": {"method": "ensemble", "acquisition": "infogain", "encoder": "resnet18"},
     "dropout-active-resnet18": {"method": "dropout", "acquisition": "infogain", "encoder": "resnet18"},
 }
-#: the quality table's rows; the θ* variants and ResNet18 run when named
-DEFAULT_VARIANTS = ["ekf-active-power", "ekf-active", "ekf-random", "ensemble-active", "dropout-active", "state-ekf-active",
-                    "state-ekf-active-power", "ekf-active-random-encoder", "ekf-active-mean-pooling"]
+#: the pixel EKF variants recorded before θ*'s output-scale direction became an image-data
+#: default (2026-12-25) keep running without it
+for _name in ("ekf-active-power", "ekf-active", "ekf-random", "ekf-active-random-encoder", "ekf-active-mean-pooling",
+              "ekf-active-head-warmup", "ekf-random-head-warmup", "ekf-active-head-warmup-adam", "ekf-active-head-warmup-svd",
+              "ekf-active-prior-wide", "ekf-random-prior-wide"):
+    VARIANTS[_name] = {**VARIANTS[_name], "method_options": {**VARIANTS[_name].get("method_options", {}), "scale_direction": False}}
+#: the quality table's rows (the first two: PreferenceEKF's defaults on image data); the θ*
+#: variants and ResNet18 run when named
+DEFAULT_VARIANTS = ["ekf-active-scale-last", "ekf-random-scale-last", "ekf-active-power", "ekf-active", "ekf-random",
+                    "ensemble-active", "dropout-active", "state-ekf-active", "state-ekf-active-power", "ekf-active-random-encoder",
+                    "ekf-active-mean-pooling"]
 
 
 def _one_run(args: dict[str, Any]) -> dict[str, Any]:

@@ -26,8 +26,10 @@ def test_image_defaults_apply_to_settings_left_at_their_state_default():
     cfg = RunConfig(dataset="x")
     eff, applied = image_defaults(cfg, True)
     assert (eff.task.warmup, eff.task.segment_length, eff.model.hidden) == (150, 10, (256, 256))
-    assert eff.method.options == {"subspace": "random", "subspace_dim": 500}
-    assert applied == {"warmup": 150, "segment_length": 10, "hidden": [256, 256], "subspace": "random", "subspace_dim": 500}
+    scale = {"scale_direction": True, "scale_layers": "last"}  # θ*'s output-scale direction (BENCHMARKS.md, "Pixels")
+    assert eff.method.options == {"subspace": "random", "subspace_dim": 500, **scale}
+    assert applied == {"warmup": 150, "segment_length": 10, "hidden": [256, 256], "subspace": "random", "subspace_dim": 500,
+                       **scale}
     assert image_defaults(cfg, False) == (cfg, {})
     # a run directory's recorded defaults, exactly: one made before a default existed keeps its old value
     old = {"warmup": 150, "hidden": [256, 256], "subspace": "random"}
@@ -37,6 +39,46 @@ def test_image_defaults_apply_to_settings_left_at_their_state_default():
     kept, _ = image_defaults(RunConfig(dataset="x", warmup=20, subspace_dim=64, model="mlp"), True)
     assert (kept.task.warmup, kept.task.segment_length, kept.model.hidden, kept.method.options) == (20, 10, (64, 64), {"subspace_dim": 64})
     assert image_defaults(RunConfig(dataset="x", image_defaults=False), True)[1] == {}
+    assert "scale_direction" not in image_defaults(RunConfig(dataset="x", method="dropout"), True)[0].method.options
+
+
+@pytest.mark.parametrize("given", [{"scale_direction": False}, {"scale_layers": "all"}])
+def test_the_output_scale_defaults_apply_together_or_not_at_all(given):
+    """Either option given, neither image default applies: ``-o scale_direction=false``
+    turns the direction off and ``-o scale_layers=all`` keeps the state default's off too."""
+    eff, applied = image_defaults(RunConfig(dataset="x", method_options=given), True)
+    assert eff.method.options == {**given, "subspace": "random", "subspace_dim": 500}
+    assert not {"scale_direction", "scale_layers"} & set(applied)
+
+
+@pytest.mark.parametrize("theta_star", [{"finetune_steps": 0}, {"head_fit": "warmup"}])
+def test_the_output_scale_default_is_for_the_fine_tuned_head_only(theta_star):
+    """Where θ* is the filter's own warm-up fit (no fine-tuning, as in the annotation app,
+    or ``--head-fit warmup``) the output-scale direction stays off, as on state data."""
+    eff, applied = image_defaults(RunConfig(dataset="x", **theta_star), True)
+    assert eff.method.options == {"subspace": "random", "subspace_dim": 500}
+    assert not {"scale_direction", "scale_layers"} & set(applied)
+
+
+def test_the_annotation_app_on_frames_runs_without_the_output_scale_direction():
+    from prefekf.app.records import image_annotation_config
+
+    ds = image_dataset(n_traj=3, length=12, size=16)
+    config = image_annotation_config(RunConfig(dataset="x"), ds)
+    assert config.image.finetune_steps == 0 and config.task.warmup == 150
+    assert config.method.options == {"subspace": "random", "subspace_dim": 500}
+
+
+def test_a_record_of_image_defaults_from_before_the_output_scale_applies_none_of_it():
+    """The table a sweep folder without a record of its image defaults gets
+    (:func:`image_default_table`, legacy): every default of its time, not the ones added since."""
+    from prefekf.learning.image_config import ADDED_IMAGE_DEFAULTS, image_default_table
+
+    legacy = image_default_table(legacy=True)
+    assert set(image_default_table()) - set(legacy) == set(ADDED_IMAGE_DEFAULTS) == {"scale_direction", "scale_layers"}
+    eff, applied = image_defaults(RunConfig(dataset="x"), True, legacy)
+    assert eff.method.options == {"subspace": "random", "subspace_dim": 500} and applied == legacy
+    assert image_defaults(RunConfig(dataset="x"), True, image_default_table())[0] == image_defaults(RunConfig(dataset="x"), True)[0]
     assert "image" not in RunConfig().to_dict() and RunConfig(encoder="resnet18").to_dict()["image"]["encoder"] == "resnet18"
 
 
@@ -223,6 +265,15 @@ def test_a_run_resumes_and_loads_with_the_image_defaults_it_recorded(ekf_run, tm
     assert resumed.config.method.options.get("subspace", "svd") == "svd"
     assert load_run(tmp_path / "cut").config.method.options.get("subspace", "svd") == "svd"
     assert load_run(root / "run").config.method.options["subspace"] == "random"
+    # a sweep folder made before the output-scale default hands its runs the table of that time
+    from prefekf.learning.image_config import image_default_table
+
+    assert res.config.method.options["scale_direction"] is True and res.config.method.options["scale_layers"] == "last"
+    legacy = run(cfg, tmp_path / "legacy", image_defaults=image_default_table(legacy=True))
+    assert "scale_direction" not in legacy.config.method.options and legacy.config.method.options["subspace"] == "random"
+    applied = json.loads((tmp_path / "legacy" / "config.json").read_text())["resolved"]["image"]["defaults_applied"]
+    assert "scale_direction" not in applied and "scale_direction" not in load_run(tmp_path / "legacy").config.method.options
+    assert legacy.rows[-1]["test_loglik"] != res.rows[-1]["test_loglik"]  # the direction changes what the filter learns
 
 
 @pytest.mark.slow

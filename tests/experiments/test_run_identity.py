@@ -15,7 +15,7 @@ import pytest
 
 from prefekf.app.binding import check_store_meta, claim_store
 from prefekf.app.store import AnswerStore, StoreError
-from prefekf.experiments.sweeps.execute import _with_recorded_defaults
+from prefekf.experiments.sweeps.recorded import with_recorded_defaults
 from prefekf.experiments.sweeps.plan import plan
 from prefekf.experiments.sweeps.spec import SweepSpec
 from prefekf.learning.config import ADDED_SETTINGS, RunConfig, config_from_dict
@@ -29,7 +29,7 @@ def test_a_published_sweep_folder_resumes_with_its_recorded_run_ids(record, tmp_
     (tmp_path / "sweep.json").write_text(json.dumps(recorded))
     spec = dict(recorded["spec"])
     spec["tasks"] = [t for t in spec["tasks"] if not t.startswith("/")]  # SOAR paths of that machine
-    resumed = _with_recorded_defaults(SweepSpec(**spec), tmp_path)
+    resumed = with_recorded_defaults(SweepSpec(**spec), tmp_path)
     assert resumed.base["option_defaults"] == "paper"
     planned = {p.run_id for p in plan(resumed)}
     assert planned and planned <= {r["run_id"] for r in recorded["runs"]}
@@ -46,27 +46,27 @@ def test_a_published_sweep_folder_resumes_with_its_recorded_run_ids(record, tmp_
 
 def test_a_sweep_folder_made_with_the_refit_defaults_resumes_with_them(tmp_path):
     (tmp_path / "sweep.json").write_text(json.dumps({"name": "x", "option_defaults": "refit"}))
-    resumed = _with_recorded_defaults(SweepSpec(tasks=("synthetic",)), tmp_path)
+    resumed = with_recorded_defaults(SweepSpec(tasks=("synthetic",)), tmp_path)
     assert resumed.base["option_defaults"] == "refit"
     chosen = SweepSpec(tasks=("synthetic",), base={"option_defaults": "paper"})
-    assert _with_recorded_defaults(chosen, tmp_path).base == chosen.base  # a spec that chooses keeps its choice
+    assert with_recorded_defaults(chosen, tmp_path).base == chosen.base  # a spec that chooses keeps its choice
 
 
 def test_a_sweep_folder_resumes_with_the_selection_rules_it_recorded(tmp_path):
     spec = SweepSpec(tasks=("synthetic",), methods=("ekf", "dropout"))
     (tmp_path / "sweep.json").write_text(json.dumps({"name": "x"}))  # made before the methods had their own
-    old = _with_recorded_defaults(spec, tmp_path)
+    old = with_recorded_defaults(spec, tmp_path)
     assert {(p.config.acquisition.selection, p.config.acquisition.selection_power) for p in plan(old)} == {("argmax", 1.0)}
     (tmp_path / "sweep.json").write_text(json.dumps({"name": "x", "selection_defaults": {"ekf": ["power", 2.0]}}))
     made_today = {(p.config.method.name, p.config.acquisition.selection, p.config.acquisition.selection_power)
-                  for p in plan(_with_recorded_defaults(spec, tmp_path))}
+                  for p in plan(with_recorded_defaults(spec, tmp_path))}
     assert made_today == {("ekf", "power", 2.0), ("dropout", "argmax", 1.0)}
-    assert {p.run_id for p in plan(_with_recorded_defaults(spec, tmp_path))} == {p.run_id for p in plan(spec)}
+    assert {p.run_id for p in plan(with_recorded_defaults(spec, tmp_path))} == {p.run_id for p in plan(spec)}
     (tmp_path / "sweep.json").write_text(json.dumps({"name": "x", "selection_defaults": {"dropout": ["argmax", 1.0]}}))
-    extended = {(p.config.method.name, p.config.acquisition.selection) for p in plan(_with_recorded_defaults(spec, tmp_path))}
+    extended = {(p.config.method.name, p.config.acquisition.selection) for p in plan(with_recorded_defaults(spec, tmp_path))}
     assert extended == {("ekf", "power"), ("dropout", "argmax")}  # a method added to a folder since: today's default
     chosen = SweepSpec(tasks=("synthetic",), base={"selection": "argmax"})
-    resumed = _with_recorded_defaults(chosen, tmp_path)
+    resumed = with_recorded_defaults(chosen, tmp_path)
     assert {p.config.acquisition.selection for p in plan(resumed)} == {"argmax"}  # a spec that chooses keeps its choice
 
 
@@ -176,6 +176,66 @@ def test_an_old_store_continues_with_argmax_unless_the_rule_is_chosen(tmp_path):
     assert config == legacy  # the EKF's new default does not change a store's queries
     with pytest.raises(StoreError, match="selection"):
         claim_store(path, expected_of, RunConfig(), adopt_selection=False)  # chosen explicitly: refused
+
+
+def test_an_old_pixel_store_continues_without_the_output_scale_default(tmp_path):
+    """An annotation store on image data made before the EKF's output-scale image default
+    goes on without it; a store that records it keeps it; options the person gave are never
+    dropped (a store without them is refused)."""
+    from prefekf.learning.image_config import image_defaults, image_options_added
+
+    asked = RunConfig(dataset="x")
+    today = image_defaults(asked, True)[0]
+    added = image_options_added(asked, today)
+    assert added == {"subspace", "subspace_dim", "scale_direction", "scale_layers"}
+    old = today.replace(method_options={"subspace": "random", "subspace_dim": 500})  # its image defaults then
+    path = tmp_path / "old.sqlite"
+    record = old.to_dict()
+    record.pop("runtime", None)
+    AnswerStore.claim(path).open(_meta(record)[0]).close()
+    expected_of = lambda c: _meta({})[1]  # noqa: E731
+    claim, config = claim_store(path, expected_of, today, image_options=added)
+    claim.release()
+    assert config == old
+    with pytest.raises(StoreError, match="scale_direction"):
+        claim_store(path, expected_of, today)  # the options given, not added by the defaults: refused
+    path2 = tmp_path / "new.sqlite"
+    record = today.to_dict()
+    record.pop("runtime", None)
+    AnswerStore.claim(path2).open(_meta(record)[0]).close()
+    claim, config = claim_store(path2, expected_of, today, image_options=added)
+    claim.release()
+    assert config == today
+
+
+def test_a_sweep_folder_without_a_record_of_its_image_defaults_runs_with_the_old_ones(tmp_path, monkeypatch):
+    """A sweep folder made before the output-scale image default (its sweep.json records no
+    ``image_defaults``) hands its runs the table of that time, and records it, so a later
+    resume does too; a new folder hands today's."""
+    from prefekf.experiments import runner
+    from prefekf.experiments.sweeps.execute import run_sweep
+    from prefekf.learning.image_config import image_default_table
+
+    seen = []
+
+    class Done:
+        final = {"test_loglik": -0.5}
+
+    def fake_run(config, out_dir, *, resume=False, image_defaults=None):
+        seen.append(image_defaults)
+        return Done()
+
+    monkeypatch.setattr(runner, "run", fake_run)
+    spec = SweepSpec(tasks=("synthetic",), methods=("ekf",), include_random=False)
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "sweep.json").write_text(json.dumps({"name": "x", "spec": spec.to_dict()}))
+    run_sweep(spec, old, backend="serial", show_progress=False)
+    assert seen == [image_default_table(legacy=True)]
+    assert json.loads((old / "sweep.json").read_text())["image_defaults"] == image_default_table(legacy=True)
+    seen.clear()
+    run_sweep(spec, tmp_path / "new", backend="serial", show_progress=False)
+    assert seen == [image_default_table()] and "scale_direction" in seen[0]
 
 
 def test_the_input_features_rename_only_the_builtin_maze_runs():

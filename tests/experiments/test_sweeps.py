@@ -164,9 +164,11 @@ def test_failed_run_is_recorded_not_fatal(tmp_path):
     assert sweep["spec"]["tasks"] == ["synthetic"] and sweep["spec"]["base"]["segment_length"] == 5000  # the grid, recorded
     # the defaults it was made with, recorded, so that resuming the folder plans the same runs
     assert sweep["selection_defaults"] == {"ekf": ["power", 2.0]} and sweep["option_defaults"] == "paper"
-    from prefekf.experiments.sweeps.execute import _with_recorded_defaults
+    assert sweep["image_defaults"]["scale_layers"] == "last" and sweep["image_defaults"]["subspace_dim"] == 500
+    from prefekf.experiments.sweeps.recorded import recorded_image_defaults, with_recorded_defaults
 
-    resumed = _with_recorded_defaults(spec, tmp_path / "res")
+    assert recorded_image_defaults(tmp_path / "res") == sweep["image_defaults"]
+    resumed = with_recorded_defaults(spec, tmp_path / "res")
     assert [p.run_id for p in sweeps.plan(resumed)] == [p.run_id for p in sweeps.plan(spec)] == [r["run_id"] for r in sweep["runs"]]
     assert not any(is_complete(p) for p in (tmp_path / "res" / "runs").rglob("*"))
     # refused before its run directory was made (README, run-directory rules): failures.json alone records it

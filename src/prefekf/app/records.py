@@ -244,8 +244,9 @@ def image_annotation_config(config: RunConfig, dataset: TrajectoryDataset, *, fi
     if finetune_given and config.image.finetune_steps > 0:
         raise ConfigError("--finetune-steps: prefekf annotate on image data freezes the pretrained backbone before the first "
                           "answer; pass 0 or leave it out")
-    config = image_defaults(config, True)[0]
-    return config.replace(finetune_steps=0) if uses_frames(config, True) else config
+    if uses_frames(config, True):
+        config = config.replace(finetune_steps=0)  # first: the defaults for a fine-tuned head do not apply
+    return image_defaults(config, True)[0]
 
 
 def segments_of(qs: QuerySet, i: int) -> tuple[Segment, Segment]:

@@ -222,16 +222,9 @@ def _resume_point(writer: RunWriter, config: RunConfig, method: PosteriorMethod,
                           scoring=scoring)
 
 
-def run(
-    config: RunConfig,
-    out_dir: str | os.PathLike | None = None,
-    *,
-    overwrite: bool = False,
-    resume: bool = False,
-    on_step: Callable[[dict[str, Any]], None] | None = None,
-    on_ready: Callable[[Task], None] | None = None,
-    on_phase: Callable[[str], None] | None = None,
-) -> Result:
+def run(config: RunConfig, out_dir: str | os.PathLike | None = None, *, overwrite: bool = False, resume: bool = False,
+        on_step: Callable[[dict[str, Any]], None] | None = None, on_ready: Callable[[Task], None] | None = None,
+        on_phase: Callable[[str], None] | None = None, image_defaults: dict[str, Any] | None = None) -> Result:
     """Run active preference learning as ``config`` says; write ``out_dir`` if given.
 
     ``out_dir`` is checked first (:func:`check_target`: ``overwrite`` replaces an earlier
@@ -240,11 +233,14 @@ def run(
     against the network — and only then is the directory created and locked
     (:meth:`RunWriter.open`), so a refused input leaves no run directory behind.
     ``on_phase`` hears "loading dataset", "preparing queries", "compiling", … as they start.
+    ``image_defaults``: the image defaults that exist for a run not started yet (a sweep
+    folder's record, :func:`~prefekf.learning.image_config.image_default_table`; None:
+    today's); a resumed run keeps the ones it recorded.
     """
     t0 = time.perf_counter()
     phase = on_phase or (lambda _: None)
     recorded_defaults = _check_out(config, out_dir, overwrite=overwrite, resume=resume) if out_dir is not None else None
-    prepared = _prepare(config, phase, on_ready, t0, recorded_defaults)
+    prepared = _prepare(config, phase, on_ready, t0, image_defaults if recorded_defaults is None else recorded_defaults)
     writer = RunWriter.open(out_dir, overwrite=overwrite, resume=resume, budget=config.budget) if out_dir is not None else None
     with RunWriter.guarding(writer):
         if writer is not None and writer.status == "complete":

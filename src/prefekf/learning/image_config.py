@@ -10,11 +10,19 @@ defaults writes no ``image`` table (``config.json`` of a state run is as it was)
 warm-up pairs, segments of 10 steps, a 2×256 head and a random subspace of d = 500 over the
 head; a setting left at its state-task default takes that value there: ``warmup`` 8 → 150,
 ``segment_length`` 50 → 10, and, with the conv model, ``hidden`` 64,64 → 256,256 and the
-EKF's ``subspace`` / ``subspace_dim`` (when not given as options) → random / 500. Any
-other value is kept; ``--no-image-defaults`` keeps the state defaults too. The values a
+EKF's ``subspace`` / ``subspace_dim`` (when not given as options) → random / 500. Since
+2026-12-25 the EKF on frames also gets θ*'s output-scale direction (``scale_direction`` /
+``scale_layers`` → true / last, unless either is given) where θ* is the fine-tuned head:
+the last subspace direction is that head's output layer, so the filter learns a
+temperature for a head which 150 pairs leave overconfident (BENCHMARKS.md, "Pixels"; with
+``finetune_steps`` 0 or ``head_fit`` warmup θ* is the filter's own warm-up fit and the
+direction stays off, as on state data). Any other value is kept;
+``--no-image-defaults`` keeps the state defaults too. The values a
 run used are recorded under ``resolved.image.defaults_applied`` in ``config.json``, and a
 run directory resumes and loads with the defaults it recorded, so a run made before an image
-default existed keeps the behaviour it was made with.
+default existed keeps the behaviour it was made with; a sweep folder records the table of
+image defaults it was made with (:data:`ADDED_IMAGE_DEFAULTS`: a folder without the record
+predates them), and an annotation store continues with the options it recorded.
 ``--model mlp`` on a built-in pixel task learns from the state vectors of the same steps
 (the state twin) with the same pairs and labels (the task defaults apply; the model
 defaults do not).
@@ -27,7 +35,8 @@ from typing import Any
 
 from ..common.fields import ConfigError, check, setting
 
-__all__ = ["ImageConfig", "REWARD_MODELS", "IMAGE_DEFAULTS", "image_defaults", "uses_frames"]
+__all__ = ["ImageConfig", "REWARD_MODELS", "IMAGE_DEFAULTS", "ADDED_IMAGE_DEFAULTS", "image_default_table", "image_defaults",
+           "image_options_added", "uses_frames"]
 
 REWARD_MODELS = ("auto", "conv", "mlp")
 #: Setting → (its state-task default, its image-data default); the model settings apply
@@ -35,8 +44,17 @@ REWARD_MODELS = ("auto", "conv", "mlp")
 IMAGE_DEFAULTS: dict[str, tuple[Any, Any]] = {
     "warmup": (8, 150), "segment_length": (50, 10), "hidden": ((64, 64), (256, 256)),
     "subspace": ("svd", "random"), "subspace_dim": (200, 500),
+    "scale_direction": (False, True), "scale_layers": ("all", "last"),
 }
-_EKF_OPTIONS = ("subspace", "subspace_dim")
+#: Image defaults added after the first pixel runs: a record of image defaults made before
+#: them (a sweep folder's, :func:`image_default_table`) does not hold them.
+ADDED_IMAGE_DEFAULTS = ("scale_direction", "scale_layers")
+_EKF_OPTIONS = ("subspace", "subspace_dim", "scale_direction", "scale_layers")
+#: EKF options applied together: given either, neither default applies
+_OPTION_GROUPS = {"scale_direction": ("scale_direction", "scale_layers"), "scale_layers": ("scale_direction", "scale_layers")}
+#: defaults for θ* = the fine-tuned head only (not ``--finetune-steps 0`` or ``--head-fit warmup``,
+#: where θ* is the filter's own warm-up fit, as on state data: measured worse there)
+_FINETUNED_HEAD_ONLY = ("scale_direction", "scale_layers")
 _TASK_SETTINGS = ("warmup", "segment_length")
 
 
@@ -81,7 +99,7 @@ class ImageConfig:
                             "the embedded warm-up pairs from a fresh head, as on state data; measured worse on the reported "
                             "pixel tasks, BENCHMARKS.md).")
     image_defaults: bool = setting(True, help="Image data: settings left at their state default take the image default "
-                                   "(warm-up 150, segments of 10, head 256,256, random subspace d = 500).")
+                                   "(warm-up 150, segments of 10, head 256,256, random subspace d = 500, the EKF's output-scale direction).")
     embed_chunk: int = setting(256, ge=1, help="Frame stacks per batch when embedding (memory only).")
 
     def __post_init__(self) -> None:
@@ -98,11 +116,25 @@ def uses_frames(config: Any, is_image: bool) -> bool:
     return is_image and model in ("auto", "conv")
 
 
+def image_default_table(legacy: bool = False) -> dict[str, Any]:
+    """``{setting: image default}`` of :data:`IMAGE_DEFAULTS` (JSON-ready; the form
+    :func:`image_defaults` takes as ``recorded``); ``legacy``: without
+    :data:`ADDED_IMAGE_DEFAULTS`, the table before they existed."""
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, (_, v) in IMAGE_DEFAULTS.items()
+            if not (legacy and k in ADDED_IMAGE_DEFAULTS)}
+
+
+def image_options_added(before: Any, after: Any) -> frozenset[str]:
+    """The method options ``after`` (``before`` with the image defaults applied) gained."""
+    return frozenset(set(after.method.options) - set(before.method.options))
+
+
 def image_defaults(config: Any, is_image: bool, recorded: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
     """``(effective config, {setting: value applied})`` on image data (module docstring);
     ``(config, {})`` otherwise. ``recorded``: the ``defaults_applied`` of a run directory,
     for resuming or loading it: exactly the defaults it recorded apply, so a run made before
-    an image default existed keeps the behaviour it was made with."""
+    an image default existed keeps the behaviour it was made with (or the
+    :func:`image_default_table` a sweep folder recorded: only those defaults exist)."""
     if not is_image or not config.image.image_defaults:
         return config, {}
     frames = uses_frames(config, is_image)
@@ -114,8 +146,10 @@ def image_defaults(config: Any, is_image: bool, recorded: dict[str, Any] | None 
             image_default = tuple(recorded[name]) if isinstance(recorded[name], list) else recorded[name]
         if name not in _TASK_SETTINGS and not frames:
             continue
+        if name in _FINETUNED_HEAD_ONLY and (config.image.finetune_steps == 0 or config.image.head_fit != "finetuned"):
+            continue
         if name in _EKF_OPTIONS:
-            if config.method.name != "ekf" or name in config.method.options:
+            if config.method.name != "ekf" or any(n in config.method.options for n in _OPTION_GROUPS.get(name, (name,))):
                 continue
             changes[f"method.options.{name}"] = image_default
         elif config.get(name) == state_default:

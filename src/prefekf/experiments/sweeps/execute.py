@@ -21,6 +21,7 @@ the spec, machine, date, Ray address and counts.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import os
@@ -38,6 +39,7 @@ from ...learning.config import ConfigError, RunConfig, default_selection
 from ..runner import environment
 from ..rundir import RunDirError, is_complete, is_run_dir, read_json, write_json
 from .plan import RESULTS_SUBDIR, PlannedRun, plan
+from .recorded import recorded_image_defaults, with_recorded_defaults
 from .spec import SweepSpec, spec_summary
 
 __all__ = ["SweepResult", "check_results_dir", "run_sweep", "run_jobs", "Execute"]
@@ -73,12 +75,15 @@ def worker_outcome(job: Callable[[], dict[str, Any]], jax_cache: str | None = No
                 "host": socket.gethostname()}
 
 
-def _execute(config_dict: dict[str, Any], out_dir: str, jax_cache: str | None = None) -> dict[str, Any]:
-    """Run one reward-learning config into ``out_dir`` (:func:`worker_outcome`)."""
+def _execute(config_dict: dict[str, Any], out_dir: str, jax_cache: str | None = None, *,
+             image_defaults: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Run one reward-learning config into ``out_dir`` (:func:`worker_outcome`) with the
+    sweep folder's ``image_defaults`` (:func:`run_sweep`)."""
     def job() -> dict[str, Any]:
         from ..runner import run
 
-        return {"test_loglik": run(RunConfig.from_dict(config_dict), out_dir, resume=is_run_dir(out_dir)).final["test_loglik"]}
+        result = run(RunConfig.from_dict(config_dict), out_dir, resume=is_run_dir(out_dir), image_defaults=image_defaults)
+        return {"test_loglik": result.final["test_loglik"]}
 
     return worker_outcome(job, jax_cache)
 
@@ -207,40 +212,16 @@ def run_sweep(
     **kwargs: Any,
 ) -> SweepResult:
     """Run every incomplete run of ``spec`` into ``out`` (RESULTS_DIR) and return the counts
-    (keyword arguments: :func:`run_jobs`)."""
-    spec = _with_recorded_defaults(spec, Path(out))
+    (keyword arguments: :func:`run_jobs`). The runs on image data get the image defaults
+    the folder was made with (sweep.json's ``image_defaults``; a folder without the record
+    predates :data:`~prefekf.learning.image_config.ADDED_IMAGE_DEFAULTS`)."""
+    spec = with_recorded_defaults(spec, Path(out))
     planned = plan(spec)
+    table = recorded_image_defaults(Path(out))
     record = {"name": spec.name, "grid": spec_summary(spec), "spec": spec.to_dict(),
               "option_defaults": spec.base.get("option_defaults", RunConfig().method.option_defaults),
-              "selection_defaults": {m: list(default_selection(m)) for m in spec.methods}}
-    return run_jobs(planned, out, record, execute=_execute, **kwargs)
-
-
-def _chosen(spec: SweepSpec, name: str) -> bool:
-    return name in spec.base or name in spec.grid or any(name in o for o in spec.method_overrides.values())
-
-
-def _with_recorded_defaults(spec: SweepSpec, out: Path) -> SweepSpec:
-    """An existing sweep folder resumes with the defaults its sweep.json records, unless
-    the spec chooses them: the option defaults (a folder made before that setting existed:
-    ``paper``) and each method's selection rule and exponent (a folder made before the
-    methods had their own: ``argmax``, 1)."""
-    try:
-        record = json.loads((out / "sweep.json").read_text())
-    except (OSError, ValueError):
-        return spec  # a new folder (an unreadable record is refused later, as before)
-    if not isinstance(record, dict):
-        return spec
-    if not _chosen(spec, "option_defaults"):
-        spec = dataclasses.replace(spec, base={**spec.base, "option_defaults": record.get("option_defaults", "paper")})
-    recorded = record.get("selection_defaults")  # absent: a folder made before the methods had their own
-    overrides = {}
-    for m in spec.methods:
-        got = recorded.get(m) if isinstance(recorded, dict) else ["argmax", 1.0]
-        rule, power = got if isinstance(got, list) and len(got) == 2 else default_selection(m)  # a method added since
-        chosen = {name: value for name, value in (("selection", rule), ("selection_power", power)) if not _chosen(spec, name)}
-        overrides[m] = {**spec.method_overrides.get(m, {}), **chosen}
-    return dataclasses.replace(spec, method_overrides={**spec.method_overrides, **overrides})
+              "selection_defaults": {m: list(default_selection(m)) for m in spec.methods}, "image_defaults": table}
+    return run_jobs(planned, out, record, execute=functools.partial(_execute, image_defaults=table), **kwargs)
 
 
 def run_jobs(
