@@ -77,6 +77,7 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "power4": ("infogain", {**FIXED, "selection": "power", "selection_power": 4.0}),
     #: the default selection with the cheap warm re-fit, and with the Laplace prior
     "power2+warmrefit": ("infogain", {**FIXED, "selection": "power", "selection_power": 2.0, **WARM_REFIT}),
+    "moment+power2": ("infogain", {**MOMENT, "selection": "power", "selection_power": 2.0}),
     "power2+curvature": ("infogain", {**FIXED, "selection": "power", "selection_power": 2.0,
                                       "method.options.prior_curvature": True}),
     #: θ*'s output layer as the subspace's last direction: a temperature the filter learns
