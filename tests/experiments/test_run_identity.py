@@ -178,36 +178,6 @@ def test_an_old_store_continues_with_argmax_unless_the_rule_is_chosen(tmp_path):
         claim_store(path, expected_of, RunConfig(), adopt_selection=False)  # chosen explicitly: refused
 
 
-def test_an_old_pixel_store_continues_without_the_output_scale_default(tmp_path):
-    """An annotation store on image data made before the EKF's output-scale image default
-    goes on without it; a store that records it keeps it; options the person gave are never
-    dropped (a store without them is refused)."""
-    from prefekf.learning.image_config import image_defaults, image_options_added
-
-    asked = RunConfig(dataset="x")
-    today = image_defaults(asked, True)[0]
-    added = image_options_added(asked, today)
-    assert added == {"subspace", "subspace_dim", "scale_direction", "scale_layers"}
-    old = today.replace(method_options={"subspace": "random", "subspace_dim": 500})  # its image defaults then
-    path = tmp_path / "old.sqlite"
-    record = old.to_dict()
-    record.pop("runtime", None)
-    AnswerStore.claim(path).open(_meta(record)[0]).close()
-    expected_of = lambda c: _meta({})[1]  # noqa: E731
-    claim, config = claim_store(path, expected_of, today, image_options=added)
-    claim.release()
-    assert config == old
-    with pytest.raises(StoreError, match="scale_direction"):
-        claim_store(path, expected_of, today)  # the options given, not added by the defaults: refused
-    path2 = tmp_path / "new.sqlite"
-    record = today.to_dict()
-    record.pop("runtime", None)
-    AnswerStore.claim(path2).open(_meta(record)[0]).close()
-    claim, config = claim_store(path2, expected_of, today, image_options=added)
-    claim.release()
-    assert config == today
-
-
 def test_a_sweep_folder_without_a_record_of_its_image_defaults_runs_with_the_old_ones(tmp_path, monkeypatch):
     """A sweep folder made before the output-scale image default (its sweep.json records no
     ``image_defaults``) hands its runs the table of that time, and records it, so a later

@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Callable
 
 from ..learning.config import RunConfig, with_added_legacy, with_concrete_features
 from ..data.datasets import TrajectoryDataset
@@ -38,17 +38,14 @@ def check_store_meta(path: Path, meta: dict[str, str], expected: dict[str, str],
 
 
 def claim_store(path: str | os.PathLike, expected_of: Callable[[RunConfig], dict[str, str]], config: RunConfig, *,
-                adopt_option_defaults: bool = False, adopt_selection: bool = False,
-                image_options: Iterable[str] = ()) -> tuple[StoreClaim, RunConfig]:
+                adopt_option_defaults: bool = False, adopt_selection: bool = False) -> tuple[StoreClaim, RunConfig]:
     """The store's writer lock and the session's config, an existing store checked against
     ``expected_of(config)`` (see :meth:`AnswerStore.claim`: a refusal changes no file);
     :meth:`StoreClaim.open` it once the session is ready to write. With
     ``adopt_option_defaults`` an existing store's ``option_defaults`` replaces the config's
     (a store made before the setting existed: ``paper``), and with ``adopt_selection`` its
     selection rule and exponent (a store made before the methods had their own: ``argmax``,
-    1), so it continues as it was made. ``image_options``: the method options the image
-    defaults added to ``config``; one an existing store does not record is dropped (a store
-    made before that image default existed continues without it)."""
+    1), so it continues as it was made."""
     claim = AnswerStore.claim(path)
     try:
         if claim.meta is not None:
@@ -57,10 +54,6 @@ def claim_store(path: str | os.PathLike, expected_of: Callable[[RunConfig], dict
             stored = method.get("option_defaults")
             if adopt_option_defaults and stored is not None and stored != config.method.option_defaults:
                 config = config.replace(option_defaults=stored)
-            options = method.get("options") if isinstance(method.get("options"), dict) else {}
-            dropped = {n for n in image_options if n not in options and n in config.method.options}
-            if dropped:
-                config = config.replace(method_options={k: v for k, v in config.method.options.items() if k not in dropped})
             for name in ("selection", "selection_power"):
                 stored = acq.get(name)
                 if adopt_selection and stored is not None and stored != getattr(config.acquisition, name):

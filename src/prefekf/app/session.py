@@ -36,7 +36,7 @@ import threading
 import time
 import uuid
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any, Callable
 
 import numpy as np
 
@@ -72,13 +72,12 @@ class AnnotationSession:
     shown now; 1 + k: the query after the k-th likeliest answer), to render them early;
     ``adopt_option_defaults`` / ``adopt_selection``: an existing store goes on with its own
     option defaults / selection rule (:func:`~prefekf.app.binding.claim_store`), for a
-    caller that did not choose them; ``image_options``: the options the image defaults
-    added, which an existing store that does not record them goes on without."""
+    caller that did not choose them."""
 
     def __init__(self, config: RunConfig, store: str | os.PathLike | None = None, *, annotator: str = "default",
                  shared_posterior: bool = False, speculate: bool = True, dataset: TrajectoryDataset | None = None,
                  on_media: Callable[[list, int], None] | None = None, engine: Engine | None = None,
-                 adopt_option_defaults: bool = True, adopt_selection: bool = True, image_options: Iterable[str] = ()):
+                 adopt_option_defaults: bool = True, adopt_selection: bool = True):
         self.config, self.default_annotator = config, check_annotator(annotator)
         self.shared, self.speculate, self._on_media = bool(shared_posterior), bool(speculate), on_media
         if engine is not None and dataset is not None and engine.task.dataset is not dataset:
@@ -86,7 +85,6 @@ class AnnotationSession:
         dataset = engine.task.dataset if engine is not None else dataset
         ds = dataset if dataset is not None else load_dataset(config.task.dataset, seed=config.task.dataset_seed, require_rewards=False)
         self.dataset, self.fingerprint = ds, dataset_fingerprint(ds)
-        self._image_options = tuple(image_options)
         claim = self._claim_store(store, adopt_option_defaults, adopt_selection)  # checked, nothing changed yet: a refusal leaves the files as they were
         config = self.config  # with an existing store's option defaults (see claim_store)
         try:
@@ -120,7 +118,7 @@ class AnnotationSession:
             self._tmp = tempfile.TemporaryDirectory(prefix="prefekf-annotate-")
             path = Path(self._tmp.name) / "answers.db"
         claim, self.config = claim_store(path, self._meta, self.config, adopt_option_defaults=adopt_option_defaults,
-                                         adopt_selection=adopt_selection, image_options=self._image_options)
+                                         adopt_selection=adopt_selection)
         return claim
 
     def _rebuild(self, key: str, upto: int | None = None) -> _Posterior:

@@ -58,7 +58,6 @@ def annotate(
         from ..app.records import check_annotator, dataset_fingerprint, image_annotation_config
         from ..app.server import LOCAL_HOSTS, access_token
         from ..learning.config import RunConfig
-        from ..learning.image_config import image_options_added
         from ..learning.image_task import check_image_method_early
         from ..data.datasets import load_dataset
 
@@ -74,7 +73,7 @@ def annotate(
         port = sock.getsockname()[1]
         console.print(f"loading {config.task.dataset}…", highlight=False)
         ds = load_dataset(config.task.dataset, seed=config.task.dataset_seed, require_rewards=False)
-        asked, config = config, image_annotation_config(config, ds, finetune_given="finetune_steps" in settings)
+        config = image_annotation_config(config, ds, finetune_given="finetune_steps" in settings)
         media = Media(ds, dataset_fingerprint(ds), render=render, cache_dir=media_dir)
         if media.kind == "plot" and render:
             console.print(f"showing plots of the state features ({media.reason})", highlight=False)
@@ -82,8 +81,7 @@ def annotate(
         session = AnnotationSession(config, store, annotator=annotator, shared_posterior=shared_posterior, speculate=speculate,
                                     dataset=ds, on_media=media.prerender,
                                     adopt_option_defaults="option_defaults" not in settings,
-                                    adopt_selection=not {"selection", "selection_power"} & set(settings),
-                                    image_options=image_options_added(asked, config))
+                                    adopt_selection=not {"selection", "selection_power"} & set(settings))
     except BaseException as e:
         if sock is not None:
             sock.close()

@@ -22,7 +22,8 @@ run used are recorded under ``resolved.image.defaults_applied`` in ``config.json
 run directory resumes and loads with the defaults it recorded, so a run made before an image
 default existed keeps the behaviour it was made with; a sweep folder records the table of
 image defaults it was made with (:data:`ADDED_IMAGE_DEFAULTS`: a folder without the record
-predates them), and an annotation store continues with the options it recorded.
+predates them). The annotation app fine-tunes nothing, so its stores never get the
+output-scale direction.
 ``--model mlp`` on a built-in pixel task learns from the state vectors of the same steps
 (the state twin) with the same pairs and labels (the task defaults apply; the model
 defaults do not).
@@ -36,7 +37,7 @@ from typing import Any
 from ..common.fields import ConfigError, check, setting
 
 __all__ = ["ImageConfig", "REWARD_MODELS", "IMAGE_DEFAULTS", "ADDED_IMAGE_DEFAULTS", "image_default_table", "image_defaults",
-           "image_options_added", "uses_frames"]
+           "uses_frames"]
 
 REWARD_MODELS = ("auto", "conv", "mlp")
 #: Setting → (its state-task default, its image-data default); the model settings apply
@@ -50,11 +51,10 @@ IMAGE_DEFAULTS: dict[str, tuple[Any, Any]] = {
 #: them (a sweep folder's, :func:`image_default_table`) does not hold them.
 ADDED_IMAGE_DEFAULTS = ("scale_direction", "scale_layers")
 _EKF_OPTIONS = ("subspace", "subspace_dim", "scale_direction", "scale_layers")
-#: EKF options applied together: given either, neither default applies
-_OPTION_GROUPS = {"scale_direction": ("scale_direction", "scale_layers"), "scale_layers": ("scale_direction", "scale_layers")}
-#: defaults for θ* = the fine-tuned head only (not ``--finetune-steps 0`` or ``--head-fit warmup``,
-#: where θ* is the filter's own warm-up fit, as on state data: measured worse there)
-_FINETUNED_HEAD_ONLY = ("scale_direction", "scale_layers")
+#: θ*'s output-scale direction: applied together (given either, neither default applies) and
+#: for θ* = the fine-tuned head only (not ``--finetune-steps 0`` or ``--head-fit warmup``, where θ*
+#: is the filter's own warm-up fit, as on state data: measured worse there)
+_SCALE_OPTIONS = ("scale_direction", "scale_layers")
 _TASK_SETTINGS = ("warmup", "segment_length")
 
 
@@ -99,7 +99,8 @@ class ImageConfig:
                             "the embedded warm-up pairs from a fresh head, as on state data; measured worse on the reported "
                             "pixel tasks, BENCHMARKS.md).")
     image_defaults: bool = setting(True, help="Image data: settings left at their state default take the image default "
-                                   "(warm-up 150, segments of 10, head 256,256, random subspace d = 500, the EKF's output-scale direction).")
+                                   "(warm-up 150, segments of 10, head 256,256, random subspace d = 500, the EKF's "
+                                   "output-scale direction).")
     embed_chunk: int = setting(256, ge=1, help="Frame stacks per batch when embedding (memory only).")
 
     def __post_init__(self) -> None:
@@ -124,11 +125,6 @@ def image_default_table(legacy: bool = False) -> dict[str, Any]:
             if not (legacy and k in ADDED_IMAGE_DEFAULTS)}
 
 
-def image_options_added(before: Any, after: Any) -> frozenset[str]:
-    """The method options ``after`` (``before`` with the image defaults applied) gained."""
-    return frozenset(set(after.method.options) - set(before.method.options))
-
-
 def image_defaults(config: Any, is_image: bool, recorded: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
     """``(effective config, {setting: value applied})`` on image data (module docstring);
     ``(config, {})`` otherwise. ``recorded``: the ``defaults_applied`` of a run directory,
@@ -146,10 +142,11 @@ def image_defaults(config: Any, is_image: bool, recorded: dict[str, Any] | None 
             image_default = tuple(recorded[name]) if isinstance(recorded[name], list) else recorded[name]
         if name not in _TASK_SETTINGS and not frames:
             continue
-        if name in _FINETUNED_HEAD_ONLY and (config.image.finetune_steps == 0 or config.image.head_fit != "finetuned"):
+        if name in _SCALE_OPTIONS and (config.image.finetune_steps == 0 or config.image.head_fit != "finetuned"
+                                       or set(_SCALE_OPTIONS) & set(config.method.options)):
             continue
         if name in _EKF_OPTIONS:
-            if config.method.name != "ekf" or any(n in config.method.options for n in _OPTION_GROUPS.get(name, (name,))):
+            if config.method.name != "ekf" or name in config.method.options:
                 continue
             changes[f"method.options.{name}"] = image_default
         elif config.get(name) == state_default:

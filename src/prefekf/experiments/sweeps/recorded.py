@@ -17,12 +17,20 @@ from .spec import SweepSpec
 __all__ = ["chosen", "with_recorded_defaults", "recorded_image_defaults"]
 
 
+def _record(out: Path) -> Any:
+    """sweep.json of folder ``out``, or None for a new folder (an unreadable record is
+    refused later, by the sweep)."""
+    try:
+        return json.loads((out / "sweep.json").read_text())
+    except (OSError, ValueError):
+        return None
+
+
 def recorded_image_defaults(out: Path) -> dict[str, Any]:
     """The image-default table of sweep folder ``out``: recorded, today's for a new folder,
     or the one from before the added defaults for a folder that records none."""
-    try:
-        record = json.loads((out / "sweep.json").read_text())
-    except (OSError, ValueError):
+    record = _record(out)
+    if record is None:
         return image_default_table()
     table = record.get("image_defaults") if isinstance(record, dict) else None
     return table if isinstance(table, dict) else image_default_table(legacy=True)
@@ -37,12 +45,9 @@ def with_recorded_defaults(spec: SweepSpec, out: Path) -> SweepSpec:
     the spec chooses them: the option defaults (a folder made before that setting existed:
     ``paper``) and each method's selection rule and exponent (a folder made before the
     methods had their own: ``argmax``, 1)."""
-    try:
-        record = json.loads((out / "sweep.json").read_text())
-    except (OSError, ValueError):
-        return spec  # a new folder (an unreadable record is refused later, as before)
+    record = _record(out)
     if not isinstance(record, dict):
-        return spec
+        return spec  # a new folder
     if not chosen(spec, "option_defaults"):
         spec = dataclasses.replace(spec, base={**spec.base, "option_defaults": record.get("option_defaults", "paper")})
     recorded = record.get("selection_defaults")  # absent: a folder made before the methods had their own
