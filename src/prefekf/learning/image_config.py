@@ -117,11 +117,16 @@ def uses_frames(config: Any, is_image: bool) -> bool:
     return is_image and model in ("auto", "conv")
 
 
+def _as_json(value: Any) -> Any:
+    """A setting's value as ``config.json`` spells it (a tuple as a list)."""
+    return list(value) if isinstance(value, tuple) else value
+
+
 def image_default_table(legacy: bool = False) -> dict[str, Any]:
     """``{setting: image default}`` of :data:`IMAGE_DEFAULTS` (JSON-ready; the form
     :func:`image_defaults` takes as ``recorded``); ``legacy``: without
     :data:`ADDED_IMAGE_DEFAULTS`, the table before they existed."""
-    return {k: (list(v) if isinstance(v, tuple) else v) for k, (_, v) in IMAGE_DEFAULTS.items()
+    return {k: _as_json(v) for k, (_, v) in IMAGE_DEFAULTS.items()
             if not (legacy and k in ADDED_IMAGE_DEFAULTS)}
 
 
@@ -153,5 +158,5 @@ def image_defaults(config: Any, is_image: bool, recorded: dict[str, Any] | None 
             changes[name] = image_default
     if not changes:
         return config, {}
-    applied = {k.split(".")[-1]: (list(v) if isinstance(v, tuple) else v) for k, v in changes.items()}
+    applied = {k.split(".")[-1]: _as_json(v) for k, v in changes.items()}
     return config.replace(**changes), applied
