@@ -80,6 +80,12 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "moment+power2": ("infogain", {**MOMENT, "selection": "power", "selection_power": 2.0}),
     "power2+curvature": ("infogain", {**FIXED, "selection": "power", "selection_power": 2.0,
                                       "method.options.prior_curvature": True}),
+    #: the default selection with the paper-size re-fit (stage D), with W chosen by the warm-up's
+    #: evidence, and with the measurement noise learnt online
+    "power2+refit": ("infogain", {**FIXED, "selection": "power", "selection_power": 2.0, **REFIT}),
+    "power2+evidence": ("infogain", {**FIXED, "selection": "power", "selection_power": 2.0,
+                                     "method.options.prior_var_mode": "evidence"}),
+    "power2+vb": ("infogain", {"method.options.obs_noise": "vb", "selection": "power", "selection_power": 2.0}),
     #: θ*'s output layer as the subspace's last direction: a temperature the filter learns
     "power2+scale": ("infogain", {**FIXED, "selection": "power", "selection_power": 2.0,
                                   "method.options.scale_direction": True, "method.options.scale_layers": "last"}),
