@@ -29,7 +29,9 @@ def test_image_defaults_apply_to_settings_left_at_their_state_default():
     scale = {"scale_direction": True, "scale_layers": "last"}  # θ*'s output-scale direction (BENCHMARKS.md, "Pixels")
     assert eff.method.options == {"subspace": "random", "subspace_dim": 500, **scale}
     assert applied == {"warmup": 150, "segment_length": 10, "hidden": [256, 256], "subspace": "random", "subspace_dim": 500,
-                       **scale}
+                       **scale, "option_defaults": "paper"}
+    # the state data's re-fitting filter (option set refit20) was chosen without frames: frames keep the paper's
+    assert cfg.method.method_config().refit_every == 20 and eff.method.method_config().refit_every == 0
     assert image_defaults(cfg, False) == (cfg, {})
     # a run directory's recorded defaults, exactly: one made before a default existed keeps its old value
     old = {"warmup": 150, "hidden": [256, 256], "subspace": "random"}
@@ -75,7 +77,8 @@ def test_a_record_of_image_defaults_from_before_the_output_scale_applies_none_of
     from prefekf.learning.image_config import ADDED_IMAGE_DEFAULTS, image_default_table
 
     legacy = image_default_table(legacy=True)
-    assert set(image_default_table()) - set(legacy) == set(ADDED_IMAGE_DEFAULTS) == {"scale_direction", "scale_layers"}
+    assert set(image_default_table()) - set(legacy) == set(ADDED_IMAGE_DEFAULTS) == {"scale_direction", "scale_layers",
+                                                                                             "option_defaults"}
     eff, applied = image_defaults(RunConfig(dataset="x"), True, legacy)
     assert eff.method.options == {"subspace": "random", "subspace_dim": 500} and applied == legacy
     assert image_defaults(RunConfig(dataset="x"), True, image_default_table())[0] == image_defaults(RunConfig(dataset="x"), True)[0]

@@ -52,17 +52,34 @@ def test_a_sweep_folder_made_with_the_refit_defaults_resumes_with_them(tmp_path)
     assert with_recorded_defaults(chosen, tmp_path).base == chosen.base  # a spec that chooses keeps its choice
 
 
+def test_a_sweep_folder_made_before_the_refit20_default_keeps_the_fixed_subspace(tmp_path):
+    """The EKF's re-fit every 20 labels (option set ``refit20``) is the default since
+    2026-12-25: a folder that recorded ``paper`` (or nothing) plans its EKF runs with the
+    fixed subspace (other ids than a folder made now, whose EKF re-fits); the baselines'
+    runs are the same in both."""
+    spec = SweepSpec(tasks=("synthetic",), methods=("ekf", "dropout"))
+    fresh = plan(spec)
+    assert {p.config.method.method_config().refit_every for p in fresh if p.config.method.name == "ekf"} == {20}
+    for record in ({"name": "x", "option_defaults": "paper"}, {"name": "x"}):
+        (tmp_path / "sweep.json").write_text(json.dumps(record))
+        old = plan(with_recorded_defaults(spec, tmp_path))
+        assert {p.config.method.method_config().refit_every for p in old if p.config.method.name == "ekf"} == {0}
+        assert {p.run_id for p in old if "/dropout_" in p.run_id} == {p.run_id for p in fresh if "/dropout_" in p.run_id}
+        assert not {p.run_id for p in old if "/ekf_" in p.run_id} & {p.run_id for p in fresh if "/ekf_" in p.run_id}
+
+
 def test_a_sweep_folder_resumes_with_the_selection_rules_it_recorded(tmp_path):
     spec = SweepSpec(tasks=("synthetic",), methods=("ekf", "dropout"))
     (tmp_path / "sweep.json").write_text(json.dumps({"name": "x"}))  # made before the methods had their own
     old = with_recorded_defaults(spec, tmp_path)
     assert {(p.config.acquisition.selection, p.config.acquisition.selection_power) for p in plan(old)} == {("argmax", 1.0)}
-    (tmp_path / "sweep.json").write_text(json.dumps({"name": "x", "selection_defaults": {"ekf": ["power", 2.0]}}))
+    made_today_record = {"name": "x", "option_defaults": RunConfig().method.option_defaults}
+    (tmp_path / "sweep.json").write_text(json.dumps({**made_today_record, "selection_defaults": {"ekf": ["power", 2.0]}}))
     made_today = {(p.config.method.name, p.config.acquisition.selection, p.config.acquisition.selection_power)
                   for p in plan(with_recorded_defaults(spec, tmp_path))}
     assert made_today == {("ekf", "power", 2.0), ("dropout", "argmax", 1.0)}
     assert {p.run_id for p in plan(with_recorded_defaults(spec, tmp_path))} == {p.run_id for p in plan(spec)}
-    (tmp_path / "sweep.json").write_text(json.dumps({"name": "x", "selection_defaults": {"dropout": ["argmax", 1.0]}}))
+    (tmp_path / "sweep.json").write_text(json.dumps({**made_today_record, "selection_defaults": {"dropout": ["argmax", 1.0]}}))
     extended = {(p.config.method.name, p.config.acquisition.selection) for p in plan(with_recorded_defaults(spec, tmp_path))}
     assert extended == {("ekf", "power"), ("dropout", "argmax")}  # a method added to a folder since: today's default
     chosen = SweepSpec(tasks=("synthetic",), base={"selection": "argmax"})
@@ -86,7 +103,9 @@ def test_each_method_has_its_own_selection_and_an_old_record_keeps_argmax():
 
 
 def test_a_recorded_config_without_option_defaults_runs_the_papers_filter():
-    assert RunConfig().method.option_defaults == "paper"
+    assert RunConfig().method.option_defaults == "refit20"  # the default since 2026-12-25
+    today = RunConfig().method.method_config()
+    assert (today.refit_every, today.refit_steps, today.refit_start) == (20, 2000, "init")
     new = RunConfig(option_defaults="refit")
     ekf = new.method.method_config()
     assert (ekf.refit_every, ekf.refit_steps, ekf.refit_start) == (10, 300, "mean")

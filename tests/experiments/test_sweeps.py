@@ -163,7 +163,7 @@ def test_failed_run_is_recorded_not_fatal(tmp_path):
     assert sweep["counts"]["failed"] == 1 and sweep["runs"][0]["status"] == "failed" and sweep["status"] == "finished"
     assert sweep["spec"]["tasks"] == ["synthetic"] and sweep["spec"]["base"]["segment_length"] == 5000  # the grid, recorded
     # the defaults it was made with, recorded, so that resuming the folder plans the same runs
-    assert sweep["selection_defaults"] == {"ekf": ["power", 2.0]} and sweep["option_defaults"] == "paper"
+    assert sweep["selection_defaults"] == {"ekf": ["power", 2.0]} and sweep["option_defaults"] == "refit20"
     assert sweep["image_defaults"]["scale_layers"] == "last" and sweep["image_defaults"]["subspace_dim"] == 500
     from prefekf.experiments.sweeps.recorded import recorded_image_defaults, with_recorded_defaults
 

@@ -9,7 +9,7 @@ import pytest
 from prefekf.maths.linalg import joseph_update
 from prefekf.maths.reward_model import LabelledPairs, RewardMLP, pair_probs
 from prefekf.posteriors.subspace_ekf import EKFConfig, EKFState, iterated_update, make_ekf, predict
-from prefekf.posteriors.subspace import SGDConfig, energy_rank, random_subspace, sgd_iterates, svd_subspace
+from prefekf.posteriors.subspace import SGDConfig, energy_rank, kept_sgd_iterates, random_subspace, sgd_iterates, svd_subspace
 
 
 def _rand_spd(rng, d, scale=1.0):
@@ -135,6 +135,21 @@ def test_covariance_stays_symmetric_positive_definite():
     assert np.array_equal(cov, cov.T)
     assert np.linalg.eigvalsh(cov).min() > 0
     assert np.all(np.isfinite(np.asarray(s.mean)))
+
+
+@pytest.mark.parametrize("num_steps,burnin,thin", [(420, 20, 2), (2000, 20, 9), (12, 0, 1), (7, 6, 3), (30, 3, 5)])
+def test_kept_sgd_iterates_are_the_kept_rows_of_all_iterates_bit_for_bit(num_steps, burnin, thin):
+    """The subspaces' SGD holds only the iterates they keep; the same steps and keys as
+    :func:`sgd_iterates`, so its kept rows and last iterate are the same numbers exactly
+    (including a re-fit's thinning, 2,000 steps → every 9th, and a last step after the
+    last kept iterate)."""
+    model = RewardMLP(obs_dim=3, hidden=(16, 16))
+    warm = _pairs(jax.random.key(0), 8)
+    theta0 = model.init(jax.random.key(1))
+    cfg = SGDConfig(num_steps=num_steps, burnin=burnin, thin=thin)
+    every = np.asarray(jax.jit(lambda k: sgd_iterates(k, model, theta0, warm, cfg))(jax.random.key(2)))
+    kept, last = jax.jit(lambda k: kept_sgd_iterates(k, model, theta0, warm, cfg))(jax.random.key(2))
+    assert np.array_equal(np.asarray(kept), every[burnin::thin]) and np.array_equal(np.asarray(last), every[-1])
 
 
 def test_svd_subspace_construction():

@@ -9,8 +9,9 @@ The estimate is a lower bound of what must be resident at once:
   with their optimiser state, Laplace's ``[P, P]`` Cholesky factor with the dense GGN
   (``curvature = "dense"``), the label buffers of the retraining baselines;
 - plus the larger of two transients: the ``M`` posterior draws ``[M, P]`` every
-  acquisition and prediction uses, or, for the EKF's SVD subspace, the SGD iterates
-  ``[num_steps, P]`` it decomposes (paper appendix "Implementation details").
+  acquisition and prediction uses, or, for the EKF's SVD subspace, the kept SGD iterates
+  ``[200, P]`` it decomposes (220 for a 2,000-step re-fit; paper appendix "Implementation details"; the SGD holds only
+  those, for the warm-up and every re-fit).
 
 Scoring buffers are chunked (``--model-chunk``, ``--state-chunk``) and the data are
 already loaded, so neither is counted. A run is refused only when this lower bound
@@ -83,13 +84,22 @@ class MemoryEstimate:
 
 
 def _num_steps(config: RunConfig) -> int:
-    """SGD iterates the EKF's SVD subspace holds at once (0 for a random subspace or another method)."""
+    """SGD iterates the EKF's SVD subspace holds at once (0 for a random subspace or another
+    method): the kept ones only (:func:`prefekf.posteriors.subspace.kept_sgd_iterates`; 200 with
+    the defaults, for the warm-up and every re-fit alike)."""
     if config.method.name != "ekf":
         return 0
     cfg = config.method.method_config()
     if cfg.subspace != "svd" and not cfg.refit_every:
         return 0
-    return max(int(cfg.sgd.num_steps), int(cfg.refit_steps) if cfg.refit_every else 0)
+    sgd = cfg.sgd
+    kept = len(range(sgd.burnin, sgd.num_steps, sgd.thin))
+    if cfg.refit_every:
+        from ..posteriors.subspace_ekf import refit_sgd_config
+
+        refit = refit_sgd_config(sgd, cfg.refit_steps)
+        kept = max(kept, len(range(refit.burnin, refit.num_steps, refit.thin)))
+    return kept
 
 
 def estimate_memory(config: RunConfig, obs_dim: int, max_len: int, *, exact: bool = True) -> MemoryEstimate:
@@ -111,7 +121,7 @@ def estimate_memory(config: RunConfig, obs_dim: int, max_len: int, *, exact: boo
     state_bytes = sum(int(np.prod(x.shape, dtype=np.float64)) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(state))
     P, M = int(model.num_params), int(method.num_samples)
     draws, iterates = M * P * _F32, _num_steps(config) * P * _F32
-    transient = (f"{M} posterior draws", draws) if draws >= iterates else (f"{_num_steps(config)} SGD iterates of the subspace", iterates)
+    transient = (f"{M} posterior draws", draws) if draws >= iterates else (f"{_num_steps(config)} kept SGD iterates of the subspace", iterates)
     return MemoryEstimate(config.method.name, P, state_bytes, transient[1], transient[0], exact)
 
 

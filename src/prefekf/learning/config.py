@@ -118,9 +118,9 @@ class MethodConfig:
     num_samples: int | None = setting(None, ge=1, help="Models per acquisition/prediction M (default: the method's, 100; ensemble 5).")
     same_compute: bool = setting(False, help="Baselines: gradient steps per update matched to the EKF update's cost on this machine.")
     options: dict[str, Any] = setting(factory=dict, cli=False, help="Method options KEY=VALUE.")
-    option_defaults: str = setting("paper", choices=_option_defaults, help="Defaults under the given options: paper "
-                                   "(the paper's fixed subspace) or refit (PreferenceEKF re-fits its subspace every 10 "
-                                   "labels, warm-started); the baselines are the same in both.")
+    option_defaults: str = setting("refit20", choices=_option_defaults, help="Defaults under the given options: refit20 "
+                                   "(PreferenceEKF re-fits its subspace every 20 labels), paper (the paper's fixed "
+                                   "subspace), refit (every 10 labels, warm-started) or maze; the baselines are the same in all.")
 
     def __post_init__(self) -> None:
         check(self, "method")

@@ -16,7 +16,10 @@ EKF's ``subspace`` / ``subspace_dim`` (when not given as options) → random / 5
 the last subspace direction is that head's output layer, so the filter learns a
 temperature for a head which 150 pairs leave overconfident (BENCHMARKS.md, "Pixels"; with
 ``finetune_steps`` 0 or ``head_fit`` warmup θ* is the filter's own warm-up fit and the
-direction stays off, as on state data). Any other value is kept;
+direction stays off, as on state data). The state data's option defaults (``refit20``:
+PreferenceEKF re-fits its subspace every 20 labels) were chosen without frames, so a frames
+run keeps the paper's (``option_defaults`` → paper: the fixed subspace around θ*). Any other
+value is kept;
 ``--no-image-defaults`` keeps the state defaults too. The values a
 run used are recorded under ``resolved.image.defaults_applied`` in ``config.json``, and a
 run directory resumes and loads with the defaults it recorded, so a run made before an image
@@ -46,10 +49,11 @@ IMAGE_DEFAULTS: dict[str, tuple[Any, Any]] = {
     "warmup": (8, 150), "segment_length": (50, 10), "hidden": ((64, 64), (256, 256)),
     "subspace": ("svd", "random"), "subspace_dim": (200, 500),
     "scale_direction": (False, True), "scale_layers": ("all", "last"),
+    "option_defaults": ("refit20", "paper"),
 }
 #: Image defaults added after the first pixel runs: a record of image defaults made before
 #: them (a sweep folder's, :func:`image_default_table`) does not hold them.
-ADDED_IMAGE_DEFAULTS = ("scale_direction", "scale_layers")
+ADDED_IMAGE_DEFAULTS = ("scale_direction", "scale_layers", "option_defaults")
 _EKF_OPTIONS = ("subspace", "subspace_dim", "scale_direction", "scale_layers")
 #: θ*'s output-scale direction: applied together (given either, neither default applies) and
 #: for θ* = the fine-tuned head only (not ``--finetune-steps 0`` or ``--head-fit warmup``, where θ*

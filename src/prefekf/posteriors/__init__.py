@@ -43,17 +43,21 @@ METHODS: dict[str, tuple[Callable[..., PosteriorMethod], type]] = {
 _ALIASES: dict[str, dict[str, str]] = {"ensemble": {"num_samples": "num_members"}}
 
 #: Named sets of option defaults (``--option-defaults``), applied under the given options.
-#: ``paper`` (the default): every method's config as the paper has it. ``refit``:
-#: PreferenceEKF re-fits its subspace every 10 labels with 300 SGD steps warm-started at
-#: the posterior mean — better for both acquisitions on the tuning and the reported data,
-#: at about 2.6× the run time (BENCHMARKS.md, "Active querying: diagnosis"). ``maze``:
-#: PreferenceEKF's warm-up SGD at learning rate 3e-4 (not 3e-3) and moment-matched
-#: measurement noise, for the sparse Maze2D tasks, where a faster warm-up fits the tie
-#: pairs' coin flips and fixed noise lets InfoGain's labels pull the fit below chance (the
-#: best of the settings tried on the mazes' tuning data; BENCHMARKS.md, "Maze2D"). The
-#: baselines are the same in all. A record without the setting means ``paper``.
+#: ``refit20`` (the default of a run since 2026-12-25): PreferenceEKF re-fits its subspace
+#: every 20 labels — the SGD warm-up re-run on every label held, 2,000 steps from the
+#: network's initialisation — and restarts its belief around the new θ* (the best final
+#: test log-likelihood found on the tuning data together with power selection, its AUC
+#: above random pairs', at about 1.2× the run time; BENCHMARKS.md, "Active querying:
+#: diagnosis"). ``paper``: every method's config as the paper has it (the fixed subspace of
+#: the warm-up; a record without the setting means it). ``refit``: a cheaper re-fit, every
+#: 10 labels with 300 SGD steps warm-started at the posterior mean. ``maze``: PreferenceEKF's
+#: warm-up SGD at learning rate 3e-4 (not 3e-3) and moment-matched measurement noise, for
+#: the sparse Maze2D tasks, where a faster warm-up fits the tie pairs' coin flips and fixed
+#: noise lets InfoGain's labels pull the fit below chance (the best of the settings tried on
+#: the mazes' tuning data; BENCHMARKS.md, "Maze2D"). The baselines are the same in all.
 OPTION_DEFAULTS: dict[str, dict[str, dict[str, Any]]] = {
     "paper": {},
+    "refit20": {"ekf": {"refit_every": 20, "refit_steps": 2000, "refit_start": "init"}},
     "refit": {"ekf": {"refit_every": 10, "refit_steps": 300, "refit_start": "mean"}},
     "maze": {"ekf": {"sgd": {"learning_rate": 3e-4}, "obs_noise": "moment"}},
 }

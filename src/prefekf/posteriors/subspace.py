@@ -39,7 +39,7 @@ from jax import Array
 from ..common.fields import ConfigError, check, setting
 from ..maths.reward_model import LabelledPairs, RewardMLP, bt_loss
 
-__all__ = ["SGDConfig", "Subspace", "iterate_spread", "sgd_iterates", "energy_rank", "svd_subspace", "random_subspace", "SUBSPACES", "build_subspace"]
+__all__ = ["SGDConfig", "Subspace", "iterate_spread", "sgd_iterates", "kept_sgd_iterates", "energy_rank", "svd_subspace", "random_subspace", "SUBSPACES", "build_subspace"]
 
 
 @dataclass(frozen=True)
@@ -81,9 +81,9 @@ def iterate_spread(kept: Array, basis: Array) -> Array:
     return jnp.var(coords, axis=0)
 
 
-def sgd_iterates(key: Array, model: RewardMLP, theta0: Array, data: LabelledPairs, cfg: SGDConfig, beta: float = 1.0) -> Array:
-    """All SGD iterates ``[num_steps, P]`` on ``data`` (rows with w > 0), minibatches drawn
-    with replacement (batch size may exceed the number of pairs)."""
+def _sgd_step(model: RewardMLP, data: LabelledPairs, cfg: SGDConfig, beta: float):
+    """The optimiser and one SGD step ``(θ, opt_state), key -> (θ', opt_state')`` on a
+    minibatch of ``data`` drawn with replacement, rows weighted by w (w = 0: never drawn)."""
     opt = optax.adam(cfg.learning_rate) if cfg.optimizer == "adam" else optax.sgd(cfg.learning_rate, momentum=cfg.momentum)
     probs = data.w / jnp.sum(data.w)
 
@@ -93,11 +93,54 @@ def sgd_iterates(key: Array, model: RewardMLP, theta0: Array, data: LabelledPair
         batch = jax.tree.map(lambda a: a[idx], data)
         grads = jax.grad(bt_loss, argnums=1)(model, theta, batch, beta)
         updates, opt_state = opt.update(grads, opt_state, theta)
-        theta = optax.apply_updates(theta, updates)
-        return (theta, opt_state), theta
+        return (optax.apply_updates(theta, updates), opt_state)
 
-    _, iterates = jax.lax.scan(step, (theta0, opt.init(theta0)), jax.random.split(key, cfg.num_steps))
+    return opt, step
+
+
+def sgd_iterates(key: Array, model: RewardMLP, theta0: Array, data: LabelledPairs, cfg: SGDConfig, beta: float = 1.0) -> Array:
+    """All SGD iterates ``[num_steps, P]`` on ``data`` (rows with w > 0), minibatches drawn
+    with replacement (batch size may exceed the number of pairs). The subspaces use
+    :func:`kept_sgd_iterates`, which holds only the iterates they keep."""
+    opt, step = _sgd_step(model, data, cfg, beta)
+
+    def scan_step(carry, k):
+        carry = step(carry, k)
+        return carry, carry[0]
+
+    _, iterates = jax.lax.scan(scan_step, (theta0, opt.init(theta0)), jax.random.split(key, cfg.num_steps))
     return iterates
+
+
+def kept_sgd_iterates(key: Array, model: RewardMLP, theta0: Array, data: LabelledPairs, cfg: SGDConfig,
+                      beta: float = 1.0) -> tuple[Array, Array]:
+    """``(kept, last)``: ``sgd_iterates(...)[burnin::thin]`` ``[n_kept, P]`` and the last
+    iterate ``[P]``, the same steps with the same keys, without ever holding the other
+    iterates: ``[num_steps, P]`` is 17 GB for the paper's widest scaling network (2.1 M
+    parameters) over a 2,000-step re-fit, the kept ``[220, P]`` 1.9 GB.
+
+    Steps 0 … burnin give the first kept iterate; each further one is ``thin`` steps on
+    (a scan over ``[n_kept − 1, thin]`` keys); the steps after the last kept one give
+    ``last``."""
+    opt, step = _sgd_step(model, data, cfg, beta)
+    keys = jax.random.split(key, cfg.num_steps)
+    n_kept = len(range(cfg.burnin, cfg.num_steps, cfg.thin))
+    last_kept = cfg.burnin + (n_kept - 1) * cfg.thin
+
+    def run(carry, ks):
+        return jax.lax.scan(lambda c, k: (step(c, k), None), carry, ks)[0]
+
+    carry = run((theta0, opt.init(theta0)), keys[: cfg.burnin + 1])
+    first = carry[0]
+    blocks = keys[cfg.burnin + 1 : last_kept + 1].reshape(n_kept - 1, cfg.thin, *keys.shape[1:])
+
+    def block(c, ks):
+        c = run(c, ks)
+        return c, c[0]
+
+    carry, later = jax.lax.scan(block, carry, blocks)
+    kept = jnp.concatenate([first[None], later])
+    return kept, run(carry, keys[last_kept + 1 :])[0]
 
 
 def _orthonormal_complement(key: Array, basis: Array, extra: int) -> Array:
@@ -119,8 +162,7 @@ def svd_subspace(key: Array, model: RewardMLP, theta0: Array, warmup: LabelledPa
                  beta: float = 1.0, *, center: bool = False, energy: float | None = None) -> Subspace:
     """SVD of SGD iterates (see module docstring)."""
     k_sgd, k_fill = jax.random.split(key)
-    iterates = sgd_iterates(k_sgd, model, theta0, warmup, cfg, beta)
-    kept = iterates[cfg.burnin :: cfg.thin]  # [200, P] with the defaults
+    kept, last = kept_sgd_iterates(k_sgd, model, theta0, warmup, cfg, beta)  # [200, P] with the defaults
     if center:
         kept = kept - jnp.mean(kept, axis=0)
     _, sv, vt = jnp.linalg.svd(kept, full_matrices=False)  # vt: [min(200, P), P]
@@ -131,7 +173,7 @@ def svd_subspace(key: Array, model: RewardMLP, theta0: Array, warmup: LabelledPa
     if energy is not None:
         rank = jnp.minimum(energy_rank(sv, energy), dim)
         basis = basis * (jnp.arange(dim) < rank).astype(basis.dtype)
-    return Subspace(basis=basis, offset=iterates[-1], spread=iterate_spread(kept, basis))  # a variance: centring changes nothing
+    return Subspace(basis=basis, offset=last, spread=iterate_spread(kept, basis))  # a variance: centring changes nothing
 
 
 def random_subspace(key: Array, model: RewardMLP, theta0: Array, warmup: LabelledPairs, dim: int, cfg: SGDConfig = SGDConfig(),
@@ -145,8 +187,8 @@ def random_subspace(key: Array, model: RewardMLP, theta0: Array, warmup: Labelle
     fitted = warmup.y.shape[0] == 0 or model.fitted is not None
     if fitted:
         return Subspace(basis=a, offset=theta0)
-    iterates = sgd_iterates(k_sgd, model, theta0, warmup, cfg, beta)
-    return Subspace(basis=a, offset=iterates[-1], spread=iterate_spread(iterates[cfg.burnin :: cfg.thin], a))
+    kept, last = kept_sgd_iterates(k_sgd, model, theta0, warmup, cfg, beta)
+    return Subspace(basis=a, offset=last, spread=iterate_spread(kept, a))
 
 
 SUBSPACES: dict[str, Callable[..., Subspace]] = {"svd": svd_subspace, "random": random_subspace}
