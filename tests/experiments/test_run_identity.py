@@ -172,6 +172,9 @@ def test_an_old_store_continues_with_the_papers_options_unless_they_are_chosen(t
     claim, config = claim_store(path, expected_of, refit, adopt_option_defaults=True)
     claim.release()
     assert config == RunConfig(option_defaults="paper")
+    claim, config = claim_store(path, expected_of, RunConfig(), adopt_option_defaults=True)  # today's default: refit20
+    claim.release()
+    assert config == RunConfig(option_defaults="paper") and config.method.method_config().refit_every == 0
     with pytest.raises(StoreError, match="option-defaults"):
         claim_store(path, expected_of, refit, adopt_option_defaults=False)  # chosen explicitly: refused
     path2 = tmp_path / "new.sqlite"
