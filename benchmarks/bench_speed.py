@@ -13,8 +13,9 @@ Parts (each measured run in its own process, so compile caches and memory do not
   log-likelihood and normalised AUC paired by seed, total time, scoring passes.
 - ``quality``: the queries amortised scoring asks, ranked among the pool by InfoGain
   under fresh draws (exact scoring's ranking) at every step.
-- ``ratios``: PreferenceEKF (the defaults; ``--option-defaults refit``, which re-fits
-  its subspace every 10 labels; ``--selection argmax``, the paper's rule) vs DeepEnsemble
+- ``ratios``: PreferenceEKF (the defaults, which re-fit the subspace every 20 labels;
+  ``--option-defaults paper``, the paper's fixed subspace; ``--option-defaults refit``,
+  a warm re-fit every 10 labels; ``--selection argmax``, the paper's rule) vs DeepEnsemble
   vs Dropout, back to back.
 - ``soar``: the authors' SOAR configuration (eggplant, held-out trajectories, test 1,020
   pairs, every remaining pair in the pool, B = 60).
@@ -136,13 +137,13 @@ def _spawn(kind: str, args: dict, env: dict | None = None) -> dict:
 
 def part_default(quick: bool) -> dict:
     """The README command, timed from outside, cold and warm compilation cache (and warm
-    with the re-fitting filter, ``--option-defaults refit``)."""
+    with the paper's fixed subspace, ``--option-defaults paper``)."""
     extra = ["--budget", "10", "--pool-size", "5000", "--test-size", "500"] if quick else []
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
         env = dict(os.environ)
         cache = Path(tmp) / "jax"
-        for i, (label, flags) in enumerate((("cold", []), ("warm", []), ("warm, --option-defaults refit", ["--option-defaults", "refit"]))):
+        for i, (label, flags) in enumerate((("cold", []), ("warm", []), ("warm, --option-defaults paper", ["--option-defaults", "paper"]))):
             t0 = time.perf_counter()
             r = subprocess.run([sys.executable, "-m", "prefekf.cli", "run", "--quiet", *extra, *flags, "--out", f"{tmp}/run{i}"],
                                env={**env, "JAX_COMPILATION_CACHE_DIR": str(cache)}, capture_output=True, text=True)
@@ -173,6 +174,7 @@ def part_quality(quick: bool, seeds: list[int], variants: list[str]) -> dict:
 def part_ratios(quick: bool, scoring: dict) -> dict:
     base = dict(budget=10, pool_size=5000, test_size=500) if quick else {}
     out = {m: _spawn("run", {"config": {**base, **scoring, "method": m}}) for m in ("ekf", "ensemble", "dropout")}
+    out["ekf (paper's fixed subspace)"] = _spawn("run", {"config": {**base, **scoring, "method": "ekf", "option_defaults": "paper"}})
     out["ekf (refit)"] = _spawn("run", {"config": {**base, **scoring, "method": "ekf", "option_defaults": "refit"}})
     out["ekf (argmax)"] = _spawn("run", {"config": {**base, **scoring, "method": "ekf", "selection": "argmax"}})  # the paper's rule
     return out
