@@ -44,6 +44,19 @@ def test_a_published_sweep_folder_resumes_with_its_recorded_run_ids(record, tmp_
     assert {p.run_id for p in plan(refit) if "/ekf_" not in p.run_id} <= planned  # the baselines: the same runs
 
 
+@pytest.mark.parametrize("spec_file,record", [("sweep-b60.json", "sweep.json"), ("refit20/sweep-refit20.json", "refit20/sweep.json")])
+def test_a_published_spec_file_plans_its_folders_runs_with_todays_defaults(spec_file, record):
+    """The spec files in docs/results pin what changed since their runs were made (the
+    selection rule, the option defaults), so a fresh sweep of one plans the published runs."""
+    from prefekf.experiments.sweeps.spec import load_spec_file
+
+    spec = {k: v for k, v in load_spec_file(RESULTS / spec_file).items() if k != "_source"}
+    spec["tasks"] = [t for t in spec["tasks"] if not t.startswith("../")]  # SOAR paths of that machine
+    recorded = {r["run_id"] for r in json.loads((RESULTS / record).read_text())["runs"]}
+    planned = {p.run_id for p in plan(SweepSpec(**spec))}
+    assert planned and planned <= recorded
+
+
 def test_a_sweep_folder_made_with_the_refit_defaults_resumes_with_them(tmp_path):
     (tmp_path / "sweep.json").write_text(json.dumps({"name": "x", "option_defaults": "refit"}))
     resumed = with_recorded_defaults(SweepSpec(tasks=("synthetic",)), tmp_path)
