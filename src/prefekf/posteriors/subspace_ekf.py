@@ -65,9 +65,11 @@ Options beyond the paper (off by default; measurements in BENCHMARKS.md):
   SGD from the posterior mean A μ + θ* instead (it already explains the labels, so far
   fewer steps serve). Motivation: with the subspace fixed by 8 warm-up pairs the filter's
   own InfoGain labels teach it no more than random pairs, and it falls behind retraining
-  baselines as labels accumulate (BENCHMARKS.md, "Active querying: diagnosis"). The
-  option set ``refit`` of :data:`prefekf.posteriors.OPTION_DEFAULTS` (``--option-defaults
-  refit``: every 10 labels, 300 steps from the mean) names the measured choice. The belief changes basis at
+  baselines as labels accumulate (BENCHMARKS.md, "Active querying: diagnosis"). This
+  config's own default is the paper's (0: never); a run's default option set ``refit20``
+  of :data:`prefekf.posteriors.OPTION_DEFAULTS` re-fits every 20 labels with 2,000 steps
+  from the initialisation (chosen on the tuning data with power selection), and ``refit``
+  every 10 labels with 300 steps from the mean. The belief changes basis at
   a re-fit, which invalidates the models amortised scoring caches: the method says so
   (``rebases``) and the scoring redraws all M models after each re-fit (one full pass).
 """
