@@ -10,8 +10,8 @@ The estimate is a lower bound of what must be resident at once:
   (``curvature = "dense"``), the label buffers of the retraining baselines;
 - plus the larger of two transients: the ``M`` posterior draws ``[M, P]`` every
   acquisition and prediction uses, or, for the EKF's SVD subspace, the kept SGD iterates
-  ``[200, P]`` it decomposes (220 for a 2,000-step re-fit; paper appendix "Implementation details"; the SGD holds only
-  those, for the warm-up and every re-fit).
+  ``[200, P]`` it decomposes (220 for a 2,000-step re-fit; paper appendix "Implementation
+  details"; the SGD holds only those, for the warm-up and every re-fit).
 
 Scoring buffers are chunked (``--model-chunk``, ``--state-chunk``) and the data are
 already loaded, so neither is counted. A run is refused only when this lower bound
@@ -85,8 +85,8 @@ class MemoryEstimate:
 
 def _num_steps(config: RunConfig) -> int:
     """SGD iterates the EKF's SVD subspace holds at once (0 for a random subspace or another
-    method): the kept ones only (:func:`prefekf.posteriors.subspace.kept_sgd_iterates`; 200 with
-    the defaults, for the warm-up and every re-fit alike)."""
+    method): the kept ones only (:func:`prefekf.posteriors.subspace.kept_sgd_iterates`; 200
+    for the warm-up, 220 for a 2,000-step re-fit)."""
     if config.method.name != "ekf":
         return 0
     cfg = config.method.method_config()
