@@ -83,7 +83,7 @@ class MemoryEstimate:
                 f"{_gb(self.total_bytes)} (its state {_gb(self.state_bytes)} + {self.transient} {_gb(self.transient_bytes)})")
 
 
-def _num_steps(config: RunConfig) -> int:
+def _held_iterates(config: RunConfig) -> int:
     """SGD iterates the EKF's SVD subspace holds at once (0 for a random subspace or another
     method): the kept ones only (:func:`prefekf.posteriors.subspace.kept_sgd_iterates`; 200
     for the warm-up, 220 for a 2,000-step re-fit)."""
@@ -92,14 +92,11 @@ def _num_steps(config: RunConfig) -> int:
     cfg = config.method.method_config()
     if cfg.subspace != "svd" and not cfg.refit_every:
         return 0
-    sgd = cfg.sgd
-    kept = len(range(sgd.burnin, sgd.num_steps, sgd.thin))
-    if cfg.refit_every:
-        from ..posteriors.subspace_ekf import refit_sgd_config
+    if not cfg.refit_every:
+        return cfg.sgd.num_kept
+    from ..posteriors.subspace_ekf import refit_sgd_config
 
-        refit = refit_sgd_config(sgd, cfg.refit_steps)
-        kept = max(kept, len(range(refit.burnin, refit.num_steps, refit.thin)))
-    return kept
+    return max(cfg.sgd.num_kept, refit_sgd_config(cfg.sgd, cfg.refit_steps).num_kept)
 
 
 def estimate_memory(config: RunConfig, obs_dim: int, max_len: int, *, exact: bool = True) -> MemoryEstimate:
@@ -120,8 +117,8 @@ def estimate_memory(config: RunConfig, obs_dim: int, max_len: int, *, exact: boo
     state = jax.eval_shape(lambda k, w: method.init(k, w, capacity), jax.random.key(0), warm)
     state_bytes = sum(int(np.prod(x.shape, dtype=np.float64)) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(state))
     P, M = int(model.num_params), int(method.num_samples)
-    draws, iterates = M * P * _F32, _num_steps(config) * P * _F32
-    transient = (f"{M} posterior draws", draws) if draws >= iterates else (f"{_num_steps(config)} kept SGD iterates of the subspace", iterates)
+    draws, iterates = M * P * _F32, _held_iterates(config) * P * _F32
+    transient = (f"{M} posterior draws", draws) if draws >= iterates else (f"{_held_iterates(config)} kept SGD iterates of the subspace", iterates)
     return MemoryEstimate(config.method.name, P, state_bytes, transient[1], transient[0], exact)
 
 
@@ -132,7 +129,7 @@ def _upper_bound(config: RunConfig, obs_dim: int, max_len: int) -> float:
     P = mlp_num_params(obs_dim, config.model.hidden)
     M = config.method.num_samples or 100
     capacity = config.task.warmup + config.budget
-    vectors = 4 * M + 10_000 + _num_steps(config)
+    vectors = 4 * M + 10_000 + _held_iterates(config)
     return _F32 * (2.0 * P * P + float(P) * vectors + 4.0 * capacity * max_len * (obs_dim + 1)) + 64e6
 
 

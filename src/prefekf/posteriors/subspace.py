@@ -57,6 +57,11 @@ class SGDConfig:
     burnin: int = setting(20, ge=0, help="Iterates dropped before the SVD.")
     thin: int = setting(2, ge=1, help="Keep every thin-th iterate.")
 
+    @property
+    def num_kept(self) -> int:
+        """Iterates kept for the subspace: steps burnin, burnin + thin, … (200 with the defaults)."""
+        return len(range(self.burnin, self.num_steps, self.thin))
+
     def __post_init__(self) -> None:
         check(self, "method.options.sgd")
         if self.burnin >= self.num_steps:
@@ -124,7 +129,7 @@ def kept_sgd_iterates(key: Array, model: RewardMLP, theta0: Array, data: Labelle
     ``last``."""
     opt, step = _sgd_step(model, data, cfg, beta)
     keys = jax.random.split(key, cfg.num_steps)
-    n_kept = len(range(cfg.burnin, cfg.num_steps, cfg.thin))
+    n_kept = cfg.num_kept
     last_kept = cfg.burnin + (n_kept - 1) * cfg.thin
 
     def run(carry, ks):

@@ -191,7 +191,7 @@ class EKFRefitState(NamedTuple):
 def refit_sgd_config(sgd: SGDConfig, steps: int) -> SGDConfig:
     """The warm-up's SGD with ``steps`` steps, thinned so that it keeps as many iterates
     as the warm-up does (200 with the defaults: 2000 steps → burn-in 20, thin 9)."""
-    kept = len(range(sgd.burnin, sgd.num_steps, sgd.thin))
+    kept = sgd.num_kept
     burnin = min(sgd.burnin, steps - 1)
     return SGDConfig(learning_rate=sgd.learning_rate, momentum=sgd.momentum, batch_size=sgd.batch_size, num_steps=steps,
                      burnin=burnin, thin=max(1, (steps - burnin) // kept))
