@@ -86,6 +86,10 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "power2+evidence": ("infogain", {**FIXED, "selection": "power", "selection_power": 2.0,
                                      "method.options.prior_var_mode": "evidence"}),
     "power2+vb": ("infogain", {"method.options.obs_noise": "vb", "selection": "power", "selection_power": 2.0}),
+    #: against the saw-tooth between re-fits: weaker updates (moment-matched noise), or re-fits twice as often
+    "power2+refit+moment": ("infogain", {**MOMENT, "selection": "power", "selection_power": 2.0, **REFIT}),
+    "power2+refit10": ("infogain", {**FIXED, "selection": "power", "selection_power": 2.0, **REFIT,
+                                    "method.options.refit_every": 10}),
     #: θ*'s output layer as the subspace's last direction: a temperature the filter learns
     "power2+scale": ("infogain", {**FIXED, "selection": "power", "selection_power": 2.0,
                                   "method.options.scale_direction": True, "method.options.scale_layers": "last"}),
