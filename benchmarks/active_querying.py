@@ -124,6 +124,7 @@ def config_of(variant: str, task: str, acq: str, seed: int):
     else:  # spelled out: the library's default selection is PreferenceEKF's power rule now
         flat.setdefault("selection", "argmax")
         flat.setdefault("selection_power", 1.0)
+    flat.setdefault("option_defaults", "paper")  # the variants are spelled out over the paper's options
     return prefekf.RunConfig(dataset=dataset, dataset_seed=dataset_seed, method="ekf", acquisition=acquisition, budget=60,
                              pool_size=20_000, test_size=1_000, warmup=8, test_split="pairs", seed=seed, **flat)
 

@@ -182,7 +182,7 @@ def main() -> None:
     if child_main(a.child, {"run": measured_run, "kernel": _child_kernel, "memory": _child_memory, "update": _child_update}):
         return
 
-    base = {"dataset": a.dataset}
+    base = {"dataset": a.dataset, "option_defaults": "paper"}  # paper defaults: the fixed subspace
     if a.quick:
         base.update(pool_size=5000, test_size=500, budget=10, num_samples=20)
     out = Results("core", quick=a.quick)

@@ -205,7 +205,7 @@ def part_tuning(rows: dict[str, Any], seeds: list[int], save: Any) -> dict[str, 
                     opts = dict(options)
                     features = opts.pop("features", "observation")
                     cfg = prefekf.RunConfig(dataset=task, seed=seed, budget=60, acquisition=acquisition, features=features,
-                                            **_TUNING_BASE, **{f"method.options.{k}": v for k, v in opts.items()})
+                                            option_defaults="paper", **_TUNING_BASE, **{f"method.options.{k}": v for k, v in opts.items()})
                     res = prefekf.run(cfg)
                     rows[key] = {"task": task, "variant": name, "acquisition": acquisition, "seed": seed,
                                  "warmup_loglik": res.rows[0]["test_loglik"], "final_loglik": res.rows[-1]["test_loglik"],

@@ -43,7 +43,8 @@ def _soar_task() -> str | None:
 
 def _run(config: dict) -> dict:
     try:
-        return run_child(CORE, "run", {"config": config})
+        # the tables were measured with the paper's option defaults (the fixed subspace)
+        return run_child(CORE, "run", {"config": {"option_defaults": "paper", **config}})
     except RuntimeError as e:  # keep going; the table shows the failure
         return {"error": str(e)[-500:], **{k: config.get(k) for k in ("method", "acquisition", "dataset")}}
 

@@ -160,8 +160,10 @@ def _quality_rows(res: Results, tasks: list[str], seeds: list[int], budget: int,
                 key = f"{label}/{name}/seed{seed}"
                 if key in rows:
                     continue
+                # the rows were measured with the paper's option defaults: frames keep them (an image default),
+                # the state twin (--model mlp) would otherwise re-fit every 20 labels since 2026-12-25
                 settings = {"dataset": task, "dataset_seed": dataset_seed, "budget": budget, "seed": seed, "compile_cache": True,
-                            **variant}
+                            "option_defaults": "paper", **variant}
                 rows[key] = {"task": label, "variant": name, "seed": seed, **run_child(__file__, "run", {"settings": settings})}
                 res.save()
                 print(key, {k: rows[key][k] for k in ("test_loglik", "total_s")}, flush=True)

@@ -156,8 +156,12 @@ def part_default(quick: bool) -> dict:
     return out
 
 
+#: the scoring comparisons (paired, quality, soar) keep the paper's fixed subspace they were measured with
+PAPER_OPTIONS = {"option_defaults": "paper"}
+
+
 def part_paired(quick: bool, seeds: list[int], variants: list[str]) -> dict:
-    base = dict(budget=10, pool_size=5000, test_size=500) if quick else {}
+    base = {**(dict(budget=10, pool_size=5000, test_size=500) if quick else {}), **PAPER_OPTIONS}
     out: dict = {v: [] for v in variants}
     for seed in seeds:
         for v in variants:
@@ -166,7 +170,7 @@ def part_paired(quick: bool, seeds: list[int], variants: list[str]) -> dict:
 
 
 def part_quality(quick: bool, seeds: list[int], variants: list[str]) -> dict:
-    base = dict(budget=10, pool_size=5000, test_size=500) if quick else {}
+    base = {**(dict(budget=10, pool_size=5000, test_size=500) if quick else {}), **PAPER_OPTIONS}
     return {v: [_spawn("quality", {"config": {**base, **VARIANTS[v], "seed": s}}) for s in seeds]
             for v in variants if VARIANTS[v]["scoring"] == "amortised"}
 
@@ -183,7 +187,7 @@ def part_ratios(quick: bool, scoring: dict) -> dict:
 def part_soar(quick: bool, seeds: list[int], variants: list[str]) -> dict:
     if not Path(EGGPLANT).is_dir():
         return {"skipped": f"{EGGPLANT} not found"}
-    base = dict(dataset=EGGPLANT, test_split="trajectories", test_size=1020, budget=10 if quick else 60)
+    base = dict(dataset=EGGPLANT, test_split="trajectories", test_size=1020, budget=10 if quick else 60, **PAPER_OPTIONS)
     return {v: [{"seed": s, **_spawn("run", {"config": {**base, **VARIANTS[v], "seed": s}})} for s in seeds] for v in variants}
 
 

@@ -120,7 +120,8 @@ def ekf(task_dir: str, split: str, budget: int, seed: int) -> dict:
     for rule in RULES:
         cfg = prefekf.RunConfig(dataset=task_dir, budget=budget, seed=seed, test_split=split,
                                 acquisition="random" if rule == "random" else "infogain",
-                                selection="argmax" if rule == "random" else rule)
+                                selection="argmax" if rule == "random" else rule,
+                                option_defaults="paper")  # measured with the paper's fixed subspace
         t0 = time.perf_counter()
         res = prefekf.run(cfg)
         out[rule] = {"test_loglik": float(res.final["test_loglik"]), "test_acc": float(res.final["test_acc"]),

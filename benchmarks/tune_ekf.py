@@ -72,7 +72,8 @@ def run_config(dataset: str, dataset_seed: int, acq: str, seed: int, variant: di
     # refresh_groups 4 (a quarter of the draws refreshed per label; the library's default is 10)
     # in every stage, so that all stages compare like with like
     return prefekf.RunConfig(dataset=dataset, dataset_seed=dataset_seed, method="ekf", acquisition=acq, budget=60,
-                             pool_size=20_000, test_size=1_000, warmup=8, test_split="pairs", seed=seed, refresh_groups=4, **flat)
+                             pool_size=20_000, test_size=1_000, warmup=8, test_split="pairs", seed=seed, refresh_groups=4,
+                             option_defaults="paper", **flat)  # the variants are spelled out over the paper's options
 
 
 def one_run(dataset: str, dataset_seed: int, acq: str, seed: int, variant: dict[str, Any]) -> dict[str, Any]:
