@@ -44,7 +44,8 @@ def test_a_published_sweep_folder_resumes_with_its_recorded_run_ids(record, tmp_
     assert {p.run_id for p in plan(refit) if "/ekf_" not in p.run_id} <= planned  # the baselines: the same runs
 
 
-@pytest.mark.parametrize("spec_file,record", [("sweep-b60.json", "sweep.json"), ("refit20/sweep-refit20.json", "refit20/sweep.json")])
+@pytest.mark.parametrize("spec_file,record", [("sweep-b60.json", "sweep.json"), ("refit20/sweep-refit20.json", "refit20/sweep.json"),
+                                              ("b60-power-refit/sweep-ekf.json", "b60-power-refit/ekf/sweep.json")])
 def test_a_published_spec_file_plans_its_folders_runs_with_todays_defaults(spec_file, record):
     """The spec files in docs/results pin what changed since their runs were made (the
     selection rule, the option defaults), so a fresh sweep of one plans the published runs."""
