@@ -178,7 +178,7 @@ def part_quality(quick: bool, seeds: list[int], variants: list[str]) -> dict:
 def part_ratios(quick: bool, scoring: dict) -> dict:
     base = dict(budget=10, pool_size=5000, test_size=500) if quick else {}
     out = {m: _spawn("run", {"config": {**base, **scoring, "method": m}}) for m in ("ekf", "ensemble", "dropout")}
-    out["ekf (paper's fixed subspace)"] = _spawn("run", {"config": {**base, **scoring, "method": "ekf", "option_defaults": "paper"}})
+    out["ekf (paper's fixed subspace)"] = _spawn("run", {"config": {**base, **scoring, "method": "ekf", **PAPER_OPTIONS}})
     out["ekf (refit)"] = _spawn("run", {"config": {**base, **scoring, "method": "ekf", "option_defaults": "refit"}})
     out["ekf (argmax)"] = _spawn("run", {"config": {**base, **scoring, "method": "ekf", "selection": "argmax"}})  # the paper's rule
     return out
